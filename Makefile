@@ -1,0 +1,28 @@
+# `make demo` and `make test` each create or refresh .venv themselves.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[dev,notebooks,gl]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) experiments/demo.py --out out
+
+test: $(STAMP)
+	$(PY) -m pytest -n 2 --nbmake tests notebooks
+
+bench: $(STAMP)
+	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check src tests experiments benchmarks
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

@@ -1,0 +1,1 @@
+"""diffshade: exact, differentiable classic shading and isosurfaces on JAX."""
