@@ -1,0 +1,558 @@
+"""Marching cubes: triangle meshes of isosurfaces ``{x : f(x) = level}`` of 3-D sampled fields.
+
+The volume ``f`` is sampled on a grid; each *cell* is the cube between 8 neighbouring samples.
+A corner is *positive* when its value is strictly above ``level`` (a sample equal to the level
+counts as below, like scikit-image). A cell whose corners are not all of one sign is crossed by
+the surface; its crossing points lie on the cube edges whose two corners differ in sign, at the
+linear interpolation ``p = p_a + t (p_b - p_a)``, ``t = (level - f_a) / (f_b - f_a)``, and a
+lookup table, indexed by the cell's 8 corner signs and the resolution of its ambiguous faces,
+joins them into triangles.
+
+Numbering (index coordinates, axes in the volume's order 0, 1, 2; see `diffshade._mc_table`):
+corner ``c`` is at offset ``(c & 1, (c >> 1) & 1, (c >> 2) & 1)``; edge ``e = 4 a + m`` runs along
+axis ``a`` with offsets ``m = o_u + 2 o_v`` along the other two axes ``u < v``; face
+``f = 2 a + side`` is the cube face at offset ``side`` along axis ``a``. A crossed grid edge is
+named globally by ``axis * n_points + flat index of its lower grid point``; vertices are shared
+through that name, so a mesh from `marching_cubes` has no duplicated vertices.
+
+The table (16384 rows = 256 sign cases x 64 face words) is *constructed* at import time from the
+cube's geometry, not typed in: on each face the marching-squares segments are formed with the
+positive side on their left seen from outside, they chain into closed loops (each crossed edge
+belongs to two faces, and is a segment start on one and an end on the other), and each loop is
+triangulated as a fan. ``tests/test_isosurface.py`` checks every row: interior triangle edges are
+shared by exactly two triangles with opposite orientations, and the boundary edges are exactly the
+faces' segments, so neighbouring cells stitch without cracks.
+
+Ambiguity rule. A face whose positive corners lie on one diagonal and non-positive corners on the
+other is decided by the *asymptotic decider* (Nielson and Hamann 1991): with ``g = f - level`` at
+the face corners ``g00, g10, g01, g11`` (offsets along the face's two axes), the bilinear
+interpolant's saddle value is ``(g00 g11 - g10 g01) / (g00 + g11 - g10 - g01)``; the positive
+corners are joined across the face when it is > 0, separated otherwise (a tie separates them, as a
+value equal to the level counts as below). Both cells sharing a face evaluate the same expression
+on the same four values, so closed isosurfaces come out watertight (every edge shared by exactly
+two triangles). Interior ambiguities (the tunnels of MC33 / Lewiner's cases 4, 6, 7, 10, 12, 13)
+are *not* resolved: each loop of crossing points becomes its own disk, so where the trilinear
+interpolant has a tunnel inside one cell, this mesh has two sheets instead. Scikit-image's default
+(``method="lewiner"``) resolves those and can add a vertex inside the cell; its
+``method="lorensen"`` does not decide faces at all and so can leave holes.
+
+Conventions (as scikit-image's ``measure.marching_cubes``): vertices in index coordinates times
+``spacing``; with ``gradient_direction="descent"`` (default) the right-hand normal of each face
+``(v0, v1, v2)`` points towards higher values (``"ascent"`` reverses the winding); ``normals``
+point towards *lower* values whatever the winding (``-grad f / |grad f|``), computed from central
+differences of the samples (one-sided at the border or next to a NaN) interpolated along the edge,
+in physical coordinates (divided by ``spacing``; scikit-image leaves them in index space);
+``values`` are scikit-image's: the L1 norm ``|df/di0| + |df/di1| + |df/di2|`` of that gradient in
+index units.
+
+Two entry points:
+
+* `marching_cubes`: the convenience call, returning ``(verts, faces, normals, values)`` NumPy
+  arrays; the cells are classified by one jit-compiled XLA kernel, the crossed cells are compacted
+  and the vertices deduplicated with NumPy on the host (faster on the CPU than XLA's
+  ``nonzero(size=)``; see ``benchmarks/bench_isosurface.py``);
+* `marching_cubes_static`: fixed-capacity triangle soup for use under `jax.jit` and `jax.grad`:
+  vertex positions are differentiable with respect to the volume and the level; with
+  `surface_area` and `signed_volume` on its result.
+
+NaN samples: every cell touching a NaN (or an infinite value) emits nothing, so no output is ever
+NaN; the surface stops at such cells and is open there.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from . import _mc_table as _t
+
+__all__ = [
+    "Triangles",
+    "marching_cubes",
+    "marching_cubes_static",
+    "signed_volume",
+    "surface_area",
+]
+
+_GRADIENT_DIRECTIONS = ("descent", "ascent")
+
+
+# ----------------------------------------------------------------------------------------------
+# argument checks
+
+
+def _check_volume(volume, name: str = "volume"):
+    shape = getattr(volume, "shape", None)
+    if shape is None:
+        try:
+            volume = np.asarray(volume)
+        except Exception as err:  # pragma: no cover - exotic inputs
+            raise TypeError(f"`{name}` must be a 3-D array, got {type(volume).__name__}") from err
+        shape = volume.shape
+    if len(shape) != 3:
+        raise ValueError(f"`{name}` must be a 3-D array (M, N, P), got shape {tuple(shape)}")
+    if min(shape) < 2:
+        raise ValueError(f"`{name}` must be at least 2 x 2 x 2, got shape {tuple(shape)}")
+    dtype = np.dtype(volume.dtype)
+    if not (np.issubdtype(dtype, np.floating) or np.issubdtype(dtype, np.integer)
+            or dtype == np.bool_):
+        raise TypeError(f"`{name}` must hold real numbers, got dtype {dtype}")
+    return volume
+
+
+def _check_spacing(spacing) -> np.ndarray:
+    try:
+        sp = np.asarray(spacing, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"`spacing` must be 3 positive floats, got {spacing!r}") from err
+    if sp.shape != (3,):
+        raise ValueError(f"`spacing` must be 3 positive floats, got shape {sp.shape}")
+    if not np.all(np.isfinite(sp)) or np.any(sp <= 0):
+        raise ValueError(f"`spacing` must be 3 finite positive floats, got {sp.tolist()}")
+    return sp
+
+
+def _check_mask(mask, shape):
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape != tuple(shape):
+        raise ValueError(f"`mask` must have the volume's shape {tuple(shape)}, got {m.shape}")
+    if m.dtype != np.bool_:
+        raise TypeError(f"`mask` must be a boolean array, got dtype {m.dtype}")
+    return m
+
+
+def _check_direction(gradient_direction: str) -> None:
+    if gradient_direction not in _GRADIENT_DIRECTIONS:
+        raise ValueError(
+            f"`gradient_direction` must be 'descent' or 'ascent', got {gradient_direction!r}"
+        )
+
+
+def _work_dtype(dtype) -> np.dtype:
+    """float64 for float64 input when jax has x64 on; float32 otherwise (as scikit-image)."""
+    if np.dtype(dtype) == np.float64 and jax.config.jax_enable_x64:
+        return np.dtype(np.float64)
+    return np.dtype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# cell classification (XLA)
+
+
+def _corner(x, c: int, cshape):
+    o = _t.CORNER_OFFSETS[c]
+    return x[o[0]:o[0] + cshape[0], o[1]:o[1] + cshape[1], o[2]:o[2] + cshape[2]]
+
+
+def _cell_keys(vol, level, mask):
+    """(M-1, N-1, P-1) uint16 table row ``case * 64 + face word`` per cell; 0 = emits nothing.
+
+    0 also marks cells touching a non-finite sample or a masked-out sample.
+    """
+    cshape = tuple(n - 1 for n in vol.shape)
+    pos = vol > level
+    ok = jnp.isfinite(vol)
+    if mask is not None:
+        ok = ok & mask
+    g = vol - level
+    case = jnp.zeros(cshape, jnp.uint16)
+    valid = jnp.ones(cshape, bool)
+    for c in range(8):
+        case = case | (_corner(pos, c, cshape).astype(jnp.uint16) << c)
+        valid = valid & _corner(ok, c, cshape)
+    word = jnp.zeros(cshape, jnp.uint16)
+    for a in range(3):
+        u, v = [d for d in range(3) if d != a]
+        # faces normal to axis a, for every grid plane along a: canonical corner order
+        # (offsets along u, v) so that both cells sharing a face decide it identically.
+        fshape = list(cshape)
+        fshape[a] = vol.shape[a]
+
+        def fc(du, dv, x, fshape=fshape, u=u, v=v):
+            idx = [slice(0, fshape[0]), slice(0, fshape[1]), slice(0, fshape[2])]
+            idx[u] = slice(du, du + fshape[u])
+            idx[v] = slice(dv, dv + fshape[v])
+            return x[tuple(idx)]
+
+        g00, g10, g01, g11 = fc(0, 0, g), fc(1, 0, g), fc(0, 1, g), fc(1, 1, g)
+        num = g00 * g11 - g10 * g01
+        den = (g00 + g11) - (g10 + g01)
+        joined = (num > 0) == (den > 0)
+        joined = joined & (num != 0)
+        for side in range(2):
+            idx = [slice(None)] * 3
+            idx[a] = slice(side, side + cshape[a])
+            bit = joined[tuple(idx)].astype(jnp.uint16) << (2 * a + side)
+            word = word | bit
+    key = (case << 6) | word
+    active = valid & (case != 0) & (case != 255)
+    return jnp.where(active, key, jnp.uint16(0))
+
+
+_cell_keys_jit = jax.jit(_cell_keys)
+
+_NTRI = _t.NTRI.astype(np.int64)
+_TRIS = _t.TRIS.astype(np.int64)
+_EDGE_LO = _t.CORNER_OFFSETS[_t.EDGE_CORNERS[:, 0]]  # (12, 3) offset of each edge's low corner
+_EDGE_AXIS = _t.EDGE_AXIS
+
+
+# ----------------------------------------------------------------------------------------------
+# gradients (generic over numpy / jax.numpy)
+
+
+def _point_gradient(xp, vol, ok, pts):
+    """Index-space gradient at integer grid points ``pts`` (..., 3).
+
+    Central differences where both neighbours are finite, one-sided where only one is, 0 where
+    neither (``ok`` marks finite samples; ``vol`` must already be NaN-free).
+    """
+    shape = vol.shape
+    comps = []
+    f0 = vol[pts[..., 0], pts[..., 1], pts[..., 2]]
+    for d in range(3):
+        step = np.zeros(3, dtype=np.int64)
+        step[d] = 1
+        hi = pts + step
+        lo = pts - step
+        in_hi = hi[..., d] <= shape[d] - 1
+        in_lo = lo[..., d] >= 0
+        hi = xp.where(in_hi[..., None], hi, pts)
+        lo = xp.where(in_lo[..., None], lo, pts)
+        fh = vol[hi[..., 0], hi[..., 1], hi[..., 2]]
+        fl = vol[lo[..., 0], lo[..., 1], lo[..., 2]]
+        hok = in_hi & ok[hi[..., 0], hi[..., 1], hi[..., 2]]
+        lok = in_lo & ok[lo[..., 0], lo[..., 1], lo[..., 2]]
+        central = 0.5 * (fh - fl)
+        comp = xp.where(hok & lok, central,
+                        xp.where(hok, fh - f0, xp.where(lok, f0 - fl, xp.zeros_like(f0))))
+        comps.append(comp)
+    return xp.stack(comps, axis=-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# host path
+
+
+def marching_cubes(
+    volume: ArrayLike,
+    level: float | None = None,
+    *,
+    spacing=(1.0, 1.0, 1.0),
+    mask: ArrayLike | None = None,
+    gradient_direction: str = "descent",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Triangle mesh of the isosurface ``volume == level`` (scikit-image compatible).
+
+    Args:
+        volume: (M, N, P) samples, M, N, P >= 2; any real dtype (float64 is kept when
+            ``jax_enable_x64`` is on, everything else is computed in float32, as scikit-image).
+            NaN/inf samples are allowed: the cells touching them emit nothing.
+        level: the iso value; default: the midpoint of the finite samples' range.
+        spacing: (3,) positive sample spacing along axes 0, 1, 2; vertices are scaled by it.
+        mask: optional (M, N, P) bool; only cells whose 8 corners are all True are
+            processed (scikit-image tests a single corner).
+        gradient_direction: "descent" (default): the right-hand normal of each face points
+            towards higher values, in index order (i0, i1, i2); "ascent": the reverse winding.
+
+    Returns:
+        verts: (V, 3) float, ``(i0, i1, i2) * spacing`` of each vertex; every vertex lies on a
+            crossed grid edge and is shared by all triangles that use that edge.
+        faces: (F, 3) int64 indices into ``verts``.
+        normals: (V, 3) float unit vectors ``-grad f / |grad f|`` in physical coordinates.
+        values: (V,) float, ``|df/di0| + |df/di1| + |df/di2|`` (index units) at each vertex.
+
+    An empty mesh (no crossing) returns arrays with 0 rows instead of raising.
+    """
+    volume = _check_volume(volume)
+    sp = _check_spacing(spacing)
+    _check_direction(gradient_direction)
+    wdt = _work_dtype(volume.dtype)
+    vol = np.ascontiguousarray(np.asarray(volume), dtype=wdt)
+    m = _check_mask(mask, vol.shape)
+    if level is None:
+        fin = vol[np.isfinite(vol)]
+        if fin.size == 0:
+            raise ValueError("`volume` has no finite sample, cannot choose a default `level`")
+        level = 0.5 * (float(fin.min()) + float(fin.max()))
+    try:
+        level_f = float(level)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"`level` must be a real number, got {level!r}") from err
+    if not np.isfinite(level_f):
+        raise ValueError(f"`level` must be finite, got {level_f}")
+    lev = wdt.type(level_f)
+
+    keys = np.asarray(_cell_keys_jit(jnp.asarray(vol), lev, None if m is None else jnp.asarray(m)))
+    return _mesh_from_keys(vol, float(lev), keys, sp, gradient_direction)
+
+
+def _mesh_from_keys(vol, lev, keys, sp, gradient_direction):
+    n0, n1, n2 = vol.shape
+    npts = n0 * n1 * n2
+    strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
+    c1, c2 = keys.shape[1], keys.shape[2]
+    flat = keys.reshape(-1)
+    cells = np.flatnonzero(flat)
+    wdt = vol.dtype
+    if cells.size == 0:
+        return (np.zeros((0, 3), wdt), np.zeros((0, 3), np.int64), np.zeros((0, 3), wdt),
+                np.zeros((0,), wdt))
+    k = flat[cells].astype(np.int64)
+    nt = _NTRI[k]
+    tri = _TRIS[k]  # (A, MAX, 3)
+    sel = np.arange(_t.MAX_TRIS)[None, :] < nt[:, None]
+    tri = tri[sel]  # (T, 3) local edges, cell-major order
+    cell_of = np.repeat(cells, nt)
+    i = cell_of // (c1 * c2)
+    r = cell_of - i * (c1 * c2)
+    j = r // c2
+    base = i * strides[0] + j * strides[1] + (r - j * c2)
+    edge_off = np.append(_EDGE_AXIS * npts + _EDGE_LO @ strides, 3 * npts)  # (13,), 12 = centre
+    gid = base[:, None] + edge_off[tri]
+    uniq, inv = np.unique(gid, return_inverse=True)
+    faces = inv.reshape(-1, 3).astype(np.int64)
+    if gradient_direction == "ascent":
+        faces = faces[:, ::-1].copy()
+    n_edge = int(np.searchsorted(uniq, 3 * npts))  # centre ids sort after all edge ids
+    ue = uniq[:n_edge]
+
+    axis = ue // npts
+    p = ue - axis * npts
+    q = p + strides[axis]
+    vf = vol.reshape(-1)
+    a = vf[p].astype(np.float64)
+    b = vf[q].astype(np.float64)
+    t = (lev - a) / (b - a)  # b != a: the edge is crossed
+    pi = np.stack(np.unravel_index(p, vol.shape), axis=-1)
+    verts = pi.astype(np.float64)
+    verts[np.arange(n_edge), axis] += t
+    verts *= sp
+
+    ok = np.isfinite(vol)
+    vsafe = np.where(ok, vol, 0).astype(np.float64)
+    qi = pi.copy()
+    qi[np.arange(n_edge), axis] += 1
+    ga = _point_gradient(np, vsafe, ok, pi)
+    gb = _point_gradient(np, vsafe, ok, qi)
+    g = (1.0 - t)[:, None] * ga + t[:, None] * gb
+    values = np.abs(g).sum(-1)
+    gp = g / sp
+    nrm = np.linalg.norm(gp, axis=-1)
+    # a vanishing interpolated gradient (possible at saddles): fall back to the edge direction
+    bad = ~(nrm > 0)
+    if np.any(bad):
+        fb = np.zeros((int(bad.sum()), 3))
+        fb[np.arange(fb.shape[0]), axis[bad]] = np.sign(b - a)[bad] / sp[axis[bad]]
+        gp[bad] = fb
+        nrm[bad] = np.linalg.norm(fb, axis=-1)
+    normals = -gp / nrm[:, None]
+
+    if n_edge < uniq.size:
+        # centre vertices: mean of the crossing points of the loop they close (table mask)
+        cbase = uniq[n_edge:] - 3 * npts
+        i = cbase // strides[0]
+        r = cbase - i * strides[0]
+        j = r // strides[1]
+        ckey = keys[i, j, r - j * strides[1]].astype(np.int64)
+        member = (_t.CENTER_MASK[ckey][:, None] >> np.arange(12)) & 1  # (C, 12)
+        idx = np.searchsorted(ue, cbase[:, None] + edge_off[None, :12])
+        idx = np.minimum(idx, n_edge - 1)
+        w = member / member.sum(1, keepdims=True)
+        cv = np.einsum("ce,ced->cd", w, verts[idx])
+        cn = np.einsum("ce,ced->cd", w, normals[idx])
+        cn /= np.maximum(np.linalg.norm(cn, axis=-1, keepdims=True), 1e-300)
+        cval = np.einsum("ce,ce->c", w, values[idx])
+        verts = np.concatenate([verts, cv])
+        normals = np.concatenate([normals, cn])
+        values = np.concatenate([values, cval])
+    return verts.astype(wdt), faces, normals.astype(wdt), values.astype(wdt)
+
+
+# ----------------------------------------------------------------------------------------------
+# static-shape path (jit / grad)
+
+
+class Triangles(NamedTuple):
+    """Fixed-capacity triangle soup from `marching_cubes_static` (a pytree).
+
+    Attributes:
+        vertices: (T, 3, 3) float, the three corners of each triangle in index coordinates times
+            spacing, wound as in `marching_cubes` ("descent": right-hand normal towards higher
+            values); 0 in invalid slots.
+        normals: (T, 3, 3) float unit ``-grad f / |grad f|`` at each corner; 0 in invalid slots.
+        valid: (T,) bool, the first ``count`` slots.
+        count: () int32 number of triangles stored, ``min(total, T)``.
+        overflow: () bool, True when the surface had more than T triangles (then the triangles
+            of the cells last in C order are dropped).
+    """
+
+    vertices: Float[Array, "T 3 3"]
+    normals: Float[Array, "T 3 3"]
+    valid: Bool[Array, " T"]
+    count: Int[Array, ""]
+    overflow: Bool[Array, ""]
+
+
+def marching_cubes_static(
+    volume: Float[ArrayLike, "M N P"],
+    level: Float[ArrayLike, ""],
+    *,
+    max_triangles: int,
+    spacing=(1.0, 1.0, 1.0),
+    mask: Bool[ArrayLike, "M N P"] | None = None,
+    gradient_direction: str = "descent",
+) -> Triangles:
+    """Marching cubes with static output shapes: works under `jax.jit`, `jax.grad`, `jax.vmap`.
+
+    Same table, ambiguity rule and conventions as `marching_cubes`, but returns a triangle soup
+    (vertices not shared) of fixed capacity ``max_triangles``. Triangle order: cells in C order,
+    and within a cell the table's order.
+
+    Differentiability: vertex positions ``p_a + t e`` with ``t = (level - f_a) / (f_b - f_a)``
+    are differentiable with respect to ``volume``, ``level`` and ``spacing`` (the triangulation,
+    a discrete choice, has zero derivative). The division is guarded on both sides of a
+    ``where`` (never divides by 0, also in padding slots), and NaN samples are replaced by 0
+    before any arithmetic, so gradients are finite everywhere; the gradient with respect to a
+    NaN sample is 0.
+
+    Args:
+        volume: (M, N, P) float samples (NaN allowed: cells touching one emit nothing).
+        level: scalar iso value.
+        max_triangles: capacity T (static int > 0).
+        spacing: (3,) positive spacing (may be traced).
+        mask: optional (M, N, P) bool; cells with all 8 corners True are processed.
+        gradient_direction: "descent" (default) or "ascent", see `marching_cubes`.
+
+    Returns:
+        `Triangles` with (T, 3, 3) vertices and normals, (T,) valid, count and overflow.
+    """
+    _check_volume(volume)
+    if not isinstance(max_triangles, (int, np.integer)) or isinstance(max_triangles, bool) \
+            or max_triangles <= 0:
+        raise ValueError(f"`max_triangles` must be a positive int, got {max_triangles!r}")
+    _check_direction(gradient_direction)
+    if not isinstance(spacing, jax.core.Tracer):
+        _check_spacing(spacing)
+    if not isinstance(level, jax.core.Tracer):
+        lv = np.asarray(level)
+        if lv.shape != ():
+            raise ValueError(f"`level` must be a scalar, got shape {lv.shape}")
+        if not np.isfinite(lv):
+            raise ValueError(f"`level` must be finite, got {lv}")
+    vol = jnp.asarray(volume)
+    if not jnp.issubdtype(vol.dtype, jnp.floating):
+        vol = vol.astype(jnp.result_type(float))
+    if mask is not None:
+        mask = jnp.asarray(mask)
+        if mask.shape != vol.shape or mask.dtype != jnp.bool_:
+            raise ValueError(
+                f"`mask` must be a bool array of shape {vol.shape}, got {mask.dtype}{mask.shape}"
+            )
+    level = jnp.asarray(level, vol.dtype)
+    spacing = jnp.asarray(spacing, vol.dtype)
+    return _static_impl(vol, level, spacing, mask, int(max_triangles),
+                        gradient_direction == "ascent")
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _static_impl(vol, level, spacing, mask, cap: int, ascent: bool) -> Triangles:
+    dt = vol.dtype
+    ok = jnp.isfinite(vol)
+    vsafe = jnp.where(ok, vol, jnp.zeros((), dt))  # double where: NaN never reaches arithmetic
+    keys = _cell_keys(jax.lax.stop_gradient(vol), jax.lax.stop_gradient(level), mask)
+    cshape = keys.shape
+    ntri_tab = jnp.asarray(_t.NTRI, jnp.int32)
+    tris_tab = jnp.asarray(_t.TRIS, jnp.int32)
+    flat = keys.reshape(-1).astype(jnp.int32)
+    nt = ntri_tab[flat]
+    total = nt.sum()
+    n_active = (nt > 0).sum()
+    ncell = min(cap, flat.shape[0])
+    (cells,) = jnp.nonzero(nt > 0, size=ncell, fill_value=0)
+    cell_ok = jnp.arange(ncell) < n_active
+    k = flat[cells]
+    ntc = jnp.where(cell_ok, ntri_tab[k], 0)
+    slot_ok = jnp.arange(_t.MAX_TRIS)[None, :] < ntc[:, None]  # (ncell, MAX)
+    (sel,) = jnp.nonzero(slot_ok.reshape(-1), size=cap, fill_value=0)
+    count = jnp.minimum(total, cap).astype(jnp.int32)
+    valid = jnp.arange(cap) < count
+    ci = sel // _t.MAX_TRIS
+    si = sel % _t.MAX_TRIS
+    edges = tris_tab[k[ci], si]  # (cap, 3), 12 = centre vertex
+    edges = jnp.where(valid[:, None], edges, 0)
+    if ascent:
+        edges = edges[:, ::-1]
+
+    # the 12 edge points (and the centre) of every compacted cell: (ncell, 13, 3)
+    cidx = jnp.stack(jnp.unravel_index(cells, cshape), axis=-1)  # (ncell, 3)
+    lo = cidx[:, None, :] + jnp.asarray(_EDGE_LO)[None]  # (ncell, 12, 3) grid points
+    e = jnp.asarray(np.eye(3, dtype=np.int64)[_EDGE_AXIS])  # (12, 3)
+    hi = lo + e
+    fa = vsafe[lo[..., 0], lo[..., 1], lo[..., 2]]
+    fb = vsafe[hi[..., 0], hi[..., 1], hi[..., 2]]
+    den = fb - fa
+    crossed = ((fa > level) != (fb > level)) & cell_ok[:, None]
+    good = crossed & (den != 0)
+    t = jnp.where(good, (level - fa) / jnp.where(good, den, jnp.ones((), dt)), 0.5)
+    pos = (lo.astype(dt) + t[..., None] * e.astype(dt)) * spacing
+
+    ga = _point_gradient(jnp, vsafe, ok, lo)
+    gb = _point_gradient(jnp, vsafe, ok, hi)
+    g = ((1 - t)[..., None] * ga + t[..., None] * gb) / spacing
+    # fallback direction along the edge for a vanishing gradient
+    g_edge = jnp.where(den >= 0, 1.0, -1.0).astype(dt)[..., None] * e.astype(dt) / spacing
+    n2 = jnp.sum(g * g, -1, keepdims=True)
+    use = n2 > 0
+    g = jnp.where(use, g, g_edge)
+    n2 = jnp.where(use, n2, jnp.sum(g_edge * g_edge, -1, keepdims=True))
+    nrm = -g / jnp.sqrt(n2)
+
+    member = (jnp.asarray(_t.CENTER_MASK, jnp.int32)[k][:, None] >> jnp.arange(12)) & 1
+    msum = member.sum(1, keepdims=True)
+    w = (member / jnp.where(msum > 0, msum, 1)).astype(dt)  # (ncell, 12)
+    cpos = jnp.einsum("ce,ced->cd", w, pos)
+    cn = jnp.einsum("ce,ced->cd", w, nrm)
+    cn2 = jnp.sum(cn * cn, -1, keepdims=True)
+    cn_ok = cn2 > 0
+    cn = jnp.where(cn_ok, cn / jnp.sqrt(jnp.where(cn_ok, cn2, 1)), 0)
+    pos = jnp.concatenate([pos, cpos[:, None]], axis=1)  # (ncell, 13, 3)
+    nrm = jnp.concatenate([nrm, cn[:, None]], axis=1)
+
+    pos = pos[ci[:, None], edges]  # (cap, 3, 3)
+    nrm = nrm[ci[:, None], edges]
+    pos = jnp.where(valid[:, None, None], pos, 0)
+    nrm = jnp.where(valid[:, None, None], nrm, 0)
+    return Triangles(pos, nrm, valid, count, total > cap)
+
+
+def _safe_norm(x, axis=-1):
+    s = jnp.sum(x * x, axis=axis)
+    ok = s > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, s, 1)), 0)
+
+
+def surface_area(tris: Triangles) -> Float[Array, ""]:
+    """Total area of the valid triangles (differentiable; finite gradient for degenerate ones)."""
+    v = tris.vertices
+    c = jnp.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    return 0.5 * jnp.sum(jnp.where(tris.valid, _safe_norm(c), 0))
+
+
+def signed_volume(tris: Triangles) -> Float[Array, ""]:
+    """``(1/6) sum v0 . (v1 x v2)`` over valid triangles: divergence theorem with the winding.
+
+    For a closed surface this is the enclosed volume with the sign of the winding: with the
+    default "descent" winding (normals of the winding towards higher values) a region of values
+    above the level, enclosed by the surface, gives a *negative* number; "ascent" a positive one.
+    """
+    v = tris.vertices
+    d = jnp.sum(v[:, 0] * jnp.cross(v[:, 1], v[:, 2]), -1)
+    return jnp.sum(jnp.where(tris.valid, d, 0)) / 6.0
