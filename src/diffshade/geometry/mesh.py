@@ -1,0 +1,121 @@
+"""Triangle meshes.
+
+A `Mesh` is an `equinox.Module` holding
+
+* `vertices`: (n, 3) float positions (object space),
+* `faces`: (m, 3) int32 vertex indices; the vertices of a face are listed counter-clockwise seen
+  from outside (right-hand rule: the face normal (p1 - p0) x (p2 - p0) points outwards), as
+  OpenGL's default front faces;
+* `normals`: optional (n, 3) float vertex normals (None: computed when needed, area-weighted).
+
+`faces` is an integer array leaf of the pytree. It is never differentiated; under `jax.grad` pass a
+mesh through `equinox.filter_grad`/`filter_jit` (which skip integer leaves) or close over it. The
+renderer treats the topology (the shape of `faces`) as static: a new number of faces compiles anew.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .._validate import as_float_array, check_finite, is_concrete
+
+__all__ = ["Mesh", "concatenate"]
+
+
+class Mesh(eqx.Module):
+    """A triangle mesh (see the module docstring for conventions).
+
+    Args:
+        vertices: (n, 3) float positions.
+        faces: (m, 3) integer vertex indices, counter-clockwise = front (outside); stored as int32.
+        normals: optional (n, 3) per-vertex normals (need not be unit length).
+    """
+
+    vertices: Float[Array, "n 3"]
+    faces: Int[Array, "m 3"]
+    normals: Float[Array, "n 3"] | None
+
+    def __init__(self, vertices, faces, normals=None):
+        v = as_float_array(vertices, "vertices")
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"`vertices` must have shape (n, 3), got shape {tuple(v.shape)}")
+        check_finite(v, "vertices")
+        f = jnp.asarray(faces)
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise ValueError(f"`faces` must have shape (m, 3), got shape {tuple(f.shape)}")
+        if not jnp.issubdtype(f.dtype, jnp.integer):
+            raise TypeError(f"`faces` must be integer vertex indices, got dtype {f.dtype}")
+        if is_concrete(f) and f.size:
+            fa = np.asarray(f)
+            if fa.min() < 0 or fa.max() >= v.shape[0]:
+                raise ValueError(
+                    f"`faces` must index vertices in [0, {v.shape[0]}), got indices in "
+                    f"[{fa.min()}, {fa.max()}]"
+                )
+        self.vertices = v
+        self.faces = f.astype(jnp.int32)
+        if normals is not None:
+            n = as_float_array(normals, "normals")
+            if n.shape != v.shape:
+                raise ValueError(
+                    f"`normals` must have the shape of `vertices` {tuple(v.shape)}, got "
+                    f"{tuple(n.shape)}"
+                )
+            check_finite(n, "normals")
+            normals = n
+        self.normals = normals
+
+    @property
+    def n_vertices(self) -> int:
+        return self.vertices.shape[0]
+
+    @property
+    def n_faces(self) -> int:
+        return self.faces.shape[0]
+
+    def face_normals(self) -> Float[Array, "m 3"]:
+        """Unit face normals (m, 3) by the right-hand rule (zero for degenerate faces)."""
+        from .normals import face_normals
+
+        return face_normals(self.vertices, self.faces)
+
+    def vertex_normals(self, weighting: str = "area") -> Float[Array, "n 3"]:
+        """The stored normals if any, else averaged face normals (n, 3), unit length."""
+        from .normals import safe_normalize, vertex_normals
+
+        if self.normals is not None:
+            return safe_normalize(self.normals)
+        return vertex_normals(self.vertices, self.faces, weighting=weighting)
+
+    def with_vertex_normals(self, weighting: str = "area") -> Mesh:
+        """A copy whose `normals` are the averaged face normals (see `normals.vertex_normals`)."""
+        from .normals import vertex_normals
+
+        return Mesh(self.vertices, self.faces, vertex_normals(self.vertices, self.faces,
+                                                              weighting=weighting))
+
+    def transformed(self, matrix) -> Mesh:
+        """The mesh under the affine 4x4 `matrix` (normals by its inverse transpose)."""
+        m = as_float_array(matrix, "matrix")
+        if m.shape != (4, 4):
+            raise ValueError(f"`matrix` must be 4x4, got shape {tuple(m.shape)}")
+        v = self.vertices @ m[:3, :3].T + m[:3, 3]
+        n = None if self.normals is None else self.normals @ jnp.linalg.inv(m[:3, :3])
+        return Mesh(v, self.faces, n)
+
+
+def concatenate(meshes) -> Mesh:
+    """One mesh from several (faces re-indexed; normals kept only if every mesh has them)."""
+    meshes = list(meshes)
+    if not meshes:
+        raise ValueError("`meshes` must not be empty")
+    offs = np.cumsum([0] + [m.n_vertices for m in meshes[:-1]])
+    v = jnp.concatenate([m.vertices for m in meshes])
+    f = jnp.concatenate([m.faces + int(o) for m, o in zip(meshes, offs, strict=True)])
+    n = None
+    if all(m.normals is not None for m in meshes):
+        n = jnp.concatenate([m.normals for m in meshes])
+    return Mesh(v, f, n)
