@@ -154,6 +154,8 @@ def _build_table() -> np.ndarray:
 
 
 _TABLE = _build_table()
+_FIRST = np.array([0, 2, 0, 1])  # corner (ul ur ll lr = 0 1 2 3) where each edge T B L R starts
+_SECOND = np.array([1, 3, 2, 3])  # ... and ends; t runs from the first to the second corner
 
 
 def segment_table() -> np.ndarray:
@@ -560,33 +562,27 @@ def _cell_segments(f, flat, mask_flat, ids, level, interpolation, saddle, tie_ab
     e = _TABLE[case, high.astype(np.int8)]  # (n, 2, 2)
     # order: cell, then slot (scikit-image's emission order)
     has = e[:, :, 0] >= 0
-    cell_of = np.broadcast_to(np.arange(case.size)[:, None], has.shape)[has]
-    ef = e[:, :, 0][has].astype(np.int64)
-    et = e[:, :, 1][has].astype(np.int64)
-
-    rf = r.astype(np.float64)
-    cf = c.astype(np.float64)
-    # corner values of each edge: T (a, b), B (cc, d), L (a, cc), R (b, d)
-    p = np.stack([a, cc, a, b])  # first corner of edges T B L R
-    q = np.stack([b, d, cc, d])
-    if interpolation == "linear":
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (level - p) / (q - p)
-        t = np.where(q == p, 0.0, t)
-    else:
-        t = np.full(p.shape, 0.5)
-    rows = np.stack([rf, rf + 1, rf + t[2], rf + t[3]])  # (4, n)
-    cols = np.stack([cf + t[0], cf + t[1], cf, cf + 1])
-    NH = H * Wc
+    cell_of = np.nonzero(has)[0]
+    ef = e[:, :, 0][has]
+    et = e[:, :, 1][has]
+    corners = np.stack([a, b, cc, d], axis=1)  # (cells, 4): ul ur ll lr
+    rs = r[cell_of]
+    cs = c[cell_of]
+    NH = H * Wc  # horizontal edges, then vertical edges, then samples
     NV = Hc * W
-    ri = r.astype(np.int64)
-    ci = c.astype(np.int64)
-    node_edge = np.stack([ri * Wc + ci, (ri + 1) * Wc + ci, NH + ri * W + ci, NH + ri * W + ci + 1])
 
     def endpoint(edge):
-        pr = rows[edge, cell_of]
-        pc = cols[edge, cell_of]
-        node = node_edge[edge, cell_of]
+        p = corners[cell_of, _FIRST[edge]]
+        q = corners[cell_of, _SECOND[edge]]
+        if interpolation == "linear":
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (level - p) / (q - p)  # q != p on a crossed edge
+        else:
+            t = np.full(p.shape, 0.5)
+        horiz = edge < 2
+        pr = np.where(horiz, rs + (edge == 1), rs + t)
+        pc = np.where(horiz, cs + t, cs + (edge == 3))
+        node = np.where(horiz, (rs + (edge == 1)) * Wc + cs, NH + rs * W + cs + (edge == 3))
         # points that land exactly on a sample are shared by up to four edges
         on_vertex = (pr == np.floor(pr)) & (pc == np.floor(pc))
         if on_vertex.any():
@@ -659,13 +655,15 @@ def _stitch(pf, pt, nf, nt):
     n = nf.size
     if n == 0:
         return []
-    of = np.argsort(nf, kind="stable")
+    of = np.argsort(nf)
     sf = nf[of]
-    st = np.sort(nt)
+    ot = np.argsort(nt)
+    st = nt[ot]
     if (sf[1:] == sf[:-1]).any() or (st[1:] == st[:-1]).any():
         return _stitch_sequential(pf, pt, nf, nt)
-    pos = np.minimum(np.searchsorted(sf, nt), n - 1)
-    succ = np.where(sf[pos] == nt, of[pos], -1)
+    pos = np.minimum(np.searchsorted(sf, st), n - 1)  # sorted queries: cache friendly
+    succ = np.empty(n, np.int64)
+    succ[ot] = np.where(sf[pos] == st, of[pos], -1)
     idx = np.arange(n)
     has = succ >= 0
     ones = np.ones(int(has.sum()), np.int8)

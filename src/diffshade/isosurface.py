@@ -196,27 +196,69 @@ def _cell_keys(vol, level, mask):
     return jnp.where(active, key, jnp.uint16(0))
 
 
-_cell_keys_jit = jax.jit(_cell_keys)
+def _host_arrays(vol, level, mask):
+    """Everything the host path needs from XLA, in one kernel.
+
+    keys: (M-1, N-1, P-1) uint16 table rows (0 = no triangles); active: keys != 0;
+    code: (M, N, P) uint8, bit ``a`` set when the grid edge from the point along axis ``a`` is
+    crossed (both ends finite and not masked out, signs differ).
+    """
+    keys = _cell_keys(vol, level, mask)
+    pos = vol > level
+    ok = jnp.isfinite(vol)
+    if mask is not None:
+        ok = ok & mask
+    code = jnp.zeros(vol.shape, jnp.uint8)
+    for a in range(3):
+        n = vol.shape[a]
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[a] = slice(0, n - 1)
+        hi[a] = slice(1, n)
+        lo, hi = tuple(lo), tuple(hi)
+        crossed = (pos[lo] != pos[hi]) & ok[lo] & ok[hi]
+        pad = [(0, 0)] * 3
+        pad[a] = (0, 1)
+        code = code | (jnp.pad(crossed, pad).astype(jnp.uint8) << a)
+    return keys, keys != 0, code
+
+
+_host_arrays_jit = jax.jit(_host_arrays)
 
 _NTRI = _t.NTRI.astype(np.int64)
-_TRIS = _t.TRIS.astype(np.int64)
 _EDGE_LO = _t.CORNER_OFFSETS[_t.EDGE_CORNERS[:, 0]]  # (12, 3) offset of each edge's low corner
 _EDGE_AXIS = _t.EDGE_AXIS
+# ragged copy of the table: the triangles of row r are _TRI_FLAT[_ROW_START[r]:][:NTRI[r]]
+_ROW_START = (np.cumsum(_NTRI) - _NTRI).astype(np.int64)
+_TRI_FLAT = np.concatenate([_t.TRIS[r, : _t.NTRI[r]] for r in range(_t.TRIS.shape[0])]).astype(
+    np.int64
+)
+_POPCOUNT = np.array([bin(c).count("1") for c in range(8)], dtype=np.int64)
+# _RANK[code, a]: how many crossed axes below a a point with this code has
+_RANK = np.array([[bin(c & ((1 << a) - 1)).count("1") for a in range(3)] for c in range(8)],
+                 dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------------------------
 # gradients (generic over numpy / jax.numpy)
 
 
-def _point_gradient(xp, vol, ok, pts):
-    """Index-space gradient at integer grid points ``pts`` (..., 3).
+def _point_gradient(xp, vol, pts):
+    """Index-space gradient of ``vol`` at integer grid points ``pts`` (..., 3).
 
     Central differences where both neighbours are finite, one-sided where only one is, 0 where
-    neither (``ok`` marks finite samples; ``vol`` must already be NaN-free).
+    neither. Non-finite samples are replaced by 0 right after the gather (and flagged), so no NaN
+    reaches the arithmetic, nor a gradient taken through it.
     """
     shape = vol.shape
+
+    def take(ix):
+        f = vol[ix[..., 0], ix[..., 1], ix[..., 2]]
+        fin = xp.isfinite(f)
+        return xp.where(fin, f, xp.zeros_like(f)), fin
+
+    f0, _ = take(pts)
     comps = []
-    f0 = vol[pts[..., 0], pts[..., 1], pts[..., 2]]
     for d in range(3):
         step = np.zeros(3, dtype=np.int64)
         step[d] = 1
@@ -226,12 +268,11 @@ def _point_gradient(xp, vol, ok, pts):
         in_lo = lo[..., d] >= 0
         hi = xp.where(in_hi[..., None], hi, pts)
         lo = xp.where(in_lo[..., None], lo, pts)
-        fh = vol[hi[..., 0], hi[..., 1], hi[..., 2]]
-        fl = vol[lo[..., 0], lo[..., 1], lo[..., 2]]
-        hok = in_hi & ok[hi[..., 0], hi[..., 1], hi[..., 2]]
-        lok = in_lo & ok[lo[..., 0], lo[..., 1], lo[..., 2]]
-        central = 0.5 * (fh - fl)
-        comp = xp.where(hok & lok, central,
+        fh, hok = take(hi)
+        fl, lok = take(lo)
+        hok = hok & in_hi
+        lok = lok & in_lo
+        comp = xp.where(hok & lok, 0.5 * (fh - fl),
                         xp.where(hok, fh - f0, xp.where(lok, f0 - fl, xp.zeros_like(f0))))
         comps.append(comp)
     return xp.stack(comps, axis=-1)
@@ -290,42 +331,57 @@ def marching_cubes(
         raise ValueError(f"`level` must be finite, got {level_f}")
     lev = wdt.type(level_f)
 
-    keys = np.asarray(_cell_keys_jit(jnp.asarray(vol), lev, None if m is None else jnp.asarray(m)))
-    return _mesh_from_keys(vol, float(lev), keys, sp, gradient_direction)
+    out = _host_arrays_jit(jnp.asarray(vol), lev, None if m is None else jnp.asarray(m))
+    keys, active, code = (np.asarray(x) for x in out)
+    return _mesh_from_arrays(vol, float(lev), keys, active, code, sp, gradient_direction)
 
 
-def _mesh_from_keys(vol, lev, keys, sp, gradient_direction):
+def _mesh_from_arrays(vol, lev, keys, active, code, sp, gradient_direction):
     n0, n1, n2 = vol.shape
-    npts = n0 * n1 * n2
     strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
     c1, c2 = keys.shape[1], keys.shape[2]
-    flat = keys.reshape(-1)
-    cells = np.flatnonzero(flat)
     wdt = vol.dtype
+    cells = np.flatnonzero(active)
     if cells.size == 0:
         return (np.zeros((0, 3), wdt), np.zeros((0, 3), np.int64), np.zeros((0, 3), wdt),
                 np.zeros((0,), wdt))
-    k = flat[cells].astype(np.int64)
+    k = keys.reshape(-1)[cells].astype(np.int64)
     nt = _NTRI[k]
-    tri = _TRIS[k]  # (A, MAX, 3)
-    sel = np.arange(_t.MAX_TRIS)[None, :] < nt[:, None]
-    tri = tri[sel]  # (T, 3) local edges, cell-major order
-    cell_of = np.repeat(cells, nt)
-    i = cell_of // (c1 * c2)
-    r = cell_of - i * (c1 * c2)
+    # ragged gather of each cell's triangles from the flat table
+    first = np.cumsum(nt) - nt
+    ntot = int(first[-1] + nt[-1])
+    tri = _TRI_FLAT[np.repeat(_ROW_START[k] - first, nt) + np.arange(ntot)]  # (T, 3) local edges
+    i = cells // (c1 * c2)
+    r = cells - i * (c1 * c2)
     j = r // c2
-    base = i * strides[0] + j * strides[1] + (r - j * c2)
-    edge_off = np.append(_EDGE_AXIS * npts + _EDGE_LO @ strides, 3 * npts)  # (13,), 12 = centre
-    gid = base[:, None] + edge_off[tri]
-    uniq, inv = np.unique(gid, return_inverse=True)
-    faces = inv.reshape(-1, 3).astype(np.int64)
-    if gradient_direction == "ascent":
-        faces = faces[:, ::-1].copy()
-    n_edge = int(np.searchsorted(uniq, 3 * npts))  # centre ids sort after all edge ids
-    ue = uniq[:n_edge]
+    cbase = i * strides[0] + j * strides[1] + (r - j * c2)  # grid point of each cell's corner 0
 
-    axis = ue // npts
-    p = ue - axis * npts
+    # vertices, numbered by (grid point, axis) over the crossed grid edges
+    codef = code.reshape(-1)
+    pts = np.flatnonzero(codef)
+    pcode = codef[pts]
+    pfirst = np.cumsum(_POPCOUNT[pcode]) - _POPCOUNT[pcode]
+    vmap = np.empty(codef.size, dtype=np.int64)  # only read where written
+    vmap[pts] = pfirst
+    row, axis = np.nonzero((pcode[:, None] >> np.arange(3)) & 1)
+    p = pts[row]
+    n_edge = p.size
+
+    # triangle corners -> vertex ids
+    lo_off = np.append(_EDGE_LO @ strides, 0)
+    cell_of = np.repeat(np.arange(cells.size), nt)
+    tp = cbase[cell_of][:, None] + lo_off[tri]  # (T, 3) low grid point of each corner's edge
+    is_c = tri == _t.CENTER
+    faces = vmap[tp] + _RANK[codef[tp], np.append(_EDGE_AXIS, 0)[tri]]
+    if np.any(is_c):
+        ccells = np.flatnonzero(_t.CENTER_MASK[k])  # cells (in `cells`) with a centre vertex
+        cid = np.full(cells.size, -1, dtype=np.int64)
+        cid[ccells] = n_edge + np.arange(ccells.size)
+        faces = np.where(is_c, cid[cell_of][:, None], faces)
+    if gradient_direction == "ascent":
+        faces = faces[:, ::-1]
+    faces = np.ascontiguousarray(faces)
+
     q = p + strides[axis]
     vf = vol.reshape(-1)
     a = vf[p].astype(np.float64)
@@ -336,12 +392,10 @@ def _mesh_from_keys(vol, lev, keys, sp, gradient_direction):
     verts[np.arange(n_edge), axis] += t
     verts *= sp
 
-    ok = np.isfinite(vol)
-    vsafe = np.where(ok, vol, 0).astype(np.float64)
     qi = pi.copy()
     qi[np.arange(n_edge), axis] += 1
-    ga = _point_gradient(np, vsafe, ok, pi)
-    gb = _point_gradient(np, vsafe, ok, qi)
+    ga = _point_gradient(np, vol, pi)
+    gb = _point_gradient(np, vol, qi)
     g = (1.0 - t)[:, None] * ga + t[:, None] * gb
     values = np.abs(g).sum(-1)
     gp = g / sp
@@ -355,16 +409,12 @@ def _mesh_from_keys(vol, lev, keys, sp, gradient_direction):
         nrm[bad] = np.linalg.norm(fb, axis=-1)
     normals = -gp / nrm[:, None]
 
-    if n_edge < uniq.size:
+    if np.any(is_c):
         # centre vertices: mean of the crossing points of the loop they close (table mask)
-        cbase = uniq[n_edge:] - 3 * npts
-        i = cbase // strides[0]
-        r = cbase - i * strides[0]
-        j = r // strides[1]
-        ckey = keys[i, j, r - j * strides[1]].astype(np.int64)
-        member = (_t.CENTER_MASK[ckey][:, None] >> np.arange(12)) & 1  # (C, 12)
-        idx = np.searchsorted(ue, cbase[:, None] + edge_off[None, :12])
-        idx = np.minimum(idx, n_edge - 1)
+        member = (_t.CENTER_MASK[k[ccells]][:, None].astype(np.int64) >> np.arange(12)) & 1
+        ep = cbase[ccells][:, None] + lo_off[None, :12]  # (C, 12)
+        idx = vmap[ep] + _RANK[codef[ep], _EDGE_AXIS[None, :]]
+        idx = np.where(member > 0, idx, 0)
         w = member / member.sum(1, keepdims=True)
         cv = np.einsum("ce,ced->cd", w, verts[idx])
         cn = np.einsum("ce,ced->cd", w, normals[idx])
@@ -373,6 +423,14 @@ def _mesh_from_keys(vol, lev, keys, sp, gradient_direction):
         verts = np.concatenate([verts, cv])
         normals = np.concatenate([normals, cn])
         values = np.concatenate([values, cval])
+
+    # crossed edges next to NaN or masked-out cells only may be unused: drop them
+    used = np.zeros(verts.shape[0], dtype=bool)
+    used[faces] = True
+    if not used.all():
+        remap = np.cumsum(used) - 1
+        faces = remap[faces]
+        verts, normals, values = verts[used], normals[used], values[used]
     return verts.astype(wdt), faces, normals.astype(wdt), values.astype(wdt)
 
 
@@ -504,8 +562,8 @@ def _static_impl(vol, level, spacing, mask, cap: int, ascent: bool) -> Triangles
     t = jnp.where(good, (level - fa) / jnp.where(good, den, jnp.ones((), dt)), 0.5)
     pos = (lo.astype(dt) + t[..., None] * e.astype(dt)) * spacing
 
-    ga = _point_gradient(jnp, vsafe, ok, lo)
-    gb = _point_gradient(jnp, vsafe, ok, hi)
+    ga = _point_gradient(jnp, vol, lo)
+    gb = _point_gradient(jnp, vol, hi)
     g = ((1 - t)[..., None] * ga + t[..., None] * gb) / spacing
     # fallback direction along the edge for a vanishing gradient
     g_edge = jnp.where(den >= 0, 1.0, -1.0).astype(dt)[..., None] * e.astype(dt) / spacing

@@ -129,8 +129,10 @@ class SpotLight(Light):
     The spot factor is `max(-l.s, 0)^exponent` inside the cone (angle between -l and s at most
     `cutoff`) and 0 outside, where l is the unit vector from the surface to the light and s the
     normalized `direction`. `softness = 0` is OpenGL's hard edge, whose gradient with respect to
-    `cutoff` is zero almost everywhere; `softness > 0` replaces the step by a smoothstep over an
-    angular band of that width (degrees) centred on the cutoff, so that fitting can move the cutoff.
+    `cutoff` is zero almost everywhere; `softness > 0` replaces the step by a smoothstep over the
+    angular band [cutoff - softness/2, cutoff + softness/2] (degrees; the smoothstep runs in
+    cos(angle), so its midpoint lies within a fraction of a degree of the cutoff), so that fitting
+    can move the cutoff.
 
     Args:
         position: (*batch, 3) light position.

@@ -515,7 +515,7 @@ def _read_core(fbo, width, height, with_depth):
     rgba = rgba.reshape(height, width, 4)
     depth = None
     if with_depth:
-        depth = np.frombuffer(fbo.read(attachment=-1, dtype="f4"), dtype=np.float32)
+        depth = np.frombuffer(fbo.read(components=1, attachment=-1, dtype="f4"), dtype=np.float32)
         depth = depth.reshape(height, width)
     return rgba, depth
 

@@ -1,0 +1,317 @@
+"""Triangle rasterization with a z-buffer: which triangle covers each pixel, and where.
+
+Pipeline (OpenGL conventions, see `diffshade.transforms`):
+
+1. Vertices go to clip space, c = projection @ model_view @ (p, 1), then to window coordinates
+   (x_w, y_w, z_w) by the w divide and the viewport (0, 0, width, height), depth range [0, 1].
+   Window x and y are snapped to 1/256 pixel (8 sub-pixel bits, as GL implementations do).
+2. Clipping rule. Triangles with a vertex at w <= 0 (at or behind the eye plane) are DISCARDED as
+   a whole (GL would clip them and draw the part in front of the eye). For all other triangles,
+   fragments with window depth outside [0, 1] are dropped: for w > 0 this is exactly GL's clipping
+   by the near and far planes, because window depth is affine in window x, y over a triangle.
+   Side clipping is implicit: only pixels inside the viewport are visited.
+3. Coverage. A pixel (column i, window row y) is sampled at its centre (i + 0.5, y + 0.5). It is
+   covered by a triangle if the sample is inside all three edges, with OpenGL's top-left rule for
+   samples exactly on an edge, in GL window coordinates (y up): an edge counts as inside if it is a
+   "left" edge (the interior lies to its right) or a "top" edge (horizontal with the interior
+   below). Each edge function is evaluated from the edge's end points in a canonical order (sorted
+   by (x, y)), so two triangles that share an edge compute bit-identical values of opposite sign:
+   meshes have neither gaps nor doubly covered pixels along shared edges.
+4. Facing. The signed window area is positive for counter-clockwise triangles (front faces, GL's
+   default glFrontFace(GL_CCW)); `cull_backfaces=True` drops the others. Zero-area triangles are
+   dropped.
+5. Depth test. The nearest fragment (smallest window depth) wins, as GL_LESS; among equal depths
+   the triangle with the smallest index wins (the first drawn, as in GL).
+6. Output images have row 0 at the TOP: window row y is image row height - 1 - y.
+
+Speed: the cost grows with the number of fragments tested, not pixels x triangles. Each
+triangle's pixel bounding box is cut into chunks of `chunk` x `chunk` pixels; every chunk tests its
+pixels and the depths are resolved by scatter-min into the z-buffer (then a second scatter-min picks
+the smallest triangle index among the nearest fragments). Under jit the number of chunks must be
+static: `capacity` chunk slots. When `rasterize` is called with concrete geometry it counts the
+chunks first and picks the capacity itself (the next power of two, so that recompilations are
+rare); when the geometry is traced (the caller jits over the mesh) `capacity` must be given, and a
+frame that needs more chunks raises an error at run time (`equinox.error_if`): a triangle is never
+silently missing.
+
+Rasterization is not differentiated: coverage is piecewise constant in the geometry. Shading
+(`diffshade.render`) differentiates through the values interpolated at fixed coverage.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._validate import as_float_array, is_concrete
+from .geometry.mesh import Mesh
+
+__all__ = ["Fragments", "rasterize", "count_chunks", "SUBPIXEL_BITS"]
+
+SUBPIXEL_BITS = 8
+_SNAP = float(2**SUBPIXEL_BITS)
+_NO_TRI = np.iinfo(np.int32).max
+
+
+class Fragments(eqx.Module):
+    """Per-pixel result of `rasterize`, images of shape (height, width), row 0 at the top.
+
+    Attributes:
+        triangle_id: (H, W) int32 index of the visible face, -1 where no face covers the pixel.
+        barycentric: (H, W, 3) perspective-correct barycentric coordinates of the pixel centre with
+            respect to the face's vertices (faces[id, 0], faces[id, 1], faces[id, 2]); they sum
+            to 1; zeros where empty.
+        depth: (H, W) window depth in [0, 1] (z_ndc / 2 + 1/2); 1.0 where empty (GL's clear).
+        front_facing: (H, W) bool, True where the face is counter-clockwise in window space.
+        n_chunks: () int32, chunk slots the frame needed (<= capacity).
+    """
+
+    triangle_id: Int[Array, "H W"]
+    barycentric: Float[Array, "H W 3"]
+    depth: Float[Array, "H W"]
+    front_facing: Bool[Array, "H W"]
+    n_chunks: Int[Array, ""]
+
+    @property
+    def mask(self) -> Bool[Array, "H W"]:
+        """(H, W) True where a face covers the pixel."""
+        return self.triangle_id >= 0
+
+
+def _window(vertices, mvp, width, height):
+    """Clip coordinates -> snapped window x, y, depth z and w, per vertex (n,) each."""
+    ones = jnp.ones(vertices.shape[:-1] + (1,), vertices.dtype)
+    clip = jnp.concatenate([vertices, ones], -1) @ mvp.T.astype(vertices.dtype)
+    w = clip[:, 3]
+    wpos = w > 0
+    inv_w = jnp.where(wpos, 1.0 / jnp.where(wpos, w, 1.0), 0.0)
+    xw = (clip[:, 0] * inv_w + 1.0) * (0.5 * width)
+    yw = (clip[:, 1] * inv_w + 1.0) * (0.5 * height)
+    zw = (clip[:, 2] * inv_w + 1.0) * 0.5
+    # Keep snapped coordinates well inside float range; far-off vertices only widen boxes.
+    lim = 16.0 * max(width, height) + 1e4
+    xs = jnp.round(jnp.clip(xw, -lim, lim) * _SNAP) / _SNAP
+    ys = jnp.round(jnp.clip(yw, -lim, lim) * _SNAP) / _SNAP
+    return xs, ys, zw, w
+
+
+def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
+    """Per-triangle data: edges, depths, boxes and chunk counts (all (m, ...))."""
+    xs, ys, zw, w = _window(vertices, mvp, width, height)
+    x, y, z, ww = xs[faces], ys[faces], zw[faces], w[faces]          # (m, 3)
+    area2 = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
+    front = area2 > 0
+    orient = jnp.where(front, 1.0, -1.0).astype(x.dtype)
+    keep = jnp.all(ww > 0, axis=1) & (area2 != 0)
+    if cull_backfaces:
+        keep = keep & front
+    # Depth entirely outside [0, 1]: nothing to draw.
+    keep = keep & ~jnp.all(z < 0, axis=1) & ~jnp.all(z > 1, axis=1)
+
+    # Pixel boxes: pixel i's centre is i + 0.5.
+    x_lo = jnp.ceil(jnp.min(x, 1) - 0.5)
+    x_hi = jnp.floor(jnp.max(x, 1) - 0.5)
+    y_lo = jnp.ceil(jnp.min(y, 1) - 0.5)
+    y_hi = jnp.floor(jnp.max(y, 1) - 0.5)
+    keep = keep & (x_lo <= x_hi) & (y_lo <= y_hi) & (x_hi >= 0) & (y_hi >= 0)
+    keep = keep & (x_lo <= width - 1) & (y_lo <= height - 1)
+    x_lo = jnp.clip(x_lo, 0, width - 1).astype(jnp.int32)
+    x_hi = jnp.clip(x_hi, 0, width - 1).astype(jnp.int32)
+    y_lo = jnp.clip(y_lo, 0, height - 1).astype(jnp.int32)
+    y_hi = jnp.clip(y_hi, 0, height - 1).astype(jnp.int32)
+    nx = (x_hi - x_lo) // chunk + 1
+    ny = (y_hi - y_lo) // chunk + 1
+    count = jnp.where(keep, nx * ny, 0).astype(jnp.int32)
+
+    # Edge k is opposite vertex k: from vertex k+1 to vertex k+2 (counter-clockwise when front).
+    lo_x, lo_y, d_x, d_y, sgn, tl = [], [], [], [], [], []
+    for k in range(3):
+        ax, ay = x[:, (k + 1) % 3], y[:, (k + 1) % 3]
+        bx, by = x[:, (k + 2) % 3], y[:, (k + 2) % 3]
+        a_first = (ax < bx) | ((ax == bx) & (ay <= by))
+        lx, ly = jnp.where(a_first, ax, bx), jnp.where(a_first, ay, by)
+        hx, hy = jnp.where(a_first, bx, ax), jnp.where(a_first, by, ay)
+        s = jnp.where(a_first, 1.0, -1.0).astype(x.dtype) * orient
+        # direction of the edge walked with the interior on its left
+        ex, ey = (bx - ax) * orient, (by - ay) * orient
+        lo_x.append(lx)
+        lo_y.append(ly)
+        d_x.append(hx - lx)
+        d_y.append(hy - ly)
+        sgn.append(s)
+        tl.append((ey < 0) | ((ey == 0) & (ex < 0)))
+    inv_area = 1.0 / jnp.where(area2 != 0, jnp.abs(area2), 1.0)
+    edge = jnp.stack(lo_x + lo_y + d_x + d_y + sgn, axis=1)            # (m, 15)
+    depth = jnp.concatenate([z, inv_area[:, None]], axis=1)            # (m, 4)
+    return dict(x=x, y=y, z=z, w=ww, front=front, count=count, x_lo=x_lo, y_lo=y_lo, x_hi=x_hi,
+                y_hi=y_hi, nx=nx, edge=edge, tl=jnp.stack(tl, 1), depth=depth, orient=orient)
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunk"))
+def _count(vertices, faces, mvp, *, width, height, cull_backfaces, chunk):
+    s = _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk)
+    return jnp.sum(s["count"])
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunk",
+                                             "capacity"))
+def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capacity):
+    s = _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk)
+    count = s["count"]
+    incl = jnp.cumsum(count)
+    total = incl[-1]
+    excl = incl - count
+
+    # Which triangle and which of its chunks each slot holds.
+    slot = jnp.arange(capacity, dtype=jnp.int32)
+    tri = jnp.minimum(jnp.searchsorted(incl, slot, side="right"), faces.shape[0] - 1)
+    tri = tri.astype(jnp.int32)
+    live = slot < total
+    local = slot - excl[tri]
+    nx = s["nx"][tri]
+    ox = s["x_lo"][tri] + (local % nx) * chunk
+    oy = s["y_lo"][tri] + (local // nx) * chunk
+
+    off = jnp.arange(chunk, dtype=jnp.int32)
+    px = ox[:, None, None] + off[None, None, :]                       # (C, S, S): [slot, dy, dx]
+    py = oy[:, None, None] + off[None, :, None]
+    px, py = jnp.broadcast_arrays(px, py)
+    inbox = (live[:, None, None] & (px <= s["x_hi"][tri][:, None, None])
+             & (py <= s["y_hi"][tri][:, None, None]))
+    dt = vertices.dtype
+    cx = px.astype(dt) + 0.5
+    cy = py.astype(dt) + 0.5
+    e = s["edge"][tri]                                                  # (C, 15)
+    tl = s["tl"][tri]
+    inside = inbox
+    ev = []
+    for k in range(3):
+        g = lambda j, k=k: e[:, 3 * j + k][:, None, None]
+        f = g(2) * (cy - g(1)) - g(3) * (cx - g(0))                     # canonical edge function
+        ek = g(4) * f
+        ev.append(ek)
+        inside = inside & ((ek > 0) | ((ek == 0) & tl[:, k][:, None, None]))
+    dep = s["depth"][tri]
+    z = (ev[0] * dep[:, 0, None, None] + ev[1] * dep[:, 1, None, None]
+         + ev[2] * dep[:, 2, None, None]) * dep[:, 3, None, None]
+    inside = inside & (z >= 0) & (z <= 1)
+    npix = width * height
+    pix = jnp.where(inside, (height - 1 - py) * width + px, npix).ravel()
+    # The same stored depths feed both passes, so "equal to the minimum" is exact.
+    z = jax.lax.optimization_barrier(jnp.where(inside, z, jnp.inf).ravel())
+    zbuf = jnp.full((npix,), jnp.inf, dt).at[pix].min(z, mode="drop")
+    zpix = zbuf.at[pix].get(mode="fill", fill_value=-jnp.inf)
+    cand = jnp.where(z == zpix, jnp.broadcast_to(tri[:, None, None], px.shape).ravel(), _NO_TRI)
+    ids = jnp.full((npix,), _NO_TRI, jnp.int32).at[pix].min(cand, mode="drop")
+    hit = ids != _NO_TRI
+    tid = jnp.where(hit, ids, 0)
+
+    # Per-pixel barycentrics of the winner (perspective-correct, from 1/w).
+    row = jnp.arange(npix, dtype=jnp.int32) // width
+    col = jnp.arange(npix, dtype=jnp.int32) % width
+    qx = col.astype(dt) + 0.5
+    qy = (height - 1 - row).astype(dt) + 0.5
+    x, y, w = s["x"][tid], s["y"][tid], s["w"][tid]
+    lam = []
+    for k in range(3):
+        ax, ay = x[:, (k + 1) % 3], y[:, (k + 1) % 3]
+        bx, by = x[:, (k + 2) % 3], y[:, (k + 2) % 3]
+        lam.append((bx - ax) * (qy - ay) - (by - ay) * (qx - ax))
+    lam = jnp.stack(lam, -1) * s["orient"][tid][:, None]
+    lam_sum = jnp.sum(lam, -1, keepdims=True)
+    lam = lam / jnp.where(hit[:, None] & (lam_sum != 0), lam_sum, 1.0)
+    pw = lam / jnp.where(hit[:, None], w, 1.0)
+    bary = pw / jnp.where(hit, jnp.sum(pw, -1), 1.0)[:, None]
+    bary = jnp.where(hit[:, None], bary, 0.0)
+    frags = Fragments(
+        triangle_id=jnp.where(hit, ids, -1).reshape(height, width),
+        barycentric=bary.reshape(height, width, 3),
+        depth=jnp.where(hit, zbuf, 1.0).reshape(height, width),
+        front_facing=(hit & s["front"][tid]).reshape(height, width),
+        n_chunks=total.astype(jnp.int32),
+    )
+    return frags
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(6, math.ceil(math.log2(max(n, 1))))
+
+
+def count_chunks(vertices, faces, mvp, *, width: int, height: int, cull_backfaces: bool = False,
+                 chunk: int = 8) -> int:
+    """Number of chunk slots a frame needs (concrete inputs; see the module docstring)."""
+    return int(_count(vertices, faces, mvp, width=width, height=height,
+                      cull_backfaces=cull_backfaces, chunk=chunk))
+
+
+def _check_size(value, name):
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"`{name}` must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def rasterize(
+    mesh: Mesh,
+    *,
+    model_view: Float[ArrayLike, "4 4"],
+    projection: Float[ArrayLike, "4 4"],
+    width: int,
+    height: int,
+    cull_backfaces: bool = False,
+    chunk: int = 8,
+    capacity: int | None = None,
+) -> Fragments:
+    """Rasterize `mesh` with a z-buffer (see the module docstring for every rule).
+
+    Args:
+        mesh: the triangles (object space).
+        model_view, projection: (4, 4) matrices (OpenGL conventions, `diffshade.transforms`).
+        width, height: image size in pixels.
+        cull_backfaces: drop clockwise (back-facing) triangles, as glCullFace(GL_BACK).
+        chunk: side in pixels of the square chunks triangles' boxes are cut into (static).
+        capacity: number of chunk slots (static). None: counted from the (concrete) geometry;
+            required when the geometry is traced, and exceeding it raises a runtime error.
+
+    Returns:
+        `Fragments` with (height, width) images, row 0 at the top.
+    """
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"`mesh` must be a diffshade Mesh, got {type(mesh).__name__}")
+    width = _check_size(width, "width")
+    height = _check_size(height, "height")
+    chunk = _check_size(chunk, "chunk")
+    mv = as_float_array(model_view, "model_view")
+    pr = as_float_array(projection, "projection")
+    for name, m in (("model_view", mv), ("projection", pr)):
+        if m.shape != (4, 4):
+            raise ValueError(f"`{name}` must be a 4x4 matrix, got shape {tuple(m.shape)}")
+    if mesh.n_faces == 0:
+        raise ValueError("`mesh` has no faces")
+    mvp = (pr @ mv).astype(mesh.vertices.dtype)
+    verts, faces = mesh.vertices, mesh.faces
+    kw = dict(width=width, height=height, cull_backfaces=bool(cull_backfaces), chunk=chunk)
+    concrete = all(is_concrete(a) for a in (verts, faces, mvp))
+    if capacity is None:
+        if not concrete:
+            raise ValueError(
+                "`capacity` (number of chunk slots) must be given when the mesh or matrices are "
+                "traced (e.g. under jit over the mesh); count it beforehand with count_chunks"
+            )
+        capacity = _pow2(int(_count(verts, faces, mvp, **kw)))
+    else:
+        capacity = _check_size(capacity, "capacity")
+    frags = _raster(verts, faces, mvp, capacity=capacity, **kw)
+    if concrete:
+        needed = int(frags.n_chunks)
+        if needed > capacity:
+            frags = _raster(verts, faces, mvp, capacity=_pow2(needed), **kw)
+        return frags
+    return eqx.error_if(frags, frags.n_chunks > capacity,
+                        "rasterize: the frame needs more chunk slots than `capacity`; "
+                        "raise `capacity` (see diffshade.raster.count_chunks)")
