@@ -57,6 +57,7 @@ __all__ = ["Fragments", "rasterize", "count_chunks", "SUBPIXEL_BITS"]
 SUBPIXEL_BITS = 8
 _SNAP = float(2**SUBPIXEL_BITS)
 _NO_TRI = np.iinfo(np.int32).max
+_CHUNKS = (4, 8, 16)   # chunk sizes tried when `chunk` is None
 
 
 class Fragments(eqx.Module):
@@ -130,33 +131,39 @@ def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
     count = jnp.where(keep, nx * ny, 0).astype(jnp.int32)
 
     # Edge k is opposite vertex k: from vertex k+1 to vertex k+2 (counter-clockwise when front).
-    lo_x, lo_y, d_x, d_y, sgn, tl = [], [], [], [], [], []
+    cols = {"lo_x": [], "lo_y": [], "d_x": [], "d_y": [], "sgn": [], "tl": []}
     for k in range(3):
         ax, ay = x[:, (k + 1) % 3], y[:, (k + 1) % 3]
         bx, by = x[:, (k + 2) % 3], y[:, (k + 2) % 3]
         a_first = (ax < bx) | ((ax == bx) & (ay <= by))
         lx, ly = jnp.where(a_first, ax, bx), jnp.where(a_first, ay, by)
         hx, hy = jnp.where(a_first, bx, ax), jnp.where(a_first, by, ay)
-        s = jnp.where(a_first, 1.0, -1.0).astype(x.dtype) * orient
         # direction of the edge walked with the interior on its left
         ex, ey = (bx - ax) * orient, (by - ay) * orient
-        lo_x.append(lx)
-        lo_y.append(ly)
-        d_x.append(hx - lx)
-        d_y.append(hy - ly)
-        sgn.append(s)
-        tl.append((ey < 0) | ((ey == 0) & (ex < 0)))
+        cols["lo_x"].append(lx)
+        cols["lo_y"].append(ly)
+        cols["d_x"].append(hx - lx)
+        cols["d_y"].append(hy - ly)
+        cols["sgn"].append(jnp.where(a_first, 1.0, -1.0).astype(x.dtype) * orient)
+        cols["tl"].append(((ey < 0) | ((ey == 0) & (ex < 0))).astype(x.dtype))
     inv_area = 1.0 / jnp.where(area2 != 0, jnp.abs(area2), 1.0)
-    edge = jnp.stack(lo_x + lo_y + d_x + d_y + sgn, axis=1)            # (m, 15)
-    depth = jnp.concatenate([z, inv_area[:, None]], axis=1)            # (m, 4)
-    return dict(x=x, y=y, z=z, w=ww, front=front, count=count, x_lo=x_lo, y_lo=y_lo, x_hi=x_hi,
-                y_hi=y_hi, nx=nx, edge=edge, tl=jnp.stack(tl, 1), depth=depth, orient=orient)
+    # One packed table per stage: a single row gather is much cheaper than many column gathers.
+    edge = jnp.stack(sum(cols.values(), []) + [z[:, 0], z[:, 1], z[:, 2], inv_area], axis=1)
+    boxes = jnp.stack([x_lo, y_lo, x_hi, y_hi, nx], axis=1)
+    resolve = jnp.stack([x[:, 0], x[:, 1], x[:, 2], y[:, 0], y[:, 1], y[:, 2], ww[:, 0], ww[:, 1],
+                         ww[:, 2], orient, front.astype(x.dtype)], axis=1)
+    return dict(count=count, edge=edge, boxes=boxes, resolve=resolve)
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunk"))
-def _count(vertices, faces, mvp, *, width, height, cull_backfaces, chunk):
-    s = _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk)
-    return jnp.sum(s["count"])
+@functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces"))
+def _count(vertices, faces, mvp, *, width, height, cull_backfaces):
+    """Chunk slots needed for each chunk size in _CHUNKS."""
+    return jnp.stack([jnp.sum(_setup(vertices, faces, mvp, width, height, cull_backfaces,
+                                     c)["count"]) for c in _CHUNKS])
+
+
+def _take(table, idx):
+    return jnp.take(table, idx, axis=0, mode="clip")
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunk",
@@ -170,90 +177,103 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
 
     # Which triangle and which of its chunks each slot holds.
     slot = jnp.arange(capacity, dtype=jnp.int32)
-    tri = jnp.minimum(jnp.searchsorted(incl, slot, side="right"), faces.shape[0] - 1)
-    tri = tri.astype(jnp.int32)
+    tri = jnp.searchsorted(incl, slot, side="right", method="scan_unrolled").astype(jnp.int32)
+    tri = jnp.minimum(tri, faces.shape[0] - 1)
     live = slot < total
-    local = slot - excl[tri]
-    nx = s["nx"][tri]
-    ox = s["x_lo"][tri] + (local % nx) * chunk
-    oy = s["y_lo"][tri] + (local // nx) * chunk
+    box = _take(s["boxes"], tri)
+    local = slot - _take(excl, tri)
+    nx = box[:, 4]
+    ox = box[:, 0] + (local % nx) * chunk
+    oy = box[:, 1] + (local // nx) * chunk
 
     off = jnp.arange(chunk, dtype=jnp.int32)
-    px = ox[:, None, None] + off[None, None, :]                       # (C, S, S): [slot, dy, dx]
-    py = oy[:, None, None] + off[None, :, None]
-    px, py = jnp.broadcast_arrays(px, py)
-    inbox = (live[:, None, None] & (px <= s["x_hi"][tri][:, None, None])
-             & (py <= s["y_hi"][tri][:, None, None]))
+    px, py = jnp.broadcast_arrays(ox[:, None, None] + off[None, None, :],   # (C, S, S)
+                                  oy[:, None, None] + off[None, :, None])
+    col = lambda a, j: a[:, j][:, None, None]
+    inside = live[:, None, None] & (px <= col(box, 2)) & (py <= col(box, 3))
     dt = vertices.dtype
     cx = px.astype(dt) + 0.5
     cy = py.astype(dt) + 0.5
-    e = s["edge"][tri]                                                  # (C, 15)
-    tl = s["tl"][tri]
-    inside = inbox
+    e = _take(s["edge"], tri)                                          # (C, 22)
     ev = []
     for k in range(3):
-        g = lambda j, k=k: e[:, 3 * j + k][:, None, None]
-        f = g(2) * (cy - g(1)) - g(3) * (cx - g(0))                     # canonical edge function
-        ek = g(4) * f
+        f = col(e, 6 + k) * (cy - col(e, 3 + k)) - col(e, 9 + k) * (cx - col(e, k))
+        ek = col(e, 12 + k) * f                                        # canonical edge function
         ev.append(ek)
-        inside = inside & ((ek > 0) | ((ek == 0) & tl[:, k][:, None, None]))
-    dep = s["depth"][tri]
-    z = (ev[0] * dep[:, 0, None, None] + ev[1] * dep[:, 1, None, None]
-         + ev[2] * dep[:, 2, None, None]) * dep[:, 3, None, None]
+        inside = inside & ((ek > 0) | ((ek == 0) & (col(e, 15 + k) > 0)))
+    z = (ev[0] * col(e, 18) + ev[1] * col(e, 19) + ev[2] * col(e, 20)) * col(e, 21)
     inside = inside & (z >= 0) & (z <= 1)
     npix = width * height
     pix = jnp.where(inside, (height - 1 - py) * width + px, npix).ravel()
     # The same stored depths feed both passes, so "equal to the minimum" is exact.
     z = jax.lax.optimization_barrier(jnp.where(inside, z, jnp.inf).ravel())
     zbuf = jnp.full((npix,), jnp.inf, dt).at[pix].min(z, mode="drop")
-    zpix = zbuf.at[pix].get(mode="fill", fill_value=-jnp.inf)
-    cand = jnp.where(z == zpix, jnp.broadcast_to(tri[:, None, None], px.shape).ravel(), _NO_TRI)
+    zpix = jnp.take(zbuf, pix, mode="clip")
+    cand = jnp.where((z == zpix) & (pix < npix),
+                     jnp.broadcast_to(tri[:, None, None], px.shape).ravel(), _NO_TRI)
     ids = jnp.full((npix,), _NO_TRI, jnp.int32).at[pix].min(cand, mode="drop")
     hit = ids != _NO_TRI
-    tid = jnp.where(hit, ids, 0)
+    r = _take(s["resolve"], jnp.where(hit, ids, 0))                    # (npix, 11)
 
     # Per-pixel barycentrics of the winner (perspective-correct, from 1/w).
-    row = jnp.arange(npix, dtype=jnp.int32) // width
-    col = jnp.arange(npix, dtype=jnp.int32) % width
-    qx = col.astype(dt) + 0.5
-    qy = (height - 1 - row).astype(dt) + 0.5
-    x, y, w = s["x"][tid], s["y"][tid], s["w"][tid]
+    p = jnp.arange(npix, dtype=jnp.int32)
+    qx = (p % width).astype(dt) + 0.5
+    qy = (height - 1 - p // width).astype(dt) + 0.5
     lam = []
     for k in range(3):
-        ax, ay = x[:, (k + 1) % 3], y[:, (k + 1) % 3]
-        bx, by = x[:, (k + 2) % 3], y[:, (k + 2) % 3]
-        lam.append((bx - ax) * (qy - ay) - (by - ay) * (qx - ax))
-    lam = jnp.stack(lam, -1) * s["orient"][tid][:, None]
-    lam_sum = jnp.sum(lam, -1, keepdims=True)
-    lam = lam / jnp.where(hit[:, None] & (lam_sum != 0), lam_sum, 1.0)
-    pw = lam / jnp.where(hit[:, None], w, 1.0)
-    bary = pw / jnp.where(hit, jnp.sum(pw, -1), 1.0)[:, None]
-    bary = jnp.where(hit[:, None], bary, 0.0)
-    frags = Fragments(
+        a, b = (k + 1) % 3, (k + 2) % 3
+        lam.append(((r[:, b] - r[:, a]) * (qy - r[:, 3 + a])
+                    - (r[:, 3 + b] - r[:, 3 + a]) * (qx - r[:, a])) * r[:, 9])
+    pw = [lam[k] / jnp.where(hit, r[:, 6 + k], 1.0) for k in range(3)]
+    psum = pw[0] + pw[1] + pw[2]
+    inv = jnp.where(hit & (psum != 0), 1.0 / jnp.where(psum != 0, psum, 1.0), 0.0)
+    bary = jnp.stack([c * inv for c in pw], -1)
+    return Fragments(
         triangle_id=jnp.where(hit, ids, -1).reshape(height, width),
         barycentric=bary.reshape(height, width, 3),
         depth=jnp.where(hit, zbuf, 1.0).reshape(height, width),
-        front_facing=(hit & s["front"][tid]).reshape(height, width),
+        front_facing=(hit & (r[:, 10] > 0)).reshape(height, width),
         n_chunks=total.astype(jnp.int32),
     )
-    return frags
 
 
-def _pow2(n: int) -> int:
-    return 1 << max(6, math.ceil(math.log2(max(n, 1))))
-
-
-def count_chunks(vertices, faces, mvp, *, width: int, height: int, cull_backfaces: bool = False,
-                 chunk: int = 8) -> int:
-    """Number of chunk slots a frame needs (concrete inputs; see the module docstring)."""
-    return int(_count(vertices, faces, mvp, width=width, height=height,
-                      cull_backfaces=cull_backfaces, chunk=chunk))
+def _round_capacity(n: int) -> int:
+    """Round up to 2^k times 1, 1.25, 1.5 or 1.75 (at least 64): few distinct static sizes."""
+    n = max(int(n), 64)
+    k = 1 << (n.bit_length() - 3)
+    return -(-n // k) * k
 
 
 def _check_size(value, name):
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
         raise ValueError(f"`{name}` must be a positive integer, got {value!r}")
     return int(value)
+
+
+def _prepare(mesh, model_view, projection, width, height):
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"`mesh` must be a diffshade Mesh, got {type(mesh).__name__}")
+    width = _check_size(width, "width")
+    height = _check_size(height, "height")
+    mv = as_float_array(model_view, "model_view")
+    pr = as_float_array(projection, "projection")
+    for name, m in (("model_view", mv), ("projection", pr)):
+        if m.shape != (4, 4):
+            raise ValueError(f"`{name}` must be a 4x4 matrix, got shape {tuple(m.shape)}")
+    if mesh.n_faces == 0:
+        raise ValueError("`mesh` has no faces")
+    mvp = (pr @ mv).astype(mesh.vertices.dtype)
+    return mvp, width, height
+
+
+def count_chunks(mesh: Mesh, *, model_view, projection, width: int, height: int,
+                 cull_backfaces: bool = False) -> dict[int, int]:
+    """Chunk slots a frame needs, {chunk size: count} for chunk sizes 4, 8 and 16 (concrete
+    inputs). Use it to size `capacity` before jitting over the geometry."""
+    mvp, width, height = _prepare(mesh, model_view, projection, width, height)
+    counts = _count(mesh.vertices, mesh.faces, mvp, width=width, height=height,
+                    cull_backfaces=bool(cull_backfaces))
+    return {c: int(n) for c, n in zip(_CHUNKS, np.asarray(counts), strict=True)}
 
 
 def rasterize(
@@ -264,7 +284,7 @@ def rasterize(
     width: int,
     height: int,
     cull_backfaces: bool = False,
-    chunk: int = 8,
+    chunk: int | None = None,
     capacity: int | None = None,
 ) -> Fragments:
     """Rasterize `mesh` with a z-buffer (see the module docstring for every rule).
@@ -274,44 +294,46 @@ def rasterize(
         model_view, projection: (4, 4) matrices (OpenGL conventions, `diffshade.transforms`).
         width, height: image size in pixels.
         cull_backfaces: drop clockwise (back-facing) triangles, as glCullFace(GL_BACK).
-        chunk: side in pixels of the square chunks triangles' boxes are cut into (static).
-        capacity: number of chunk slots (static). None: counted from the (concrete) geometry;
-            required when the geometry is traced, and exceeding it raises a runtime error.
+        chunk: side in pixels of the square chunks that triangles' boxes are cut into (static).
+            None: the size among 4, 8, 16 that tests the fewest pixels (8 when traced).
+        capacity: number of chunk slots (static). None: counted from the (concrete) geometry and
+            rounded up; if a given capacity is too small for concrete geometry the frame is
+            re-run with a larger one. Required when the geometry is traced; exceeding it then
+            raises a runtime error.
 
     Returns:
         `Fragments` with (height, width) images, row 0 at the top.
     """
-    if not isinstance(mesh, Mesh):
-        raise TypeError(f"`mesh` must be a diffshade Mesh, got {type(mesh).__name__}")
-    width = _check_size(width, "width")
-    height = _check_size(height, "height")
-    chunk = _check_size(chunk, "chunk")
-    mv = as_float_array(model_view, "model_view")
-    pr = as_float_array(projection, "projection")
-    for name, m in (("model_view", mv), ("projection", pr)):
-        if m.shape != (4, 4):
-            raise ValueError(f"`{name}` must be a 4x4 matrix, got shape {tuple(m.shape)}")
-    if mesh.n_faces == 0:
-        raise ValueError("`mesh` has no faces")
-    mvp = (pr @ mv).astype(mesh.vertices.dtype)
+    mvp, width, height = _prepare(mesh, model_view, projection, width, height)
+    if chunk is not None:
+        chunk = _check_size(chunk, "chunk")
+    if capacity is not None:
+        capacity = _check_size(capacity, "capacity")
     verts, faces = mesh.vertices, mesh.faces
-    kw = dict(width=width, height=height, cull_backfaces=bool(cull_backfaces), chunk=chunk)
+    kw = dict(width=width, height=height, cull_backfaces=bool(cull_backfaces))
     concrete = all(is_concrete(a) for a in (verts, faces, mvp))
-    if capacity is None:
-        if not concrete:
+    if not concrete:
+        if capacity is None:
             raise ValueError(
                 "`capacity` (number of chunk slots) must be given when the mesh or matrices are "
-                "traced (e.g. under jit over the mesh); count it beforehand with count_chunks"
+                "traced (e.g. under jit over the mesh); size it with count_chunks beforehand"
             )
-        capacity = _pow2(int(_count(verts, faces, mvp, **kw)))
-    else:
-        capacity = _check_size(capacity, "capacity")
-    frags = _raster(verts, faces, mvp, capacity=capacity, **kw)
-    if concrete:
-        needed = int(frags.n_chunks)
-        if needed > capacity:
-            frags = _raster(verts, faces, mvp, capacity=_pow2(needed), **kw)
-        return frags
-    return eqx.error_if(frags, frags.n_chunks > capacity,
-                        "rasterize: the frame needs more chunk slots than `capacity`; "
-                        "raise `capacity` (see diffshade.raster.count_chunks)")
+        frags = _raster(verts, faces, mvp, chunk=chunk or 8, capacity=capacity, **kw)
+        return eqx.error_if(frags, frags.n_chunks > capacity,
+                            "rasterize: the frame needs more chunk slots than `capacity`; "
+                            "raise `capacity` (see diffshade.raster.count_chunks)")
+    if capacity is None or chunk is None:
+        counts = dict(zip(_CHUNKS, np.asarray(_count(verts, faces, mvp, **kw)).tolist(),
+                          strict=True))
+        if chunk is None:
+            chunk = min(_CHUNKS, key=lambda c: _round_capacity(counts[c]) * c * c)
+        if capacity is None:
+            capacity = _round_capacity(counts.get(chunk, 0)) if chunk in counts else None
+    if capacity is None:   # an explicit chunk size outside _CHUNKS
+        probe = _raster(verts, faces, mvp, chunk=chunk, capacity=64, **kw)
+        capacity = _round_capacity(int(probe.n_chunks))
+    frags = _raster(verts, faces, mvp, chunk=chunk, capacity=capacity, **kw)
+    needed = int(frags.n_chunks)
+    if needed > capacity:   # automatic re-run: never a silently missing triangle
+        frags = _raster(verts, faces, mvp, chunk=chunk, capacity=_round_capacity(needed), **kw)
+    return frags
