@@ -220,7 +220,7 @@ def _host_arrays(vol, level, mask):
         pad = [(0, 0)] * 3
         pad[a] = (0, 1)
         code = code | (jnp.pad(crossed, pad).astype(jnp.uint8) << a)
-    return keys, keys != 0, code
+    return keys, keys != 0, code, code != 0
 
 
 _host_arrays_jit = jax.jit(_host_arrays)
@@ -237,6 +237,7 @@ _POPCOUNT = np.array([bin(c).count("1") for c in range(8)], dtype=np.int64)
 # _RANK[code, a]: how many crossed axes below a a point with this code has
 _RANK = np.array([[bin(c & ((1 << a) - 1)).count("1") for a in range(3)] for c in range(8)],
                  dtype=np.int64)
+_RANK_FLAT = _RANK.reshape(-1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -316,7 +317,7 @@ def marching_cubes(
     sp = _check_spacing(spacing)
     _check_direction(gradient_direction)
     wdt = _work_dtype(volume.dtype)
-    vol = np.ascontiguousarray(np.asarray(volume), dtype=wdt)
+    vol = _aligned(np.asarray(volume), wdt)
     m = _check_mask(mask, vol.shape)
     if level is None:
         fin = vol[np.isfinite(vol)]
@@ -331,12 +332,43 @@ def marching_cubes(
         raise ValueError(f"`level` must be finite, got {level_f}")
     lev = wdt.type(level_f)
 
-    out = _host_arrays_jit(jnp.asarray(vol), lev, None if m is None else jnp.asarray(m))
-    keys, active, code = (np.asarray(x) for x in out)
-    return _mesh_from_arrays(vol, float(lev), keys, active, code, sp, gradient_direction)
+    # device_put of a 64-byte aligned C array aliases it on the CPU (no copy)
+    out = _host_arrays_jit(jax.device_put(vol), lev, None if m is None else jnp.asarray(m))
+    keys, active, code, crossed = (np.asarray(x) for x in out)
+    return _mesh_from_arrays(vol, float(lev), keys, active, code, crossed, sp,
+                             gradient_direction)
 
 
-def _mesh_from_arrays(vol, lev, keys, active, code, sp, gradient_direction):
+def _np_gradient(vf, shape, strides, lin, ijk):
+    """`_point_gradient` for NumPy with flat indices: (M,) grid points ``lin`` at ``ijk`` (M, 3)."""
+    f0 = vf[lin]
+    out = np.empty((lin.size, 3), dtype=np.float64)
+    for d in range(3):
+        in_hi = ijk[:, d] < shape[d] - 1
+        in_lo = ijk[:, d] > 0
+        fh = vf[np.where(in_hi, lin + strides[d], lin)].astype(np.float64)
+        fl = vf[np.where(in_lo, lin - strides[d], lin)].astype(np.float64)
+        hok = in_hi & np.isfinite(fh)
+        lok = in_lo & np.isfinite(fl)
+        c = np.where(hok & lok, 0.5 * (fh - fl), 0.0)
+        c = np.where(hok & ~lok, fh - f0, c)
+        c = np.where(lok & ~hok, f0 - fl, c)
+        out[:, d] = c
+    return out
+
+
+def _aligned(a: np.ndarray, dtype) -> np.ndarray:
+    """``a`` as a C-contiguous, 64-byte aligned array of ``dtype`` (copied only if needed)."""
+    if a.dtype == dtype and a.flags.c_contiguous and a.ctypes.data % 64 == 0:
+        return a
+    buf = np.empty(a.size * dtype.itemsize + 64, dtype=np.uint8)
+    off = (-buf.ctypes.data) % 64
+    out = buf[off:off + a.size * dtype.itemsize].view(dtype).reshape(a.shape)
+    out[...] = a
+    return out
+
+
+def _mesh_from_arrays(vol, lev, keys, active, code, crossed, sp, gradient_direction):
     n0, n1, n2 = vol.shape
     strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
     c1, c2 = keys.shape[1], keys.shape[2]
@@ -358,10 +390,10 @@ def _mesh_from_arrays(vol, lev, keys, active, code, sp, gradient_direction):
 
     # vertices, numbered by (grid point, axis) over the crossed grid edges
     codef = code.reshape(-1)
-    pts = np.flatnonzero(codef)
+    pts = np.flatnonzero(crossed)
     pcode = codef[pts]
     pfirst = np.cumsum(_POPCOUNT[pcode]) - _POPCOUNT[pcode]
-    vmap = np.empty(codef.size, dtype=np.int64)  # only read where written
+    vmap = np.empty(codef.size, dtype=np.int32)  # only read where written (page faults only)
     vmap[pts] = pfirst
     row, axis = np.nonzero((pcode[:, None] >> np.arange(3)) & 1)
     p = pts[row]
@@ -372,7 +404,7 @@ def _mesh_from_arrays(vol, lev, keys, active, code, sp, gradient_direction):
     cell_of = np.repeat(np.arange(cells.size), nt)
     tp = cbase[cell_of][:, None] + lo_off[tri]  # (T, 3) low grid point of each corner's edge
     is_c = tri == _t.CENTER
-    faces = vmap[tp] + _RANK[codef[tp], np.append(_EDGE_AXIS, 0)[tri]]
+    faces = vmap[tp] + _RANK_FLAT[codef[tp] * 3 + np.append(_EDGE_AXIS, 0)[tri]]
     if np.any(is_c):
         ccells = np.flatnonzero(_t.CENTER_MASK[k])  # cells (in `cells`) with a centre vertex
         cid = np.full(cells.size, -1, dtype=np.int64)
@@ -394,8 +426,8 @@ def _mesh_from_arrays(vol, lev, keys, active, code, sp, gradient_direction):
 
     qi = pi.copy()
     qi[np.arange(n_edge), axis] += 1
-    ga = _point_gradient(np, vol, pi)
-    gb = _point_gradient(np, vol, qi)
+    ga = _np_gradient(vf, vol.shape, strides, p, pi)
+    gb = _np_gradient(vf, vol.shape, strides, q, qi)
     g = (1.0 - t)[:, None] * ga + t[:, None] * gb
     values = np.abs(g).sum(-1)
     gp = g / sp
@@ -413,7 +445,7 @@ def _mesh_from_arrays(vol, lev, keys, active, code, sp, gradient_direction):
         # centre vertices: mean of the crossing points of the loop they close (table mask)
         member = (_t.CENTER_MASK[k[ccells]][:, None].astype(np.int64) >> np.arange(12)) & 1
         ep = cbase[ccells][:, None] + lo_off[None, :12]  # (C, 12)
-        idx = vmap[ep] + _RANK[codef[ep], _EDGE_AXIS[None, :]]
+        idx = vmap[ep] + _RANK_FLAT[codef[ep] * 3 + _EDGE_AXIS[None, :]]
         idx = np.where(member > 0, idx, 0)
         w = member / member.sum(1, keepdims=True)
         cv = np.einsum("ce,ced->cd", w, verts[idx])
