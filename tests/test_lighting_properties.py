@@ -110,7 +110,10 @@ def test_values_and_gradients_are_finite(scene, model, local_viewer, two_sided):
 def test_safe_pow_is_exact_and_finite(x, s):
     value = float(ds.safe_pow(x, s))
     expected = x**s  # Python's float power: 0.0 ** 0 == 1.0
-    # Results below the smallest normal are flushed to zero too, hence the absolute slack.
-    assert abs(value - expected) <= 1e-14 * abs(expected) + np.finfo(float).tiny
+    # exp(s log x) is accurate to a few ulps of its argument s log x; results below the smallest
+    # normal are flushed to zero, hence the absolute slack.
+    eps = np.finfo(float).eps
+    cond = 1 + abs(s * np.log(x)) if x > 0 else 1
+    assert abs(value - expected) <= 4 * eps * cond * abs(expected) + np.finfo(float).tiny
     gx, gs = jax.grad(ds.safe_pow, argnums=(0, 1))(x, s)
     assert np.isfinite(gx) and np.isfinite(gs)

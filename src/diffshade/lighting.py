@@ -84,15 +84,17 @@ def _normalize(v):
 
 
 def safe_pow(x: ArrayLike, s: ArrayLike) -> Array:
-    """`x ** s` for x >= 0 and s >= 0, exact and with finite gradients everywhere.
+    """`x ** s` for x >= 0 and s >= 0, with finite gradients everywhere.
 
-    At x = 0 the value is 0 (1 when s = 0, as C's `pow`) and both partial derivatives are taken as
-    0, where `d/ds x^s = x^s log x` would otherwise be NaN.
+    Computed as exp(s log x), accurate to a few ulps of s log x. At x = 0 the value is exactly 0
+    (1 when s = 0, as C's `pow`) and both partial derivatives are taken as 0, where
+    `d/ds x^s = x^s log x` would otherwise be NaN.
     """
     x = jnp.asarray(x)
     positive = x > 0
     x_safe = jnp.where(positive, x, 1.0)
-    return jnp.where(positive, jnp.power(x_safe, s), jnp.where(s == 0, 1.0, 0.0))
+    # exp(s log x) rather than pow: XLA's CPU pow is not vectorized (about 1.5x slower here).
+    return jnp.where(positive, jnp.exp(s * jnp.log(x_safe)), jnp.where(s == 0, 1.0, 0.0))
 
 
 def normalize(v: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
