@@ -1,0 +1,293 @@
+"""Rendering: rasterize a mesh, shade its fragments with the classic lighting equation, composite.
+
+`render(mesh, lights, material, ...)` = `rasterize(...)` (coverage, `diffshade.raster`) followed by
+`shade_fragments(...)` (colours). Fitting can rasterize once and shade many times.
+
+Spaces. Vertices are transformed to eye space by `model_view` (positions as points, normals by
+`normal_matrix(model_view)`); lighting (`diffshade.lighting.shade`) runs in eye space with the
+infinite viewer v = (0, 0, 1) unless `local_viewer=True`. Lights are given in eye space
+(`lights_in="eye"`, "a light fixed to the camera") or in world space (`lights_in="world"`: light
+positions are transformed by `model_view` as points, directional-light and spot directions by its
+upper 3x3, as glLight does with the current model-view matrix).
+
+Shading modes (`shading=`):
+
+* "flat": one colour per triangle. `flat_rule="centroid"` (default) evaluates the lighting at the
+  triangle's centroid with its face normal (right-hand rule, mapped to eye space by the normal
+  matrix). `flat_rule="last_vertex"` reproduces OpenGL's GL_FLAT: the colour lit at the triangle's
+  LAST vertex with that vertex's normal (the provoking vertex).
+* "gouraud": lighting at the vertices (vertex normals), colours interpolated with the
+  perspective-correct barycentrics (as GL_SMOOTH).
+* "phong": eye-space positions and normals interpolated per pixel (perspective-correct), normals
+  renormalized, lighting per pixel.
+
+Vertex normals are `mesh.normals` when given, else area-weighted averages of the face normals.
+`clamp_vertex_colors=True` reproduces the fixed-function pipeline, which clamps each vertex colour
+to [0, 1] before interpolation (gouraud; per face/provoking vertex for flat). `two_sided=True`
+lights back faces (clockwise in window space) with the flipped normal and `back_material`.
+
+Output: (height, width, 4) float RGBA, row 0 at the TOP, linear and unclamped (`clamp=True` clips
+to [0, 1]). Covered pixels are composited over `background` with the material's opacity a, as GL
+blending with glBlendFunc(GL_SRC_ALPHA, GL_ONE_MINUS_SRC_ALPHA) for RGB, and alpha
+a + (1 - a) * background_alpha. Only the nearest surface is kept by the z-buffer (no sorting of
+transparent layers). No anti-aliasing: one sample per pixel centre.
+
+Gradients. The output is differentiable with respect to every float leaf of the lights and the
+material (and of `global_ambient`, `background`). Coverage (which triangle covers a pixel) is held
+fixed: it is piecewise constant, so silhouettes contribute no gradient. `render` is jit-compiled
+(static: width, height, shading, model, the flags and the mesh's array shapes) and works under
+`jax.vmap` over lights or materials.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._validate import as_float_array, check_choice, rgb
+from .geometry.mesh import Mesh
+from .geometry.normals import face_normals, vertex_normals
+from .lighting import MODELS, shade
+from .lights import DirectionalLight, Light, PointLight, SpotLight
+from .materials import Material
+from .raster import Fragments, rasterize
+
+__all__ = ["render", "shade_fragments", "lights_to_eye", "SHADINGS"]
+
+SHADINGS = ("flat", "gouraud", "phong")
+_FLAT_RULES = ("centroid", "last_vertex")
+
+
+def _light_list(lights) -> list[Light]:
+    if isinstance(lights, Light):
+        return [lights]
+    if not isinstance(lights, Sequence) or isinstance(lights, str) or not lights:
+        raise TypeError(
+            "`lights` must be a light or a non-empty list of lights (PointLight, "
+            f"DirectionalLight, SpotLight), got {lights!r:.80}"
+        )
+    for i, light in enumerate(lights):
+        if not isinstance(light, (PointLight, DirectionalLight, SpotLight)):
+            raise TypeError(f"`lights[{i}]` must be a diffshade light, got {type(light).__name__}")
+    return list(lights)
+
+
+def lights_to_eye(lights: Light | Sequence[Light], model_view: Float[ArrayLike, "4 4"]) -> list[Light]:
+    """World-space lights mapped to eye space by `model_view` (4, 4), as glLight does.
+
+    Positions are transformed as points (with the w divide), directional-light directions and
+    spot directions by the upper 3x3. Returns a list of lights of the same types.
+    """
+    mv = as_float_array(model_view, "model_view")
+    if mv.shape != (4, 4):
+        raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
+    out = []
+    for light in _light_list(lights):
+        if isinstance(light, DirectionalLight):
+            d = light.direction @ mv[:3, :3].T.astype(light.direction.dtype)
+            out.append(eqx.tree_at(lambda l: l.direction, light, d))
+            continue
+        p4 = light.position @ mv[:3, :3].T + mv[:3, 3]
+        w = light.position @ mv[3, :3] + mv[3, 3]
+        new = eqx.tree_at(lambda l: l.position, light, (p4 / w[..., None]).astype(light.position.dtype))
+        if isinstance(light, SpotLight):
+            s = light.direction @ mv[:3, :3].T
+            new = eqx.tree_at(lambda l: l.direction, new, s.astype(light.direction.dtype))
+        out.append(new)
+    return out
+
+
+def _take(table, idx):
+    return jnp.take(table, idx, axis=0, mode="clip")
+
+
+@functools.partial(jax.jit, static_argnames=(
+    "shading", "model", "lights_in", "local_viewer", "two_sided", "clamp_vertex_colors",
+    "flat_rule", "clamp"))
+def _shade_core(fragments, vertices, faces, normals, lights, material, back_material, model_view,
+                background, global_ambient, *, shading, model, lights_in, local_viewer, two_sided,
+                clamp_vertex_colors, flat_rule, clamp):
+    dt = jnp.result_type(vertices.dtype, material.diffuse.dtype)
+    mv = model_view.astype(dt)
+    if lights_in == "world":
+        lights = lights_to_eye(lights, mv)
+    v4 = jnp.concatenate([vertices.astype(dt), jnp.ones((vertices.shape[0], 1), dt)], 1) @ mv.T
+    pe = v4[:, :3] / v4[:, 3:]
+    nm = jnp.linalg.inv(mv[:3, :3]).T                      # normal matrix
+    kw = dict(model=model, global_ambient=global_ambient, local_viewer=local_viewer)
+
+    def lit(points, nrm, front):
+        """Colours (k, 3) at eye-space points; `front` selects the side when two-sided."""
+        if not two_sided:
+            return shade(points, nrm, lights, material, **kw)
+        ff = jnp.full(points.shape[:-1], front, bool) if isinstance(front, bool) else front
+        return shade(points, nrm, lights, material, two_sided=True, front_facing=ff,
+                     back_material=back_material, **kw)
+
+    def per_element(points, nrm):
+        """(front, back) colour tables for vertices or faces, clamped when asked."""
+        cols = [lit(points, nrm, True)] + ([lit(points, nrm, False)] if two_sided else [])
+        if clamp_vertex_colors:
+            cols = [jnp.clip(c, 0.0, 1.0) for c in cols]
+        return cols
+
+    h, w = fragments.triangle_id.shape
+    tri = fragments.triangle_id.reshape(-1)
+    hit = tri >= 0
+    corner = _take(faces, jnp.where(hit, tri, 0))            # (P, 3) vertex indices
+    bary = fragments.barycentric.reshape(-1, 3).astype(dt)
+    front = fragments.front_facing.reshape(-1)
+
+    def pick(tables, idx):
+        if len(tables) == 1:
+            return _take(tables[0], idx)
+        return jnp.where(front[:, None], _take(tables[0], idx), _take(tables[1], idx))
+
+    def vertex_normals_eye():
+        n = normals if normals is not None else vertex_normals(vertices, faces)
+        return n.astype(dt) @ nm.T
+
+    if shading == "phong":
+        table = jnp.concatenate([pe, vertex_normals_eye()], 1)          # (n, 6)
+        att = sum(bary[:, k:k + 1] * _take(table, corner[:, k]) for k in range(3))
+        colour = lit(att[:, :3], att[:, 3:], front if two_sided else True)
+        if clamp_vertex_colors:
+            colour = jnp.clip(colour, 0.0, 1.0)
+    elif shading == "gouraud" or flat_rule == "last_vertex":
+        tables = per_element(pe, vertex_normals_eye())
+        if shading == "gouraud":
+            if len(tables) == 1:
+                colour = sum(bary[:, k:k + 1] * _take(tables[0], corner[:, k]) for k in range(3))
+            else:
+                colour = sum(bary[:, k:k + 1] * pick(tables, corner[:, k]) for k in range(3))
+        else:
+            colour = pick(tables, corner[:, 2])
+    else:  # flat, centroid
+        centroid = (pe[faces[:, 0]] + pe[faces[:, 1]] + pe[faces[:, 2]]) / 3.0
+        fn = face_normals(vertices, faces).astype(dt) @ nm.T
+        colour = pick(per_element(centroid, fn), jnp.where(hit, tri, 0))
+
+    alpha = jnp.asarray(material.alpha, dt)
+    bg = background.astype(dt)
+    rgb_out = alpha * colour + (1.0 - alpha) * bg[:3]
+    a_out = alpha + (1.0 - alpha) * bg[3]
+    rgba = jnp.concatenate([rgb_out, jnp.broadcast_to(a_out, rgb_out.shape[:-1] + (1,))], -1)
+    rgba = jnp.where(hit[:, None], rgba, bg)
+    if clamp:
+        rgba = jnp.clip(rgba, 0.0, 1.0)
+    return rgba.reshape(h, w, 4)
+
+
+def shade_fragments(
+    fragments: Fragments,
+    mesh: Mesh,
+    lights: Light | Sequence[Light],
+    material: Material,
+    *,
+    model_view: Float[ArrayLike, "4 4"],
+    shading: str = "flat",
+    model: str = "blinn",
+    lights_in: str = "eye",
+    background: Float[ArrayLike, "4"] = (0.0, 0.0, 0.0, 0.0),
+    global_ambient: Float[ArrayLike, "3"] | float = 0.2,
+    local_viewer: bool = False,
+    two_sided: bool = False,
+    clamp_vertex_colors: bool = False,
+    flat_rule: str = "centroid",
+    back_material: Material | None = None,
+    clamp: bool = False,
+) -> Float[Array, "H W 4"]:
+    """Colour the rasterized `fragments` of `mesh` (see the module docstring).
+
+    Args:
+        fragments: `rasterize(mesh, ...)` output for the same mesh and `model_view`.
+        mesh: the mesh (object space); `mesh.normals` used when present.
+        lights: a light or list of lights (eye space unless `lights_in="world"`).
+        material: front material (`back_material` for back faces when `two_sided`).
+        model_view: (4, 4) object -> eye matrix.
+        shading: "flat" | "gouraud" | "phong"; model: "blinn" | "phong" (specular term).
+        lights_in: "eye" | "world".
+        background: RGBA (4,) of empty pixels.
+        global_ambient: RGB or scalar ambient light.
+        local_viewer, two_sided: as `diffshade.shade`.
+        clamp_vertex_colors: clamp lit vertex (or face) colours to [0, 1] before interpolation.
+        flat_rule: "centroid" | "last_vertex" (OpenGL's GL_FLAT), for shading="flat".
+        clamp: clip the output to [0, 1].
+
+    Returns:
+        (H, W, 4) float RGBA, row 0 at the top.
+    """
+    check_choice(shading, "shading", SHADINGS)
+    check_choice(model, "model", MODELS)
+    check_choice(lights_in, "lights_in", ("eye", "world"))
+    check_choice(flat_rule, "flat_rule", _FLAT_RULES)
+    if not isinstance(fragments, Fragments):
+        raise TypeError(f"`fragments` must be diffshade Fragments, got {type(fragments).__name__}")
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"`mesh` must be a diffshade Mesh, got {type(mesh).__name__}")
+    if not isinstance(material, Material):
+        raise TypeError(f"`material` must be a diffshade Material, got {type(material).__name__}")
+    if back_material is not None and not isinstance(back_material, Material):
+        raise TypeError(f"`back_material` must be a Material or None, got "
+                        f"{type(back_material).__name__}")
+    lights = _light_list(lights)
+    mv = as_float_array(model_view, "model_view")
+    if mv.shape != (4, 4):
+        raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
+    bg = as_float_array(background, "background")
+    if bg.shape != (4,):
+        raise ValueError(f"`background` must be RGBA of shape (4,), got shape {tuple(bg.shape)}")
+    ga = rgb(global_ambient, "global_ambient")
+    return _shade_core(fragments, mesh.vertices, mesh.faces, mesh.normals, lights, material,
+                       back_material, mv, bg, ga, shading=shading, model=model,
+                       lights_in=lights_in, local_viewer=bool(local_viewer),
+                       two_sided=bool(two_sided), clamp_vertex_colors=bool(clamp_vertex_colors),
+                       flat_rule=flat_rule, clamp=bool(clamp))
+
+
+def render(
+    mesh: Mesh,
+    lights: Light | Sequence[Light],
+    material: Material,
+    *,
+    model_view: Float[ArrayLike, "4 4"],
+    projection: Float[ArrayLike, "4 4"],
+    width: int,
+    height: int,
+    shading: str = "flat",
+    model: str = "blinn",
+    lights_in: str = "eye",
+    background: Float[ArrayLike, "4"] = (0.0, 0.0, 0.0, 0.0),
+    global_ambient: Float[ArrayLike, "3"] | float = 0.2,
+    local_viewer: bool = False,
+    two_sided: bool = False,
+    clamp_vertex_colors: bool = False,
+    flat_rule: str = "centroid",
+    back_material: Material | None = None,
+    cull_backfaces: bool = False,
+    clamp: bool = False,
+    capacity: int | None = None,
+) -> Float[Array, "H W 4"]:
+    """Render `mesh` lit by `lights` with `material`: (height, width, 4) RGBA, row 0 at the top.
+
+    `rasterize` (coverage; `cull_backfaces`, `capacity` as there) followed by `shade_fragments`
+    (all other arguments, see there and the module docstring). Linear, unclamped colours unless
+    `clamp=True`. Differentiable w.r.t. light and material leaves at fixed coverage.
+    """
+    check_choice(shading, "shading", SHADINGS)
+    check_choice(model, "model", MODELS)
+    check_choice(lights_in, "lights_in", ("eye", "world"))
+    check_choice(flat_rule, "flat_rule", _FLAT_RULES)
+    frags = rasterize(mesh, model_view=model_view, projection=projection, width=width,
+                      height=height, cull_backfaces=cull_backfaces, capacity=capacity)
+    return shade_fragments(frags, mesh, lights, material, model_view=model_view,
+                           shading=shading, model=model, lights_in=lights_in,
+                           background=background, global_ambient=global_ambient,
+                           local_viewer=local_viewer, two_sided=two_sided,
+                           clamp_vertex_colors=clamp_vertex_colors, flat_rule=flat_rule,
+                           back_material=back_material, clamp=clamp)
