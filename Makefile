@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test bench lint clean system-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,7 +15,11 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) experiments/demo.py --out out
 
-test: $(STAMP)
+# The headless Mesa (llvmpipe) OpenGL stack that the conformance tests compare against.
+system-deps:
+	bash scripts/install-gl.sh
+
+test: $(STAMP) system-deps
 	$(PY) -m pytest -n 2 --nbmake tests notebooks
 
 bench: $(STAMP)

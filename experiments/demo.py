@@ -1,0 +1,159 @@
+"""The main job: render with the classic lighting equation, fit parameters, write pictures and numbers.
+
+    make demo            # = .venv/bin/python experiments/demo.py --out out
+
+Writes PNGs and `summary.json` (parameters, figures, timings) under --out. Every step prints one
+progress line; files are written atomically (temporary file, then rename).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import diffshade as ds  # noqa: E402
+from diffshade.gbuffer import sphere_gbuffer  # noqa: E402
+from diffshade.shininess import blinn_exponent  # noqa: E402
+
+SIZE = 160
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def save_figure(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.png")
+    os.close(fd)
+    fig.savefig(tmp, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def sphere_image(lights, material, *, model="blinn", size=SIZE, background=0.08):
+    """Shade the analytic (ray-cast) sphere; clamp to [0, 1] for display only."""
+    g = sphere_gbuffer(size, size, center=(0.0, 0.0, -3.0), radius=1.0, fovy=45.0)
+    rgb = ds.shade(g.points, g.normals, lights, material, model=model, local_viewer=True,
+                   global_ambient=0.1)
+    rgb = jnp.where(g.mask[..., None], rgb, background)
+    return np.clip(np.asarray(rgb), 0.0, 1.0)
+
+
+def grid_figure(images, titles, ncols, suptitle):
+    nrows = int(np.ceil(len(images) / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(2.2 * ncols, 2.4 * nrows), squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, img, title in zip(axes.flat, images, titles, strict=False):
+        ax.imshow(img, interpolation="nearest")
+        ax.set_title(title, fontsize=8)
+    fig.suptitle(suptitle, fontsize=10)
+    return fig
+
+
+def lighting_section(out: Path) -> dict:
+    key = ds.PointLight(position=(2.0, 2.0, 1.0), ambient=0.1, diffuse=1.0, specular=1.0)
+    mat = ds.Material(ambient=(0.3, 0.1, 0.1), diffuse=(0.8, 0.2, 0.2), specular=0.8,
+                      shininess=30.0)
+
+    # Phong (v.r)^a vs Blinn (n.h)^b, with b = a and with the matched exponent.
+    alphas = [5.0, 30.0, 150.0]
+    betas = [float(b) for b in blinn_exponent(np.array(alphas))]
+    images, titles = [], []
+    for a, b in zip(alphas, betas, strict=True):
+        images.append(sphere_image(key, eqx_replace(mat, shininess=a), model="phong"))
+        titles.append(f"Phong a={a:g}")
+        images.append(sphere_image(key, eqx_replace(mat, shininess=a), model="blinn"))
+        titles.append(f"Blinn b=a={a:g}")
+        images.append(sphere_image(key, eqx_replace(mat, shininess=b), model="blinn"))
+        titles.append(f"Blinn matched b={b:.1f}")
+    save_figure(grid_figure(images, titles, 3, "Phong vs Blinn (modified Phong) highlights"),
+                out / "phong_vs_blinn.png")
+
+    # Point vs directional vs spot light.
+    lights = {
+        "point (attenuated)": ds.PointLight(position=(1.5, 1.5, -1.5), diffuse=1.5, specular=1.0,
+                                            attenuation=(0.5, 0.3, 0.2)),
+        "directional (w = 0)": ds.from_homogeneous((1.0, 1.0, 1.0, 0.0), diffuse=1.0,
+                                                   specular=1.0),
+        "spot, hard edge": ds.SpotLight(position=(0.0, 0.0, 0.0), direction=(0.1, 0.1, -1.0),
+                                        cutoff=12.0, exponent=10.0, diffuse=1.5, specular=1.0),
+        "spot, softness 6 deg": ds.SpotLight(position=(0.0, 0.0, 0.0),
+                                             direction=(0.1, 0.1, -1.0), cutoff=12.0,
+                                             exponent=10.0, diffuse=1.5, specular=1.0,
+                                             softness=6.0),
+    }
+    images = [sphere_image(light, mat) for light in lights.values()]
+    save_figure(grid_figure(images, list(lights), 4, "Light types"), out / "light_types.png")
+
+    # Materials that differ only in their modified-Phong parameters (ks and shininess).
+    shin = [2.0, 10.0, 50.0, 250.0]
+    ks = [0.1, 0.4, 0.9]
+    images, titles = [], []
+    for k in ks:
+        for s in shin:
+            images.append(sphere_image(key, eqx_replace(mat, specular=k, shininess=s)))
+            titles.append(f"ks={k:g}, s={s:g}")
+    save_figure(grid_figure(images, titles, len(shin), "Modified-Phong material grid"),
+                out / "material_grid.png")
+
+    table = {f"{a:g}": float(b / a) for a, b in zip(
+        [1.0, 2, 5, 10, 20, 50, 100, 200, 500],
+        blinn_exponent(np.array([1.0, 2, 5, 10, 20, 50, 100, 200, 500])), strict=True)}
+    return {"blinn_over_phong_exponent": table,
+            "figures": ["phong_vs_blinn.png", "light_types.png", "material_grid.png"]}
+
+
+def eqx_replace(module, **changes):
+    import equinox as eqx
+
+    names = list(changes)
+    old = [getattr(module, n) for n in names]
+    return eqx.tree_at(lambda m: [getattr(m, n) for n in names], module,
+                       [jnp.broadcast_to(jnp.asarray(changes[n], o.dtype), o.shape)
+                        for n, o in zip(names, old, strict=True)])
+
+
+SECTIONS = [("lighting", lighting_section)]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="diffshade demo: render, fit, write pictures")
+    ap.add_argument("--out", default="out", help="output folder (default: out)")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"jax": jax.__version__, "device": str(jax.devices()[0]), "sections": {}}
+    for i, (name, fn) in enumerate(SECTIONS, 1):
+        t = time.perf_counter()
+        print(f"[{i}/{len(SECTIONS)}] {name} ...", flush=True)
+        result = fn(out)
+        result["seconds"] = round(time.perf_counter() - t, 2)
+        summary["sections"][name] = result
+        print(f"[{i}/{len(SECTIONS)}] {name} done in {result['seconds']} s", flush=True)
+        atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
+    print(f"wrote {out / 'summary.json'} and {sum(len(r.get('figures', [])) for r in summary['sections'].values())} figures")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
