@@ -258,35 +258,70 @@ def test_bad_inputs_raise_clear_errors():
 SHININESS = [0.0, 1.0, 5.0, 20.0, 64.0, 128.0]
 
 
-def _random_scene(rng, n_points):
-    """Random eye-space points/normals and a random light rig (1-3 lights of any type)."""
-    points = np.stack([rng.uniform(-3, 3, n_points), rng.uniform(-3, 3, n_points),
-                       rng.uniform(-8, -1, n_points)], -1)
-    normals = rng.normal(size=(n_points, 3))
+def _r32(x):
+    """Round to float32 and back: GL sees float32 inputs, so give ds.shade the same numbers."""
+    return np.asarray(x, dtype=np.float32).astype(np.float64)
+
+
+def _attenuated(light):
+    """Mesa's `light_attenuated || spot cone`: the lights whose LIT path has the 0^0 quirk."""
+    if isinstance(light, ds.DirectionalLight):
+        return False
+    cone = isinstance(light, ds.SpotLight) and float(light.cutoff) != 180.0
+    return cone or not np.array_equal(np.asarray(light.attenuation), [1.0, 0.0, 0.0])
+
+
+def _random_scene(rng, n_points, *, fixed_function):
+    """Random eye-space points/normals and a random light rig (1-3 lights of any type).
+
+    With `fixed_function`, shininess 0 is only drawn with unattenuated, cone-less lights: there
+    Mesa's fixed-function path computes (n.l)^(n.l) instead of 1 for the specular factor (see
+    `test_mesa_shininess_zero_quirk`).
+    """
+    points = _r32(np.stack([rng.uniform(-3, 3, n_points), rng.uniform(-3, 3, n_points),
+                            rng.uniform(-8, -1, n_points)], -1))
+    normals = _r32(rng.normal(size=(n_points, 3)))
     lights = []
     for _ in range(rng.integers(1, 4)):
-        kind = rng.choice(["point", "directional", "spot"])
-        colours = dict(ambient=rng.uniform(0, 0.3, 3), diffuse=rng.uniform(0, 0.8, 3),
-                       specular=rng.uniform(0, 0.8, 3))
-        pos = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), rng.uniform(-6, 3)])
-        att = (rng.uniform(0.5, 1.5), rng.uniform(0, 0.3), rng.uniform(0, 0.1))
+        kind = rng.choice(["point", "point1", "directional", "spot"])
+        colours = dict(ambient=_r32(rng.uniform(0, 0.3, 3)), diffuse=_r32(rng.uniform(0, 0.8, 3)),
+                       specular=_r32(rng.uniform(0, 0.8, 3)))
+        pos = _r32([rng.uniform(-4, 4), rng.uniform(-4, 4), rng.uniform(-6, 3)])
+        att = _r32([rng.uniform(0.5, 1.5), rng.uniform(0, 0.3), rng.uniform(0, 0.1)])
         if kind == "directional":
-            lights.append(ds.DirectionalLight(direction=rng.normal(size=3), **colours))
+            lights.append(ds.DirectionalLight(direction=_r32(_unit(rng.normal(size=3))),
+                                              **colours))
         elif kind == "point":
             lights.append(ds.PointLight(position=pos, attenuation=att, **colours))
+        elif kind == "point1":  # unattenuated: GL's other code path
+            lights.append(ds.PointLight(position=pos, **colours))
         else:
-            aim = np.array([0.0, 0.0, -4.5]) + rng.normal(scale=1.5, size=3) - pos
-            cutoff = 180.0 if rng.uniform() < 0.15 else rng.uniform(5, 90)
+            aim = _r32(_unit(np.array([0.0, 0.0, -4.5]) + rng.normal(scale=1.5, size=3) - pos))
+            cutoff = 180.0 if rng.uniform() < 0.15 else float(np.float32(rng.uniform(5, 90)))
+            exponent = float(np.float32(rng.choice([0.0, rng.uniform(0, 64), 128.0])))
             lights.append(ds.SpotLight(position=pos, direction=aim, cutoff=cutoff,
-                                       exponent=rng.choice([0.0, rng.uniform(0, 64), 128.0]),
-                                       attenuation=att, **colours))
-    mat = ds.Material(ambient=rng.uniform(0, 0.5, 3), diffuse=rng.uniform(0, 0.9, 3),
-                      specular=rng.uniform(0, 0.9, 3),
-                      emission=rng.uniform(0, 0.2, 3) * (rng.uniform() < 0.5),
-                      shininess=rng.choice(SHININESS + [rng.uniform(0, 128)]))
-    ga = rng.uniform(0, 0.3, 3)
+                                       exponent=exponent, attenuation=att, **colours))
+    shininess = float(np.float32(rng.choice(SHININESS + [rng.uniform(0, 128)])))
+    if fixed_function and shininess == 0.0 and any(_attenuated(x) for x in lights):
+        shininess = 1.0
+    mat = ds.Material(ambient=_r32(rng.uniform(0, 0.5, 3)), diffuse=_r32(rng.uniform(0, 0.9, 3)),
+                      specular=_r32(rng.uniform(0, 0.9, 3)),
+                      emission=_r32(rng.uniform(0, 0.2, 3) * (rng.uniform() < 0.5)),
+                      shininess=shininess)
+    ga = _r32(rng.uniform(0, 0.3, 3))
     local_viewer = bool(rng.integers(2))
     return points, normals, lights, mat, ga, local_viewer
+
+
+ATOL = 1e-5  # float32 GL against float64 diffshade, on identical (float32-rounded) inputs
+
+
+def _conditioned_tolerance(ref, lights, mat):
+    """ATOL plus float32's conditioning of the powers, for adversarial parameters: a relative
+    rounding error e of the base (n.h or the spot cosine) becomes s e in x^s, so allow
+    4 eps32 (1 + s_max) |value| on top (on the random rigs the plain ATOL holds)."""
+    s = float(mat.shininess) + max(float(getattr(x, "exponent", 0.0)) for x in lights)
+    return ATOL + 4 * np.finfo(np.float32).eps * (1.0 + s) * np.abs(ref)
 
 
 def _well_conditioned(points, normals, lights, mat, local_viewer):
@@ -312,36 +347,39 @@ def _well_conditioned(points, normals, lights, mat, local_viewer):
     return ok
 
 
-def _compare(gl_rgb, ds_rgb, mask, atol, what):
-    err = np.abs(gl_rgb.astype(np.float64) - ds_rgb)[mask]
-    worst = np.unravel_index(np.argmax(err), err.shape)
+def _compare(gl_rgb, ds_rgb, mask, tol, what):
     assert np.isfinite(gl_rgb).all(), f"{what}: GL returned NaN (a point was not drawn)"
-    assert err.max() <= atol, (
-        f"{what}: max |GL - ds.shade| = {err.max():.3g} > {atol} at point {worst[0]} "
-        f"(GL {gl_rgb[mask][worst[0]]}, ds {ds_rgb[mask][worst[0]]})"
+    excess = (np.abs(gl_rgb.astype(np.float64) - ds_rgb) - tol)[mask]
+    worst = int(np.argmax(excess.max(-1)))
+    err = float(np.abs(gl_rgb - ds_rgb)[mask][worst].max())
+    assert excess.max() <= 0.0, (
+        f"{what}: |GL - ds.shade| = {err:.3g} above tolerance at point {worst} "
+        f"(GL {gl_rgb[mask][worst]}, ds {ds_rgb[mask][worst]})"
     )
 
 
 @pytest.mark.parametrize("clamp", [False, True])
 def test_shade_matches_fixed_function_per_vertex(clamp):
     # Reference: Mesa's fixed-function lighting (glLight/glMaterial/glLightModel), evaluated at
-    # 24 random rigs x 400 random points; GL_CLAMP_VERTEX_COLOR off (raw equation, colours up to
-    # ~3) or on (compared with clip(shade, 0, 1)).
+    # 24 random rigs x 400 random points (spot, attenuation, local viewer, several lights,
+    # emission, global ambient, shininess 0..128); GL_CLAMP_VERTEX_COLOR off (the raw equation,
+    # colours up to ~3) or on (compared with clip(shade, 0, 1)).
     rng = np.random.default_rng(20260 + clamp)
     total = 0
     for trial in range(24):
-        points, normals, lights, mat, ga, lv = _random_scene(rng, 400)
+        points, normals, lights, mat, ga, lv = _random_scene(rng, 400, fixed_function=True)
         gl_rgb = glr.shade_fixed_function(points, normals, lights, mat, global_ambient=ga,
                                           local_viewer=lv, clamp=clamp)
         ref = np.asarray(ds.shade(points, normals, lights, mat, global_ambient=ga,
                                   local_viewer=lv))
+        tol = ATOL
         if clamp:
             ref = np.clip(ref, 0.0, 1.0)
         mask = _well_conditioned(points, normals, lights, mat, lv)
         assert mask.mean() > 0.9
         total += mask.sum()
-        _compare(gl_rgb, ref, mask, 1e-5, f"trial {trial} (local_viewer={lv}, "
-                                          f"{[type(x).__name__ for x in lights]})")
+        _compare(gl_rgb, ref, mask, tol, f"trial {trial} (local_viewer={lv}, shininess="
+                                         f"{float(mat.shininess)}, {lights})")
     assert total > 8000
 
 
@@ -351,7 +389,7 @@ def test_shade_matches_glsl_per_vertex(model):
     # fixed-function GL does not have), 12 random rigs x 400 points, unclamped.
     rng = np.random.default_rng(777 + (model == "phong"))
     for trial in range(12):
-        points, normals, lights, mat, ga, lv = _random_scene(rng, 400)
+        points, normals, lights, mat, ga, lv = _random_scene(rng, 400, fixed_function=False)
         gl_rgb = glr.shade_glsl(points, normals, lights, mat, model=model, global_ambient=ga,
                                 local_viewer=lv)
         ref = np.asarray(ds.shade(points, normals, lights, mat, model=model, global_ambient=ga,
@@ -359,7 +397,7 @@ def test_shade_matches_glsl_per_vertex(model):
         mask = _well_conditioned(points, normals, lights, mat, lv)
         if model == "phong":  # (v.r)^0 switch: v.r = 0 instead of n.h = 0
             mask &= _phong_base_away_from_zero(points, normals, lights, mat, lv)
-        _compare(gl_rgb, ref, mask, 1e-5, f"{model} trial {trial}")
+        _compare(gl_rgb, ref, mask, ATOL, f"{model} trial {trial}")
 
 
 def _phong_base_away_from_zero(points, normals, lights, mat, local_viewer):
@@ -380,20 +418,49 @@ def _phong_base_away_from_zero(points, normals, lights, mat, local_viewer):
     return ok
 
 
+def test_mesa_shininess_zero_quirk():
+    # Documents where Mesa's fixed-function pipeline departs from the GL 2.1 equation, which is
+    # why the comparisons above avoid it: with shininess exactly 0 and an attenuated light,
+    # Mesa's vertex program feeds n.l as LIT's exponent, so the specular factor is (n.l)^(n.l)
+    # instead of (n.h)^0 = 1. Reference for the quirk: that closed form; diffshade (and our GLSL)
+    # keep the equation's value 1.
+    rng = np.random.default_rng(3)
+    points = _r32(np.stack([rng.uniform(-1, 1, 64), rng.uniform(-1, 1, 64), np.full(64, -3.0)],
+                           -1))
+    normals = np.tile([0.0, 0.0, 1.0], (64, 1))
+    light = ds.PointLight(position=(0.0, 0.0, 0.0), ambient=0.0, diffuse=0.0, specular=1.0,
+                          attenuation=(1.0, 0.0, 0.0))
+    mat = ds.Material(ambient=0.0, diffuse=0.0, specular=1.0, shininess=0.0)
+    d = -points
+    ndl = d[:, 2] / np.linalg.norm(d, axis=-1)
+    kw = dict(global_ambient=0.0, clamp=False)
+    plain = glr.shade_fixed_function(points, normals, light, mat, **kw)[:, 0]
+    np.testing.assert_allclose(plain, 1.0, atol=1e-6)  # unattenuated: Mesa gives 1, as GL says
+    att = ds.PointLight(position=(0.0, 0.0, 0.0), ambient=0.0, diffuse=0.0, specular=1.0,
+                        attenuation=(1.0, 0.0, 0.0 + 1e-7))
+    quirk = glr.shade_fixed_function(points, normals, att, mat, **kw)[:, 0]
+    np.testing.assert_allclose(quirk, ndl**ndl, atol=1e-5)
+    np.testing.assert_allclose(glr.shade_glsl(points, normals, att, mat, global_ambient=0.0)[:, 0],
+                               1.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ds.shade(points, normals, att, mat, global_ambient=0.0)
+                                          )[:, 0], 1.0, atol=1e-5)
+
+
 _POINTS_RNG = np.random.default_rng(5)
-_PTS = np.stack([_POINTS_RNG.uniform(-2, 2, 128), _POINTS_RNG.uniform(-2, 2, 128),
-                 _POINTS_RNG.uniform(-6, -1, 128)], -1)
-_NRM = _POINTS_RNG.normal(size=(128, 3))
+_PTS = _r32(np.stack([_POINTS_RNG.uniform(-2, 2, 128), _POINTS_RNG.uniform(-2, 2, 128),
+                      _POINTS_RNG.uniform(-6, -1, 128)], -1))
+_NRM = _r32(_POINTS_RNG.normal(size=(128, 3)))
 
 
 @settings(max_examples=25)
 @given(
-    shininess=st.one_of(st.sampled_from(SHININESS), st.floats(0.0, 128.0)),
-    exponent=st.one_of(st.sampled_from([0.0, 1.0, 128.0]), st.floats(0.0, 128.0)),
-    cutoff=st.one_of(st.sampled_from([0.0, 90.0, 180.0]), st.floats(0.0, 90.0)),
-    kc=st.floats(0.0, 2.0), kl=st.floats(0.0, 1.0), kq=st.floats(0.0, 1.0),
+    shininess=st.one_of(st.sampled_from(SHININESS), st.floats(0.0, 128.0, width=32)),
+    exponent=st.one_of(st.sampled_from([0.0, 1.0, 128.0]), st.floats(0.0, 128.0, width=32)),
+    cutoff=st.one_of(st.sampled_from([0.0, 90.0, 180.0]), st.floats(0.0, 90.0, width=32)),
+    kc=st.floats(0.0, 2.0, width=32), kl=st.floats(0.0, 1.0, width=32),
+    kq=st.floats(0.0, 1.0, width=32),
     local_viewer=st.booleans(),
-    spot_z=st.floats(-3.0, 2.0),
+    spot_z=st.floats(-3.0, 2.0, width=32),
 )
 def test_shade_matches_fixed_function_edge_parameters(shininess, exponent, cutoff, kc, kl, kq,
                                                       local_viewer, spot_z):
@@ -401,11 +468,14 @@ def test_shade_matches_fixed_function_edge_parameters(shininess, exponent, cutof
     # (shininess and spot exponent 0 and 128, cutoff 0/90/180, attenuation terms 0).
     if kc + kl + kq < 1e-3:
         kc = 1.0
-    spot = ds.SpotLight(position=(0.3, 0.5, spot_z), direction=(0.0, -0.1, -1.0), cutoff=cutoff,
-                        exponent=exponent, ambient=0.1, diffuse=(0.5, 0.6, 0.7), specular=0.6,
-                        attenuation=(kc, kl, kq))
-    sun = ds.DirectionalLight(direction=(1.0, 2.0, 2.0), ambient=0.05, diffuse=0.3, specular=0.4)
-    mat = ds.Material(ambient=0.2, diffuse=(0.6, 0.5, 0.4), specular=0.7, emission=0.05,
+    if shininess == 0.0:  # Mesa's quirk (test_mesa_shininess_zero_quirk): unattenuated, no cone
+        cutoff, kc, kl, kq = 180.0, 1.0, 0.0, 0.0
+    spot = ds.SpotLight(position=(0.25, 0.5, spot_z), direction=_r32(_unit([0.0, -0.1, -1.0])),
+                        cutoff=cutoff, exponent=exponent, ambient=0.125, diffuse=(0.5, 0.625, 0.75),
+                        specular=0.625, attenuation=(kc, kl, kq))
+    sun = ds.DirectionalLight(direction=_r32(_unit([1.0, 2.0, 2.0])), ambient=0.0625,
+                              diffuse=0.375, specular=0.5)
+    mat = ds.Material(ambient=0.25, diffuse=(0.625, 0.5, 0.375), specular=0.75, emission=0.0625,
                       shininess=shininess)
     lights = [spot, sun]
     gl_rgb = glr.shade_fixed_function(_PTS, _NRM, lights, mat, local_viewer=local_viewer,
@@ -414,4 +484,5 @@ def test_shade_matches_fixed_function_edge_parameters(shininess, exponent, cutof
     mask = _well_conditioned(_PTS, _NRM, lights, mat, local_viewer)
     # Attenuation 1/(kc + kl d + kq d^2) can be large close to the light: relative tolerance.
     scale = np.maximum(1.0, np.abs(ref))
-    _compare(gl_rgb / scale, ref / scale, mask, 1e-5, "edge parameters")
+    _compare(gl_rgb / scale, ref / scale, mask, _conditioned_tolerance(ref / scale, lights, mat),
+             "edge parameters")
