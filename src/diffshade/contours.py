@@ -109,6 +109,8 @@ __all__ = [
     "find_contours_multi",
     "segment_table",
     "CASE_NAMES",
+    "terrain_normals",
+    "sun_direction",
 ]
 
 Interpolation = Literal["linear", "midpoint"]
@@ -239,6 +241,24 @@ def _check_field_shape(shape, name="field") -> None:
         )
 
 
+@jax.custom_jvp
+def _fraction(num, den):
+    """num / den (den != 0) with the derivative written through the quotient itself.
+
+    JAX's own rule for division uses den**-2, which overflows (0 * inf = NaN in the chain
+    rule) for tiny den even when num = 0; here dt = (dnum - t dden) / den stays finite.
+    """
+    return num / den
+
+
+@_fraction.defjvp
+def _fraction_jvp(primals, tangents):
+    num, den = primals
+    dnum, dden = tangents
+    t = num / den
+    return t, (dnum - t * dden) / den
+
+
 def _ms_single(f, level, mask, interpolation, saddle, tie_above):
     """Marching squares of one (H, W) field at one scalar level (traced)."""
     H, W = f.shape
@@ -260,9 +280,11 @@ def _ms_single(f, level, mask, interpolation, saddle, tie_above):
     def frac(p, q, up, uq):
         if interpolation == "midpoint":
             return jnp.full(p.shape, 0.5, dt)
-        crossed = up != uq
-        den = jnp.where(crossed, q - p, 1.0)
-        return jnp.where(crossed, (level - p) / den, 0.5).astype(dt)
+        den = q - p
+        # q != p on a crossed edge, but q - p may flush to 0 (denormals): then t is moot
+        use = (up != uq) & (den != 0)
+        t = _fraction(jnp.where(use, level - p, 0.5), jnp.where(use, den, 1.0))
+        return jnp.clip(jnp.where(use, t, 0.5), 0.0, 1.0).astype(dt)
 
     rr = jnp.arange(H - 1, dtype=dt)[:, None] * jnp.ones((1, W - 1), dt)
     cc = jnp.arange(W - 1, dtype=dt)[None, :] * jnp.ones((H - 1, 1), dt)
@@ -501,8 +523,10 @@ def _active_cells(f, level, tie_above, T, ranges=None):
     if ti.size * (T + 1) ** 2 > 0.6 * H * W:  # most tiles active: one dense pass is cheaper
         if s8 is None:
             s8 = (f >= level if tie_above else f > level).view(np.uint8)
-        code = s8[:-1, :-1] | (s8[:-1, 1:] << 1) | (s8[1:, :-1] << 2) | (s8[1:, 1:] << 3)
-        return np.flatnonzero((code - np.uint8(1)) < np.uint8(14))  # code not in {0, 15}
+        hx = s8[:, :-1] ^ s8[:, 1:]  # crossed horizontal edges
+        x = hx[:-1] | hx[1:]  # a cell is mixed iff its top, bottom or left edge is crossed
+        np.bitwise_or(x, s8[:-1, :-1] ^ s8[1:, :-1], out=x)
+        return np.flatnonzero(x.view(bool))
     ar = np.arange(T + 1)
     R = np.minimum(ti[:, None] * T + ar, H - 1)[:, :, None]
     C = np.minimum(tj[:, None] * T + ar, W - 1)[:, None, :]
@@ -822,3 +846,41 @@ def find_contours(
         positive_orientation=positive_orientation, mask=mask, saddle=saddle,
         interpolation=interpolation, ties=ties,
     )[0]
+
+
+# --------------------------------------------------------------------------------------------
+# Terrain helpers: contour maps are usually drawn over a hill-shaded rendering
+# --------------------------------------------------------------------------------------------
+
+
+def terrain_normals(
+    z: Float[Array, "H W"], *, dx: float = 1.0, dy: float = 1.0, vert_exag: float = 1.0
+) -> Float[Array, "H W 3"]:
+    """Unit normals of the height field ``height = vert_exag * z[row, col]`` (differentiable).
+
+    Frame (map convention, as matplotlib's ``LightSource``): x points east along columns
+    (spacing ``dx``), y points north, i.e. *up the rows* (row 0 is the northern edge, spacing
+    ``dy``), z points up.  Slopes come from central differences (``jnp.gradient``; one-sided at
+    the border), so ``n = (-dh/dx, -dh/dy, 1) / |.|``.
+    """
+    z = jnp.asarray(z)
+    _check_field_shape(z.shape, "z")
+    if not jnp.issubdtype(z.dtype, jnp.floating):
+        z = z.astype(jnp.result_type(float))
+    h = vert_exag * z
+    d_row, d_col = jnp.gradient(h)
+    hx = d_col / dx
+    hy = -d_row / dy  # rows run south
+    n = jnp.stack([-hx, -hy, jnp.ones_like(hx)], axis=-1)
+    return n / jnp.linalg.norm(n, axis=-1, keepdims=True)  # norm >= 1: no guard needed
+
+
+def sun_direction(azimuth: float, altitude: float) -> np.ndarray:
+    """Unit vector towards a distant light in the frame of :func:`terrain_normals`.
+
+    ``azimuth``: degrees clockwise from north; ``altitude``: degrees above the horizon (as
+    matplotlib's ``LightSource(azdeg, altdeg)``).  Returns a float64 (3,) array.
+    """
+    az = math.radians(90.0 - azimuth)
+    alt = math.radians(altitude)
+    return np.array([math.cos(az) * math.cos(alt), math.sin(az) * math.cos(alt), math.sin(alt)])
