@@ -342,6 +342,54 @@ def test_white_noise_is_watertight(seed):
     assert np.all(np.isfinite(n)) and np.all(np.isfinite(v))
 
 
+def _edge_corners_2d(p):
+    """The two face corners (j, k) joined by the face edge that point p = (0, y, z) lies on."""
+    y, z = p[1], p[2]
+    if y != np.floor(y):
+        return {(int(np.floor(y)), int(z)), (int(np.floor(y)) + 1, int(z))}
+    return {(int(y), int(np.floor(z))), (int(y), int(np.floor(z)) + 1)}
+
+
+def _face_segments_cut_corners(vol, level):
+    """Corners (j, k) of face i0 = 0 cut off by the mesh's segments lying in that face."""
+    v, f, _, _ = marching_cubes(vol, level)
+    cut = set()
+    for tri in f:
+        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+            if v[a][0] == 0 and v[b][0] == 0:
+                cut |= _edge_corners_2d(v[a]) & _edge_corners_2d(v[b])
+    return cut
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_face_ambiguity_follows_the_bilinear_interpolant(seed):
+    """Reference: brute force. The bilinear interpolant of an ambiguous face is sampled on a
+    401 x 401 grid and its region above the level labelled (scipy.ndimage.label): the positive
+    corners are joined exactly when they share a label. The mesh's segments on that face must
+    then cut off the non-positive corners (joined) or the positive ones (separated)."""
+    from scipy.ndimage import label
+
+    rng = np.random.default_rng(seed)
+    if seed == 0:
+        face = np.array([[1.0, -0.3], [-0.3, 0.05]])  # decider and corner-mean rules disagree
+    else:
+        s = rng.uniform(0.05, 1.0, 4)
+        face = np.array([[s[0], -s[1]], [-s[2], s[3]]]) * rng.choice([-1, 1])
+    vol = np.empty((2, 2, 2))
+    vol[0] = face
+    vol[1] = rng.uniform(-1, 1, (2, 2))
+    u = np.linspace(0, 1, 401)
+    J, K = np.meshgrid(u, u, indexing="ij")
+    bil = (face[0, 0] * (1 - J) * (1 - K) + face[1, 0] * J * (1 - K)
+           + face[0, 1] * (1 - J) * K + face[1, 1] * J * K)
+    lab, _ = label(bil > 0)
+    pos = [(j, k) for j in (0, 1) for k in (0, 1) if face[j, k] > 0]
+    joined = lab[pos[0][0] * 400, pos[0][1] * 400] == lab[pos[1][0] * 400, pos[1][1] * 400]
+    cut = _face_segments_cut_corners(vol, 0.0)
+    expected = {c for c in [(0, 0), (0, 1), (1, 0), (1, 1)] if (face[c] > 0) != joined}
+    assert cut == expected
+
+
 # ------------------------------------------------------------------------------------------
 # NaN, mask, errors
 
