@@ -3,7 +3,7 @@
 A degree-n Bezier curve with control points P_0..P_n is c(t) = sum_i B_{i,n}(t) P_i with the
 Bernstein polynomials B_{i,n}(t) = C(n, i) t^i (1 - t)^(n - i), t in [0, 1]. A patch with control
 net P_ij ((n+1) x (m+1) points, bicubic: 4 x 4) is p(u, v) = sum_ij B_{i,n}(u) B_{j,m}(v) P_ij.
-Its normal is dp/du x dp/dv (from `jax.jacfwd`), normalized; where that cross product vanishes
+Its normal is dp/du x dp/dv (partials from the derivative of the Bernstein basis), normalized; where that cross product vanishes
 (a collapsed row of the net, e.g. at the apex of a surface of revolution) the normal is taken a
 tiny step inside the patch.
 
@@ -71,35 +71,53 @@ def _check_net(ctrl):
     return c
 
 
+def _basis(n, t):
+    """Bernstein values (..., n + 1) and their derivatives d/dt (..., n + 1)."""
+    b = jnp.stack([bernstein(n, i, t) for i in range(n + 1)], -1)
+    low = jnp.stack([bernstein(n - 1, i, t) for i in range(n)], -1)
+    zero = jnp.zeros_like(low[..., :1])
+    # d/dt B_{i,n} = n (B_{i-1,n-1} - B_{i,n-1})
+    db = n * (jnp.concatenate([zero, low], -1) - jnp.concatenate([low, zero], -1))
+    return b, db
+
+
+@jax.jit
+def _patch_eval(c, u, v):
+    """Point, dp/du and dp/dv of nets c (..., n + 1, m + 1, 3) at (u, v) (broadcast)."""
+    n, m = c.shape[-3] - 1, c.shape[-2] - 1
+    bu, dbu = _basis(n, u)
+    bv, dbv = _basis(m, v)
+    ev = lambda a, b: jnp.einsum("...i,...j,...ijk->...k", a, b, c)
+    return ev(bu, bv), ev(dbu, bv), ev(bu, dbv)
+
+
 def bezier_patch(ctrl: Float[ArrayLike, "a b 3"], u: Float[ArrayLike, "*batch"],
                  v: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch 3"]:
-    """Point p(u, v) of the tensor-product Bezier patch `ctrl` (n + 1, m + 1, 3)."""
+    """Point p(u, v) (*batch, 3) of the tensor-product Bezier patch `ctrl` (n + 1, m + 1, 3)."""
     c = _check_net(ctrl)
-    n, m = c.shape[-3] - 1, c.shape[-2] - 1
     u, v = jnp.broadcast_arrays(as_float_array(u, "u"), as_float_array(v, "v"))
-    bu = jnp.stack([bernstein(n, i, u) for i in range(n + 1)], -1)
-    bv = jnp.stack([bernstein(m, j, v) for j in range(m + 1)], -1)
-    return jnp.einsum("...i,...j,ijk->...k", bu, bv, c)
+    return _patch_eval(c, u, v)[0]
+
+
+@jax.jit
+def _patch_normals(c, u, v):
+    _, pu, pv = _patch_eval(c, u, v)
+    n = jnp.cross(pu, pv)
+    scale = jnp.max(jnp.abs(c)) ** 2 + 1e-300
+    bad = jnp.sum(n * n, -1, keepdims=True) <= (1e-10 * scale) ** 2
+    step = 1e-4
+    _, pu2, pv2 = _patch_eval(c, u + step * (0.5 - u), v + step * (0.5 - v))
+    return safe_normalize(jnp.where(bad, jnp.cross(pu2, pv2), n))
 
 
 def bezier_patch_normals(ctrl: Float[ArrayLike, "a b 3"], u: Float[ArrayLike, "*batch"],
                          v: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch 3"]:
-    """Unit normals dp/du x dp/dv (*batch, 3) of the patch; a tiny step inside the patch where
-    the cross product vanishes (collapsed control rows)."""
+    """Unit normals dp/du x dp/dv (*batch, 3) of the patch (partials from the derivative of the
+    Bernstein basis); a tiny step inside the patch where the cross product vanishes (collapsed
+    control rows)."""
     c = _check_net(ctrl)
     u, v = jnp.broadcast_arrays(as_float_array(u, "u"), as_float_array(v, "v"))
-    f = lambda a, b: bezier_patch(c, a, b)
-
-    def normal(a, b):
-        return jnp.cross(jax.jacfwd(f, 0)(a, b), jax.jacfwd(f, 1)(a, b))
-
-    flat_u, flat_v = u.ravel(), v.ravel()
-    n = jax.vmap(normal)(flat_u, flat_v)
-    scale = jnp.max(jnp.abs(c)) ** 2 + 1e-300
-    bad = jnp.sum(n * n, -1, keepdims=True) <= (1e-10 * scale) ** 2
-    step = 1e-4
-    n2 = jax.vmap(normal)(flat_u + step * (0.5 - flat_u), flat_v + step * (0.5 - flat_v))
-    return safe_normalize(jnp.where(bad, n2, n)).reshape(u.shape + (3,))
+    return _patch_normals(c, u, v)
 
 
 def tessellate_patches(ctrl: Float[ArrayLike, "k a b 3"], n: int = 8) -> Mesh:
@@ -112,12 +130,13 @@ def tessellate_patches(ctrl: Float[ArrayLike, "k a b 3"], n: int = 8) -> Mesh:
         c = c[None]
     t = jnp.linspace(0.0, 1.0, n + 1, dtype=c.dtype)
     U, V = jnp.meshgrid(t, t, indexing="ij")
-    pts = jax.vmap(lambda net: bezier_patch(net, U, V))(c).reshape(-1, 3)
-    nrm = jax.vmap(lambda net: bezier_patch_normals(net, U, V))(c).reshape(-1, 3)
+    cc = c[:, None, None]                                   # (k, 1, 1, a, b, 3)
+    pts = _patch_eval(cc, U[None], V[None])[0].reshape(-1, 3)
+    nrm = _patch_normals(cc, U[None], V[None]).reshape(-1, 3)
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     a = (i * (n + 1) + j).ravel()
-    b, cc, d = a + (n + 1), a + (n + 2), a + 1     # (i+1, j), (i+1, j+1), (i, j+1)
-    quad = np.concatenate([np.stack([a, b, cc], -1), np.stack([a, cc, d], -1)])
+    b, cc_, d = a + (n + 1), a + (n + 2), a + 1     # (i+1, j), (i+1, j+1), (i, j+1)
+    quad = np.concatenate([np.stack([a, b, cc_], -1), np.stack([a, cc_, d], -1)])
     faces = (quad[None] + (n + 1) ** 2 * np.arange(c.shape[0])[:, None, None]).reshape(-1, 3)
     return Mesh(pts, jnp.asarray(faces, jnp.int32), nrm)
 

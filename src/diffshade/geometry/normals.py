@@ -14,6 +14,7 @@ finite (zero) gradient, using the "double where".
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -50,13 +51,19 @@ def _corners(vertices, faces):
     return v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
 
 
+@functools.partial(jax.jit, static_argnames=("normalized",))
+def _face_normals(v, f, normalized):
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    n = jnp.cross(p1 - p0, p2 - p0)
+    return safe_normalize(n) if normalized else n
+
+
 def face_normals(vertices: Float[ArrayLike, "n 3"], faces: Int[ArrayLike, "m 3"], *,
                  normalized: bool = True) -> Float[Array, "m 3"]:
     """Face normals (m, 3) by the right-hand rule: (p1 - p0) x (p2 - p0), unit unless
     `normalized=False` (then |n| = twice the face area). Degenerate faces give 0."""
-    p0, p1, p2 = _corners(vertices, faces)
-    n = jnp.cross(p1 - p0, p2 - p0)
-    return safe_normalize(n) if normalized else n
+    _corners(vertices, faces)
+    return _face_normals(as_float_array(vertices, "vertices"), jnp.asarray(faces), bool(normalized))
 
 
 def face_areas(vertices: Float[ArrayLike, "n 3"], faces: Int[ArrayLike, "m 3"]) -> Float[Array, "m"]:
@@ -78,9 +85,14 @@ def vertex_normals(vertices: Float[ArrayLike, "n 3"], faces: Int[ArrayLike, "m 3
     Vertices in no (non-degenerate) face get the zero vector.
     """
     check_choice(weighting, "weighting", ("area", "uniform"))
-    v = as_float_array(vertices, "vertices")
-    f = jnp.asarray(faces)
-    fn = face_normals(v, f, normalized=(weighting == "uniform"))
+    _corners(vertices, faces)
+    return _vertex_normals(as_float_array(vertices, "vertices"), jnp.asarray(faces),
+                           weighting == "uniform")
+
+
+@functools.partial(jax.jit, static_argnames=("uniform",))
+def _vertex_normals(v, f, uniform):
+    fn = _face_normals(v, f, uniform)
     acc = jnp.zeros_like(v)
     for k in range(3):
         acc = acc.at[f[:, k]].add(fn)
@@ -97,7 +109,7 @@ def implicit_normals(f: Callable[[Array], Array],
     p = as_float_array(points, "points")
     g = jax.grad(f)
     flat = p.reshape(-1, 3)
-    return safe_normalize(jax.vmap(g)(flat)).reshape(p.shape)
+    return jax.jit(lambda q: safe_normalize(jax.vmap(g)(q)))(flat).reshape(p.shape)
 
 
 def parametric_normals(f: Callable[[Array, Array], Array], u: Float[ArrayLike, "*batch"],
@@ -112,6 +124,9 @@ def parametric_normals(f: Callable[[Array, Array], Array], u: Float[ArrayLike, "
     u, v = jnp.broadcast_arrays(u, v)
     du = jax.jacfwd(f, argnums=0)
     dv = jax.jacfwd(f, argnums=1)
-    pu = jax.vmap(du)(u.ravel(), v.ravel())
-    pv = jax.vmap(dv)(u.ravel(), v.ravel())
-    return safe_normalize(jnp.cross(pu, pv)).reshape(u.shape + (3,))
+
+    @jax.jit
+    def normals(a, b):
+        return safe_normalize(jnp.cross(jax.vmap(du)(a, b), jax.vmap(dv)(a, b)))
+
+    return normals(u.ravel(), v.ravel()).reshape(u.shape + (3,))

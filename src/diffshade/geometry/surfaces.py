@@ -65,7 +65,8 @@ def parametric_mesh(f: Callable[[Array, Array], Array], u_range: tuple[float, fl
     """Mesh of p = f(u, v) ((3,) from two scalars) on an (nu + 1) x (nv + 1) grid.
 
     Returns a Mesh with (nu + 1)(nv + 1) vertices (seams duplicated), 2 nu nv faces and unit normals
-    dp/du x dp/dv (front side = the side the normal points to).
+    dp/du x dp/dv (front side = the side the normal points to). A range given backwards, e.g.
+    v_range=(pi, 0), flips both the faces and the normals (so they always agree).
     """
     for name, val in (("nu", nu), ("nv", nv)):
         if not isinstance(val, int) or val < 1:
@@ -74,21 +75,28 @@ def parametric_mesh(f: Callable[[Array, Array], Array], u_range: tuple[float, fl
     u = jnp.linspace(u_range[0], u_range[1], nu + 1, dtype=dt)
     v = jnp.linspace(v_range[0], v_range[1], nv + 1, dtype=dt)
     U, V = (x.ravel() for x in jnp.meshgrid(u, v, indexing="ij"))
-    pts = jax.vmap(f)(U, V)
-    if pts.shape != (U.shape[0], 3):
-        raise ValueError(f"`f(u, v)` must return a (3,) point, got shape {pts.shape[1:]}")
+    du, dv = u_range[1] - u_range[0], v_range[1] - v_range[0]
+    cu, cv = u_range[0] + du / 2, v_range[0] + dv / 2
 
     def normal(a, b):
         return jnp.cross(jax.jacfwd(f, 0)(a, b), jax.jacfwd(f, 1)(a, b))
 
-    n = jax.vmap(normal)(U, V)
-    scale = jnp.max(jnp.abs(pts)) ** 2 + 1e-300
-    bad = jnp.sum(n * n, -1, keepdims=True) <= (1e-10 * scale) ** 2
-    # a tiny step towards the middle of the domain at singular points
-    du, dv = u_range[1] - u_range[0], v_range[1] - v_range[0]
-    cu, cv = u_range[0] + du / 2, v_range[0] + dv / 2
-    n2 = jax.vmap(normal)(U + 1e-4 * (cu - U), V + 1e-4 * (cv - V))
-    nrm = safe_normalize(jnp.where(bad, n2, n))
+    @jax.jit
+    def sample(U, V):
+        pts = jax.vmap(f)(U, V)
+        n = jax.vmap(normal)(U, V)
+        scale = jnp.max(jnp.abs(pts)) ** 2 + 1e-300
+        bad = jnp.sum(n * n, -1, keepdims=True) <= (1e-10 * scale) ** 2
+        # a tiny step towards the middle of the domain at singular points
+        n2 = jax.vmap(normal)(U + 1e-4 * (cu - U), V + 1e-4 * (cv - V))
+        return pts, safe_normalize(jnp.where(bad, n2, n))
+
+    pts = jax.eval_shape(jax.vmap(f), U, V)
+    if pts.shape != (U.shape[0], 3):
+        raise ValueError(f"`f(u, v)` must return a (3,) point, got shape {pts.shape[1:]}")
+    pts, nrm = sample(U, V)
+    # Walking a range backwards flips the faces: flip the normals with them.
+    nrm = float(np.sign(du) * np.sign(dv)) * nrm
     i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
     a = (i * (nv + 1) + j).ravel()
     b, c, d = a + (nv + 1), a + (nv + 2), a + 1
