@@ -132,7 +132,57 @@ def eqx_replace(module, **changes):
                         for n, o in zip(names, old, strict=True)])
 
 
-SECTIONS = [("lighting", lighting_section)]
+def fit_section(out: Path) -> dict:
+    """Recover all material coefficients of a sphere from its image, with Levenberg-Marquardt."""
+    from diffshade.fitting import fit
+
+    size = 96
+    g = sphere_gbuffer(size, size, center=(0.0, 0.0, -3.0))
+    light = ds.PointLight(position=(2.0, 2.0, 1.0), ambient=0.2, diffuse=(1.0, 0.9, 0.8),
+                          specular=1.0, attenuation=(1.0, 0.05, 0.01))
+
+    def render(material):
+        rgb = ds.shade(g.points, g.normals, light, material, local_viewer=True,
+                       global_ambient=0.1)
+        return jnp.where(g.mask[..., None], rgb, 0.0)
+
+    true = ds.Material(ambient=(0.3, 0.1, 0.1), diffuse=(0.7, 0.3, 0.2),
+                       specular=(0.5, 0.6, 0.7), shininess=25.0)
+    start = ds.Material(ambient=0.2, diffuse=0.5, specular=0.3, shininess=8.0)
+    target = render(true)
+    noise = np.random.default_rng(0).normal(scale=0.01, size=target.shape)
+    noisy = target + jnp.asarray(noise) * g.mask[..., None]
+    free = lambda m: (m.ambient, m.diffuse, m.specular, m.shininess)
+    runs = {"noise-free": fit(render, start, target, free=free, progress=True),
+            "1% noise": fit(render, start, noisy, free=free, progress=False)}
+
+    fig, axes = plt.subplots(1, 4, figsize=(12, 3))
+    for ax, img, title in zip(axes[:3], [render(start), noisy, render(runs["1% noise"].params)],
+                              ["start", "target (1% noise)", "fitted"], strict=True):
+        ax.imshow(np.clip(np.asarray(img), 0, 1))
+        ax.set_title(title)
+        ax.axis("off")
+    for name, r in runs.items():
+        axes[3].semilogy(np.arange(1, r.steps + 1), r.history, marker="o", ms=3, label=name)
+    axes[3].set_xlabel("Levenberg-Marquardt step")
+    axes[3].set_ylabel("loss 0.5 sum r^2")
+    axes[3].legend()
+    axes[3].set_title("loss per step")
+    save_figure(fig, out / "fit_material.png")
+
+    def errors(m):
+        return {n: float(np.max(np.abs(np.asarray(getattr(m, n)) - np.asarray(getattr(true, n)))
+                             / np.abs(np.asarray(getattr(true, n)))))
+                for n in ("ambient", "diffuse", "specular", "shininess")}
+
+    return {"figures": ["fit_material.png"],
+            "runs": {name: {"converged": r.converged, "steps": r.steps, "loss": r.loss,
+                            "seconds": round(r.seconds, 3), "max_relative_error": errors(r.params),
+                            "message": r.message}
+                     for name, r in runs.items()}}
+
+
+SECTIONS = [("lighting", lighting_section), ("fit", fit_section)]
 
 
 def main(argv=None) -> int:

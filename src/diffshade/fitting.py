@@ -360,7 +360,7 @@ def fit(render_fn: Callable[[PyTree], Array], params0: PyTree, target, *, free,
     params = problem.params(sol.value, args[1])
     final = 0.5 * float(jnp.sum(problem.residuals(sol.value, args) ** 2))
     steps = int(sol.stats["num_steps"])
-    ok = bool(sol.result == optx.RESULTS.successful) and np.isfinite(final)
+    ok = bool(sol.result == optx.RESULTS.successful) and bool(np.isfinite(final))
     if ok:
         message = f"converged in {steps} steps, loss {final:.3e}"
     elif not np.isfinite(final):
