@@ -200,9 +200,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("out/cassini"))
     ap.add_argument("--results", type=Path, default=Path("results/cassini.json"))
-    ap.add_argument("--seed", type=int, default=0, help="unused (deterministic); kept for uniformity")
+    ap.add_argument("--seed", type=int, default=0, help="unused: the experiment is deterministic")
     args = ap.parse_args()
-    np.random.seed(args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     counts, grid_dep = regimes(args.out, 200)
@@ -222,8 +221,8 @@ def main():
         "seconds": round(time.perf_counter() - t0, 2),
     }
     write_json(args.results, res)
-    print(json.dumps({"orders": orders, "regimes_200": {k: v["asymptotic"] for k, v in counts.items()}},
-                     indent=1))
+    summary = {k: v["asymptotic"] for k, v in counts.items()}
+    print(json.dumps({"orders": orders, "regimes_200": summary}, indent=1))
 
 
 if __name__ == "__main__":

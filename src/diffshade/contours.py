@@ -620,10 +620,13 @@ def _cell_segments(f, flat, mask_flat, ids, level, interpolation, saddle, tie_ab
 
 
 def _stitch_sequential(pf, pt, nf, nt):
-    """Greedy joining in scan order (the semantics of scikit-image's assembly), for
-    non-manifold inputs where a point starts or ends more than one segment."""
+    """Greedy joining in scan order (the semantics of scikit-image's assembly), for the
+    non-manifold parts where a point starts or ends more than one segment.
+
+    Returns (polylines, index of each polyline's first segment)."""
     coord = {}
-    pieces = {}  # id -> list of nodes
+    pieces = {}  # creation number -> list of nodes
+    first = {}  # creation number -> index of the segment that created it
     by_start = {}
     by_end = {}
     nxt = 0
@@ -634,13 +637,13 @@ def _stitch_sequential(pf, pt, nf, nt):
         tail = by_start.pop(b, None)  # piece beginning where this segment ends
         head = by_end.pop(a, None)  # piece ending where this segment begins
         if tail is not None and head is not None:
-            if tail == head:
+            if tail == head:  # closes a loop
                 pieces[head].append(b)
-            elif tail > head:
+            elif tail > head:  # keep the older piece (smaller number): append
                 pieces[head].extend(pieces.pop(tail))
                 by_start[pieces[head][0]] = head
                 by_end[pieces[head][-1]] = head
-            else:
+            else:  # prepend
                 hp = pieces.pop(head)
                 by_start.pop(hp[0], None)
                 pieces[tail] = hp + pieces[tail]
@@ -648,6 +651,7 @@ def _stitch_sequential(pf, pt, nf, nt):
                 by_end[pieces[tail][-1]] = tail
         elif tail is None and head is None:
             pieces[nxt] = [a, b]
+            first[nxt] = i
             by_start[a] = nxt
             by_end[b] = nxt
             nxt += 1
@@ -657,21 +661,23 @@ def _stitch_sequential(pf, pt, nf, nt):
         else:
             pieces[head].append(b)
             by_end[b] = head
-    out = []
-    for k in sorted(pieces):
-        out.append(np.array([coord[n] for n in pieces[k]], dtype=np.float64).reshape(-1, 2))
-    return out
+    keys = sorted(pieces)
+    out = [np.array([coord[n] for n in pieces[k]], dtype=np.float64).reshape(-1, 2)
+           for k in keys]
+    return out, np.array([first[k] for k in keys], np.int64)
 
 
 def _stitch(pf, pt, nf, nt):
-    """Joins oriented segments (scan order) into polylines, vectorized.
+    """Joins oriented segments (scan order) into polylines.
 
     Returns a list of (m, 2) arrays ordered by their first segment in scan order; a closed
     polyline starts at the end point of its last segment in scan order and repeats its first
     point, an open one starts at its free start (the same output as scikit-image's assembly).
+    Components where a point starts or ends several segments (samples equal to the level) are
+    joined greedily in scan order, as scikit-image does; the rest is vectorized.
     """
     from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components, depth_first_order
+    from scipy.sparse.csgraph import connected_components
 
     keep = nf != nt  # zero-length segments at a sample equal to the level
     if not keep.all():
@@ -683,8 +689,47 @@ def _stitch(pf, pt, nf, nt):
     sf = nf[of]
     ot = np.argsort(nt)
     st = nt[ot]
-    if (sf[1:] == sf[:-1]).any() or (st[1:] == st[:-1]).any():
-        return _stitch_sequential(pf, pt, nf, nt)
+    dup_f = sf[1:] == sf[:-1]
+    dup_t = st[1:] == st[:-1]
+    if not (dup_f.any() or dup_t.any()):
+        return _stitch_manifold(pf, pt, nf, nt, of, sf, ot, st)[0]
+    # non-manifold nodes: separate the components (segments linked by shared points) that
+    # touch one, join those greedily, the rest vectorized; then merge by first segment
+    bad_nodes = np.union1d(sf[1:][dup_f], st[1:][dup_t])
+    nodes, inv = np.unique(np.concatenate([nf, nt]), return_inverse=True)
+    m = nodes.size
+    rows = np.concatenate([np.arange(n), np.arange(n)])
+    g = csr_matrix((np.ones(2 * n, np.int8), (rows, n + inv)), shape=(n + m, n + m))
+    _, lab = connected_components(g, directed=False)
+    bad_lab = np.unique(lab[n + np.searchsorted(nodes, bad_nodes)])
+    bad = np.isin(lab[:n], bad_lab)
+    ib = np.flatnonzero(bad)
+    ig = np.flatnonzero(~bad)
+    lines_b, first_b = _stitch_sequential(pf[ib], pt[ib], nf[ib], nt[ib])
+    first_b = ib[first_b]
+    if ig.size:
+        gf, gt = nf[ig], nt[ig]
+        of = np.argsort(gf)
+        ot = np.argsort(gt)
+        lines_g, first_g = _stitch_manifold(pf[ig], pt[ig], gf, gt, of, gf[of], ot, gt[ot])
+        first_g = ig[first_g]
+    else:
+        lines_g, first_g = [], np.zeros(0, np.int64)
+    lines = lines_g + lines_b
+    order = np.argsort(np.concatenate([first_g, first_b]), kind="stable")
+    return [lines[k] for k in order]
+
+
+def _stitch_manifold(pf, pt, nf, nt, of, sf, ot, st):
+    """Vectorized joining when every point starts and ends at most one segment.
+
+    ``of``/``ot`` sort ``nf``/``nt`` into ``sf``/``st``.  Returns (polylines ordered by their
+    first segment, index of each one's first segment).
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components, depth_first_order
+
+    n = nf.size
     pos = np.minimum(np.searchsorted(sf, st), n - 1)  # sorted queries: cache friendly
     succ = np.empty(n, np.int64)
     succ[ot] = np.where(sf[pos] == st, of[pos], -1)
@@ -715,8 +760,9 @@ def _stitch(pf, pt, nf, nt):
     pts = np.insert(pf[order], ends + 1, pt[order[ends]], axis=0)
     sizes = ends - starts + 2
     chains = np.split(pts, np.cumsum(sizes)[:-1])
-    rank = np.argsort(first[lab[order[starts]]], kind="stable")
-    return [chains[k] for k in rank]
+    firsts = first[lab[order[starts]]]
+    rank = np.argsort(firsts, kind="stable")
+    return [chains[k] for k in rank], firsts[rank]
 
 
 def _prepare(field, mask):
