@@ -220,7 +220,7 @@ def _host_arrays(vol, level, mask):
         pad = [(0, 0)] * 3
         pad[a] = (0, 1)
         code = code | (jnp.pad(crossed, pad).astype(jnp.uint8) << a)
-    return keys, keys != 0, code, code != 0
+    return keys, keys != 0, code, code != 0, jnp.all(jnp.isfinite(vol))
 
 
 _host_arrays_jit = jax.jit(_host_arrays)
@@ -334,26 +334,44 @@ def marching_cubes(
 
     # device_put of a 64-byte aligned C array aliases it on the CPU (no copy)
     out = _host_arrays_jit(jax.device_put(vol), lev, None if m is None else jnp.asarray(m))
-    keys, active, code, crossed = (np.asarray(x) for x in out)
-    return _mesh_from_arrays(vol, float(lev), keys, active, code, crossed, sp,
+    keys, active, code, crossed, finite = (np.asarray(x) for x in out)
+    return _mesh_from_arrays(vol, float(lev), keys, active, code, crossed, bool(finite), sp,
                              gradient_direction)
 
 
-def _np_gradient(vf, shape, strides, lin, ijk):
-    """`_point_gradient` for NumPy with flat indices: (M,) grid points ``lin`` at ``ijk`` (M, 3)."""
-    f0 = vf[lin]
-    out = np.empty((lin.size, 3), dtype=np.float64)
+def _np_gradient(vf, shape, strides, lin, ijk, all_finite):
+    """`_point_gradient` for NumPy: index-space gradient at flat grid indices ``lin`` (M,).
+
+    ``ijk`` is the list of the three (M,) coordinate arrays; returns a list of three (M,) float64
+    components. Central differences for all points first (indices clipped into range), then the
+    general rule only for the few points at the border or next to a non-finite sample.
+    """
+    nb = [(np.take(vf, lin + s, mode="clip").astype(np.float64, copy=False),
+           np.take(vf, lin - s, mode="clip").astype(np.float64, copy=False)) for s in strides]
+    out = [0.5 * (fh - fl) for fh, fl in nb]
+    special = np.zeros(lin.shape, dtype=bool)
     for d in range(3):
-        in_hi = ijk[:, d] < shape[d] - 1
-        in_lo = ijk[:, d] > 0
-        fh = vf[np.where(in_hi, lin + strides[d], lin)].astype(np.float64)
-        fl = vf[np.where(in_lo, lin - strides[d], lin)].astype(np.float64)
-        hok = in_hi & np.isfinite(fh)
-        lok = in_lo & np.isfinite(fl)
-        c = np.where(hok & lok, 0.5 * (fh - fl), 0.0)
-        c = np.where(hok & ~lok, fh - f0, c)
-        c = np.where(lok & ~hok, f0 - fl, c)
-        out[:, d] = c
+        special |= (ijk[d] == 0) | (ijk[d] == shape[d] - 1)
+    if not all_finite:
+        for fh, fl in nb:
+            special |= ~(np.isfinite(fh) & np.isfinite(fl))
+    sp = np.flatnonzero(special)
+    if sp.size:
+        lin_s = lin[sp]
+        f0 = vf[lin_s].astype(np.float64)
+        for d in range(3):
+            c_s = ijk[d][sp]
+            in_hi = c_s < shape[d] - 1
+            in_lo = c_s > 0
+            fh = vf[np.where(in_hi, lin_s + strides[d], lin_s)].astype(np.float64)
+            fl = vf[np.where(in_lo, lin_s - strides[d], lin_s)].astype(np.float64)
+            hok = in_hi & np.isfinite(fh)
+            lok = in_lo & np.isfinite(fl)
+            with np.errstate(invalid="ignore"):
+                c = np.where(hok & lok, 0.5 * (fh - fl), 0.0)
+                c = np.where(hok & ~lok, fh - f0, c)
+                c = np.where(lok & ~hok, f0 - fl, c)
+            out[d][sp] = c
     return out
 
 
@@ -368,7 +386,8 @@ def _aligned(a: np.ndarray, dtype) -> np.ndarray:
     return out
 
 
-def _mesh_from_arrays(vol, lev, keys, active, code, crossed, sp, gradient_direction):
+def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, sp,
+                      gradient_direction):
     n0, n1, n2 = vol.shape
     strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
     c1, c2 = keys.shape[1], keys.shape[2]
@@ -395,8 +414,10 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, sp, gradient_direct
     pfirst = np.cumsum(_POPCOUNT[pcode]) - _POPCOUNT[pcode]
     vmap = np.empty(codef.size, dtype=np.int32)  # only read where written (page faults only)
     vmap[pts] = pfirst
-    row, axis = np.nonzero((pcode[:, None] >> np.arange(3)) & 1)
-    p = pts[row]
+    bits = np.unpackbits(pcode[:, None], axis=1, count=3, bitorder="little")  # (P, 3) 0/1
+    flat_bits = np.flatnonzero(bits.reshape(-1).view(np.bool_))
+    axis = flat_bits % 3
+    p = pts[flat_bits // 3]
     n_edge = p.size
 
     # triangle corners -> vertex ids
@@ -416,30 +437,34 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, sp, gradient_direct
 
     q = p + strides[axis]
     vf = vol.reshape(-1)
-    a = vf[p].astype(np.float64)
-    b = vf[q].astype(np.float64)
-    t = (lev - a) / (b - a)  # b != a: the edge is crossed
-    pi = np.stack(np.unravel_index(p, vol.shape), axis=-1)
-    verts = pi.astype(np.float64)
-    verts[np.arange(n_edge), axis] += t
-    verts *= sp
+    fa = vf[p].astype(np.float64)
+    fb = vf[q].astype(np.float64)
+    t = (lev - fa) / (fb - fa)  # fb != fa: the edge is crossed
+    i0 = p // strides[0]
+    r = p - i0 * strides[0]
+    i1 = r // strides[1]
+    ijk = [i0, i1, r - i1 * strides[1]]
+    on = [axis == d for d in range(3)]
+    verts = np.empty((n_edge, 3), dtype=np.float64)
+    for d in range(3):
+        verts[:, d] = (ijk[d] + np.where(on[d], t, 0.0)) * sp[d]
 
-    qi = pi.copy()
-    qi[np.arange(n_edge), axis] += 1
-    ga = _np_gradient(vf, vol.shape, strides, p, pi)
-    gb = _np_gradient(vf, vol.shape, strides, q, qi)
-    g = (1.0 - t)[:, None] * ga + t[:, None] * gb
-    values = np.abs(g).sum(-1)
-    gp = g / sp
-    nrm = np.linalg.norm(gp, axis=-1)
+    ga = _np_gradient(vf, vol.shape, strides, p, ijk, all_finite)
+    gb = _np_gradient(vf, vol.shape, strides, q, [ijk[d] + on[d] for d in range(3)], all_finite)
+    g = [ga[d] + t * (gb[d] - ga[d]) for d in range(3)]
+    values = np.abs(g[0]) + np.abs(g[1]) + np.abs(g[2])
+    gp = [g[d] / sp[d] for d in range(3)]
+    nrm = np.sqrt(gp[0] * gp[0] + gp[1] * gp[1] + gp[2] * gp[2])
     # a vanishing interpolated gradient (possible at saddles): fall back to the edge direction
     bad = ~(nrm > 0)
     if np.any(bad):
-        fb = np.zeros((int(bad.sum()), 3))
-        fb[np.arange(fb.shape[0]), axis[bad]] = np.sign(b - a)[bad] / sp[axis[bad]]
-        gp[bad] = fb
-        nrm[bad] = np.linalg.norm(fb, axis=-1)
-    normals = -gp / nrm[:, None]
+        edge_dir = np.sign(fb - fa)
+        for d in range(3):
+            gp[d] = np.where(bad, np.where(on[d], edge_dir / sp[d], 0.0), gp[d])
+        nrm = np.where(bad, 1.0 / sp[axis], nrm)
+    normals = np.empty((n_edge, 3), dtype=np.float64)
+    for d in range(3):
+        normals[:, d] = -gp[d] / nrm
 
     if np.any(is_c):
         # centre vertices: mean of the crossing points of the loop they close (table mask)
