@@ -17,6 +17,7 @@ import os
 import numpy as np
 
 from diffshade.reference.opengl import (  # noqa: F401 - re-exported for tests and benchmarks
+    LLVMPIPE_SUBPIXEL_BITS,
     MAX_LIGHTS,
     gl_available,
     render_fixed_function,
@@ -24,6 +25,7 @@ from diffshade.reference.opengl import (  # noqa: F401 - re-exported for tests a
     renderer_string,
     shade_fixed_function,
     shade_glsl,
+    snap_to_subpixel_grid,
     time_glsl_render,
 )
 
@@ -101,41 +103,6 @@ def uv_sphere(n_lat: int = 16, n_lon: int = 32, radius: float = 1.0):
         last = 1 + (n_lat - 2) * n_lon
         faces.append([last + j, bottom, last + k])
     return radius * normals, normals.copy(), np.asarray(faces, dtype=np.int64)
-
-
-LLVMPIPE_SUBPIXEL_BITS = 8  # llvmpipe snaps window x, y to 1/256 pixel before triangle setup
-
-
-def snap_to_subpixel_grid(vertices, model_view, projection, width, height,
-                          bits: int = LLVMPIPE_SUBPIXEL_BITS) -> np.ndarray:
-    """Move vertices so that their window positions lie on the rasterizer's subpixel grid.
-
-    GL rasterizers snap window coordinates to a fixed-point grid (llvmpipe: 1/256 pixel) before
-    coverage and interpolation; diffshade rasterizes the exact positions. Near a specular highlight
-    that 1/512-pixel shift is worth ~1e-4 in colour at 128 px, so comparisons snap the geometry
-    first: each vertex keeps its eye-space depth and moves (at most 1/512 pixel) to the grid point,
-    found by solving (P_x - x_ndc P_w) e = 0, (P_y - y_ndc P_w) e = 0 for the eye-space e.
-
-    Args:
-        vertices: (n, 3) object-space positions; model_view, projection: (4, 4).
-        width, height: the viewport in pixels.
-
-    Returns:
-        (n, 3) float64 object-space positions.
-    """
-    v = np.asarray(vertices, dtype=float)
-    mv, proj = np.asarray(model_view, dtype=float), np.asarray(projection, dtype=float)
-    eye = np.c_[v, np.ones(len(v))] @ mv.T
-    clip = eye @ proj.T
-    win = (clip[:, :2] / clip[:, 3:] + 1.0) / 2.0 * [width, height]
-    ndc = np.round(win * 2**bits) / 2**bits / [width, height] * 2.0 - 1.0
-    rows = [proj[0] - ndc[:, :1] * proj[3], proj[1] - ndc[:, 1:] * proj[3]]  # each (n, 4)
-    # Unknowns x, y; known z = eye z, w = 1: a x + b y = -(c z + d) for both rows.
-    a = np.stack([rows[0][:, :2], rows[1][:, :2]], axis=1)  # (n, 2, 2)
-    rhs = -np.stack([rows[k][:, 2] * eye[:, 2] + rows[k][:, 3] for k in range(2)], axis=1)
-    xy = np.linalg.solve(a, rhs[..., None])[..., 0]
-    snapped = np.c_[xy, eye[:, 2], np.ones(len(v))]
-    return (snapped @ np.linalg.inv(mv).T)[:, :3]
 
 
 def ground_grid(n: int = 12, size: float = 4.0, y: float = -1.2):

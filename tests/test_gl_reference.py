@@ -228,6 +228,24 @@ def test_time_glsl_render_reports_milliseconds():
     assert np.isfinite(ms) and ms > 0
 
 
+def test_snap_to_subpixel_grid_lands_on_the_grid():
+    # Reference: the viewport transform by hand; snapped window positions are multiples of
+    # 1/256 pixel, each vertex moved by at most 1/512 pixel and keeping its eye-space depth.
+    v, _, _ = glr.uv_sphere(6, 12)
+    mv = glr.look_at((0.3, 0.8, 3.0), (0, 0, 0), (0, 1, 0))
+    proj = glr.perspective(50.0, 1.5, 0.5, 10.0)
+    snapped = glr.snap_to_subpixel_grid(v, mv, proj, 96, 64)
+
+    def window(x):
+        clip = np.c_[x, np.ones(len(x))] @ (proj @ mv).T
+        return (clip[:, :2] / clip[:, 3:] + 1) / 2 * [96, 64], (np.c_[x, np.ones(len(x))] @ mv.T)
+
+    (w0, e0), (w1, e1) = window(v), window(snapped)
+    np.testing.assert_allclose(w1 * 256, np.round(w1 * 256), atol=1e-6)
+    assert np.abs(w1 - w0).max() <= 0.5 / 256 + 1e-9
+    np.testing.assert_allclose(e1[:, 2], e0[:, 2], atol=1e-12)
+
+
 def test_bad_inputs_raise_clear_errors():
     light, mat = ds.DirectionalLight(), ds.Material()
     with pytest.raises(ValueError, match="vertices"):

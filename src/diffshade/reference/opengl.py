@@ -57,7 +57,9 @@ __all__ = [
     "render_fixed_function",
     "shade_glsl",
     "shade_fixed_function",
+    "snap_to_subpixel_grid",
     "time_glsl_render",
+    "LLVMPIPE_SUBPIXEL_BITS",
 ]
 
 MAX_LIGHTS = 8  # GL_MAX_LIGHTS of the fixed-function pipeline; the shaders use the same bound.
@@ -1011,6 +1013,45 @@ def shade_fixed_function(points, normals, lights, material, *, global_ambient=0.
                                     clamp=bool(clamp)))
         return out["rgb"]
     return _ff_shade_records(p, n, recs, mat, ga, bool(local_viewer), bool(clamp))
+
+
+# ----------------------------------------------------------------------------------------------
+# Comparing with a rasterizer that uses exact positions
+
+
+LLVMPIPE_SUBPIXEL_BITS = 8  # llvmpipe snaps window x, y to 1/256 pixel before triangle setup
+
+
+def snap_to_subpixel_grid(vertices, model_view, projection, width, height,
+                          bits: int = LLVMPIPE_SUBPIXEL_BITS) -> np.ndarray:
+    """Move vertices so that their window positions lie on the rasterizer's subpixel grid.
+
+    GL rasterizers snap window coordinates to a fixed-point grid (llvmpipe: 1/256 pixel) before
+    coverage and interpolation; diffshade rasterizes the exact positions. Near a specular highlight
+    that 1/512-pixel shift is worth ~1e-4 in colour at 128 px, so comparisons snap the geometry
+    first: each vertex keeps its eye-space depth and moves (at most 1/512 pixel) to the grid point,
+    found by solving (P_x - x_ndc P_w) e = 0, (P_y - y_ndc P_w) e = 0 for the eye-space e.
+
+    Args:
+        vertices: (n, 3) object-space positions; model_view, projection: (4, 4).
+        width, height: the viewport in pixels.
+
+    Returns:
+        (n, 3) float64 object-space positions.
+    """
+    v = np.asarray(vertices, dtype=float)
+    mv, proj = np.asarray(model_view, dtype=float), np.asarray(projection, dtype=float)
+    eye = np.c_[v, np.ones(len(v))] @ mv.T
+    clip = eye @ proj.T
+    win = (clip[:, :2] / clip[:, 3:] + 1.0) / 2.0 * [width, height]
+    ndc = np.round(win * 2**bits) / 2**bits / [width, height] * 2.0 - 1.0
+    rows = [proj[0] - ndc[:, :1] * proj[3], proj[1] - ndc[:, 1:] * proj[3]]  # each (n, 4)
+    # Unknowns x, y; known z = eye z, w = 1: a x + b y = -(c z + d) for both rows.
+    a = np.stack([rows[0][:, :2], rows[1][:, :2]], axis=1)  # (n, 2, 2)
+    rhs = -np.stack([rows[k][:, 2] * eye[:, 2] + rows[k][:, 3] for k in range(2)], axis=1)
+    xy = np.linalg.solve(a, rhs[..., None])[..., 0]
+    snapped = np.c_[xy, eye[:, 2], np.ones(len(v))]
+    return (snapped @ np.linalg.inv(mv).T)[:, :3]
 
 
 # ----------------------------------------------------------------------------------------------
