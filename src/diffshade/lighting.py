@@ -123,21 +123,27 @@ def attenuation(distance: Float[ArrayLike, "*batch"],
     return 1.0 / (k[..., 0] + k[..., 1] * d + k[..., 2] * d * d)
 
 
-def _spot(cos_angle, cutoff, exponent, softness):
-    """Spot factor from cos(angle between -l and the axis); see `spot_factor`."""
+def _spot_constants(cutoff, softness):
+    """Per-light scalars of the spot factor, computed once per light rather than per point."""
     deg = math.pi / 180.0
-    hard = (cos_angle >= jnp.cos(cutoff * deg)).astype(cos_angle.dtype)
     smooth_band = softness > 0
     half = 0.5 * jnp.where(smooth_band, softness, 1.0)
+    cos_cut = jnp.cos(cutoff * deg)
     cos_outer = jnp.cos(jnp.clip(cutoff + half, 0.0, 180.0) * deg)
-    cos_inner = jnp.cos(jnp.clip(cutoff - half, 0.0, 180.0) * deg)
-    width = cos_inner - cos_outer
-    width_ok = width > 0
-    t = jnp.clip((cos_angle - cos_outer) / jnp.where(width_ok, width, 1.0), 0.0, 1.0)
-    soft = jnp.where(width_ok, t * t * (3.0 - 2.0 * t), hard)
-    edge = jnp.where(smooth_band, soft, hard)
+    width = jnp.cos(jnp.clip(cutoff - half, 0.0, 180.0) * deg) - cos_outer
+    soft = smooth_band & (width > 0)
+    inv_width = jnp.where(soft, 1.0 / jnp.where(soft, width, 1.0), 0.0)
+    return cos_cut, cos_outer, inv_width, soft, cutoff == 180.0
+
+
+def _spot(cos_angle, cutoff, exponent, softness):
+    """Spot factor from cos(angle between -l and the axis); see `spot_factor`."""
+    cos_cut, cos_outer, inv_width, soft, no_cone = _spot_constants(cutoff, softness)
+    hard = (cos_angle >= cos_cut).astype(cos_angle.dtype)
+    t = jnp.clip((cos_angle - cos_outer) * inv_width, 0.0, 1.0)
+    edge = jnp.where(soft, t * t * (3.0 - 2.0 * t), hard)
     factor = edge * safe_pow(jnp.maximum(cos_angle, 0.0), exponent)
-    return jnp.where(cutoff == 180.0, 1.0, factor)
+    return jnp.where(no_cone, 1.0, factor)
 
 
 def spot_factor(l: Float[ArrayLike, "*batch 3"], direction: Float[ArrayLike, "*batch 3"],
