@@ -76,7 +76,8 @@ def make_target(width: int = 128, height: int = 128, *, seed: int = 0, shading: 
         raise RuntimeError(reason)
     rng = np.random.default_rng(seed)
     material = ds.Material(
-        ambient=np.round(rng.uniform(0.1, 0.4, 3), 3), diffuse=np.round(rng.uniform(0.2, 0.9, 3), 3),
+        ambient=np.round(rng.uniform(0.1, 0.4, 3), 3),
+        diffuse=np.round(rng.uniform(0.2, 0.9, 3), 3),
         specular=np.round(rng.uniform(0.2, 0.8, 3), 3), emission=0.0,
         shininess=float(np.round(rng.uniform(8.0, 96.0), 2)))
     v, n, f, mv, proj = _scene_geometry(width, height, snap)
@@ -199,8 +200,9 @@ def main(argv=None) -> int:
     _atomic_write(out / "params.json", lambda p: Path(p).write_text(json.dumps(
         summary["params"], indent=1)))
     _atomic_write(Path("results") / f"{NAME}.json", lambda p: Path(p).write_text(text))
+    mismatch = summary["diffshade_reproduction"]["coverage_mismatch_fraction"]
     print(f"target {image.shape} -> {out}/target.npy, .png; diffshade.render reproduces it to "
-          f"{max_err:.2e} (coverage mismatch {summary['diffshade_reproduction']['coverage_mismatch_fraction']:.2%})")
+          f"{max_err:.2e} (coverage mismatch {mismatch:.2%})")
     return 0
 
 

@@ -85,7 +85,10 @@ def look_at(eye, center, up) -> np.ndarray:
 
 
 def uv_sphere(n_lat: int = 16, n_lon: int = 32, radius: float = 1.0):
-    """A closed UV sphere: (vertices (n, 3), exact unit normals (n, 3), CCW-outward faces (m, 3))."""
+    """A closed UV sphere (y the polar axis).
+
+    Returns (vertices (n, 3), exact unit normals (n, 3), faces (m, 3) counter-clockwise outside).
+    """
     theta = np.linspace(0.0, np.pi, n_lat + 1)[1:-1]  # polar angle, poles added separately
     phi = np.linspace(0.0, 2 * np.pi, n_lon, endpoint=False)
     t, p = np.meshgrid(theta, phi, indexing="ij")
@@ -106,7 +109,10 @@ def uv_sphere(n_lat: int = 16, n_lon: int = 32, radius: float = 1.0):
 
 
 def ground_grid(n: int = 12, size: float = 4.0, y: float = -1.2):
-    """A flat n x n grid of quads at height y facing +y: (vertices, normals, faces CCW from above)."""
+    """A flat n x n grid of quads at height y facing +y.
+
+    Returns (vertices, normals, faces), faces counter-clockwise seen from above.
+    """
     s = np.linspace(-size / 2, size / 2, n + 1)
     x, z = np.meshgrid(s, s, indexing="ij")
     verts = np.stack([x.ravel(), np.full(x.size, y), z.ravel()], -1)

@@ -351,16 +351,16 @@ def _well_conditioned(points, normals, lights, mat, local_viewer):
     ok = np.ones(len(points), bool)
     for light in lights:
         if isinstance(light, ds.DirectionalLight):
-            l = np.broadcast_to(_unit(light.direction), points.shape)
+            to_l = np.broadcast_to(_unit(light.direction), points.shape)
         else:
             d = np.asarray(light.position) - points
-            l = d / np.linalg.norm(d, axis=-1, keepdims=True)
-        ok &= np.abs(np.sum(n * l, -1)) > 1e-4
+            to_l = d / np.linalg.norm(d, axis=-1, keepdims=True)
+        ok &= np.abs(np.sum(n * to_l, -1)) > 1e-4
         if float(mat.shininess) == 0.0:
-            hv = l + v
+            hv = to_l + v
             ok &= np.abs(np.sum(n * hv, -1)) > 1e-4 * np.linalg.norm(hv, axis=-1)
         if isinstance(light, ds.SpotLight) and float(light.cutoff) != 180.0:
-            cos_angle = -np.sum(l * _unit(light.direction), -1)
+            cos_angle = -np.sum(to_l * _unit(light.direction), -1)
             ok &= np.abs(cos_angle - np.cos(np.radians(float(light.cutoff)))) > 1e-5
     return ok
 
@@ -427,11 +427,11 @@ def _phong_base_away_from_zero(points, normals, lights, mat, local_viewer):
     ok = np.ones(len(points), bool)
     for light in lights:
         if isinstance(light, ds.DirectionalLight):
-            l = np.broadcast_to(_unit(light.direction), points.shape)
+            to_l = np.broadcast_to(_unit(light.direction), points.shape)
         else:
             d = np.asarray(light.position) - points
-            l = d / np.linalg.norm(d, axis=-1, keepdims=True)
-        r = 2 * np.sum(n * l, -1, keepdims=True) * n - l
+            to_l = d / np.linalg.norm(d, axis=-1, keepdims=True)
+        r = 2 * np.sum(n * to_l, -1, keepdims=True) * n - to_l
         ok &= np.abs(np.sum(v * r, -1)) > 1e-4
     return ok
 

@@ -28,7 +28,8 @@ face culling, depth test `GL_LESS`, pixel centres at half-integers. Returned ima
 Contexts are created lazily, once per process, and made current only for the duration of each call
 (the previous EGL context is restored), so the two profiles and any other moderngl context coexist
 in one process. `EGL_PLATFORM=surfaceless` and `PYOPENGL_PLATFORM=egl` are set (if unset) when
-this module is imported; if PyOpenGL was already imported for another platform, the fixed-function
+this module is imported (with `LIBGL_ALWAYS_SOFTWARE=1` and glvnd restricted to Mesa, so that a GPU
+is never picked); if PyOpenGL was already imported for another platform, the fixed-function
 calls run in a subprocess instead (arrays passed through a temporary .npz file).
 """
 
@@ -48,6 +49,11 @@ import numpy as np
 # Must happen before PyOpenGL and libEGL are loaded. setdefault: never override a user's choice.
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+# The reference is llvmpipe even on a machine with a GPU: only Mesa's EGL vendor, software only.
+os.environ.setdefault("LIBGL_ALWAYS_SOFTWARE", "1")
+_MESA_EGL_VENDOR = "/usr/share/glvnd/egl_vendor.d/50_mesa.json"
+if os.path.exists(_MESA_EGL_VENDOR):
+    os.environ.setdefault("__EGL_VENDOR_LIBRARY_FILENAMES", _MESA_EGL_VENDOR)
 
 __all__ = [
     "MAX_LIGHTS",
@@ -83,7 +89,8 @@ def _light_records(lights, model_view=None) -> list[dict]:
     if isinstance(lights, Light):
         lights = [lights]
     if not isinstance(lights, Sequence) or isinstance(lights, str):
-        raise TypeError(f"`lights` must be a light or a list of lights, got {type(lights).__name__}")
+        raise TypeError(
+            f"`lights` must be a light or a list of lights, got {type(lights).__name__}")
     records = []
     for i, light in enumerate(lights):
         if not isinstance(light, (PointLight, DirectionalLight, SpotLight)):
@@ -152,7 +159,8 @@ def _material_record(material) -> dict:
     for name in ("ambient", "diffuse", "specular", "emission"):
         v = np.asarray(getattr(material, name), dtype=np.float64)
         if v.shape != (3,):
-            raise ValueError(f"`material.{name}` must have shape (3,) here (no batch), got {v.shape}")
+            raise ValueError(
+                f"`material.{name}` must have shape (3,) here (no batch), got {v.shape}")
         rec[name] = v
     for name in ("shininess", "alpha"):
         v = np.asarray(getattr(material, name), dtype=np.float64)
@@ -229,7 +237,8 @@ def _check_fixed_function_ranges(lights, mat):
     # Outside [0, 128] glMaterial/glLight raise GL_INVALID_VALUE and keep the old value.
     if not 0.0 <= mat["shininess"] <= _GL_SPECULAR_MAX:
         raise ValueError(
-            f"`material.shininess` must be in [0, 128] for fixed-function GL, got {mat['shininess']}"
+            "`material.shininess` must be in [0, 128] for fixed-function GL, got "
+            f"{mat['shininess']}"
         )
     for i, rec in enumerate(lights):
         if not 0.0 <= rec["exponent"] <= _GL_SPECULAR_MAX:
