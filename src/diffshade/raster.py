@@ -4,7 +4,8 @@ Pipeline (OpenGL conventions, see `diffshade.transforms`):
 
 1. Vertices go to clip space, c = projection @ model_view @ (p, 1), then to window coordinates
    (x_w, y_w, z_w) by the w divide and the viewport (0, 0, width, height), depth range [0, 1].
-   Window x and y are snapped to 1/256 pixel (8 sub-pixel bits, as GL implementations do).
+   For coverage, window x and y are snapped to 1/256 pixel (8 sub-pixel bits, as GL
+   implementations do); barycentrics are computed from the unsnapped positions.
 2. Clipping rule. Triangles with a vertex at w <= 0 (at or behind the eye plane) are DISCARDED as
    a whole (GL would clip them and draw the part in front of the eye). For all other triangles,
    fragments with window depth outside [0, 1] are dropped: for w > 0 this is exactly GL's clipping
@@ -97,15 +98,17 @@ def _window(vertices, mvp, width, height):
     zw = (clip[:, 2] * inv_w + 1.0) * 0.5
     # Keep snapped coordinates well inside float range; far-off vertices only widen boxes.
     lim = 16.0 * max(width, height) + 1e4
-    xs = jnp.round(jnp.clip(xw, -lim, lim) * _SNAP) / _SNAP
-    ys = jnp.round(jnp.clip(yw, -lim, lim) * _SNAP) / _SNAP
-    return xs, ys, zw, w
+    xw, yw = jnp.clip(xw, -lim, lim), jnp.clip(yw, -lim, lim)
+    xs = jnp.round(xw * _SNAP) / _SNAP
+    ys = jnp.round(yw * _SNAP) / _SNAP
+    return xs, ys, zw, w, xw, yw
 
 
 def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
     """Per-triangle data: edges, depths, boxes and chunk counts (all (m, ...))."""
-    xs, ys, zw, w = _window(vertices, mvp, width, height)
+    xs, ys, zw, w, xr, yr = _window(vertices, mvp, width, height)
     x, y, z, ww = xs[faces], ys[faces], zw[faces], w[faces]          # (m, 3)
+    xr, yr = xr[faces], yr[faces]
     area2 = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
     front = area2 > 0
     orient = jnp.where(front, 1.0, -1.0).astype(x.dtype)
@@ -150,8 +153,10 @@ def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
     # One packed table per stage: a single row gather is much cheaper than many column gathers.
     edge = jnp.stack(sum(cols.values(), []) + [z[:, 0], z[:, 1], z[:, 2], inv_area], axis=1)
     boxes = jnp.stack([x_lo, y_lo, x_hi, y_hi, nx], axis=1)
-    resolve = jnp.stack([x[:, 0], x[:, 1], x[:, 2], y[:, 0], y[:, 1], y[:, 2], ww[:, 0], ww[:, 1],
-                         ww[:, 2], orient, front.astype(x.dtype)], axis=1)
+    # Interpolation uses the unsnapped positions: exact barycentrics of the true geometry.
+    resolve = jnp.stack([xr[:, 0], xr[:, 1], xr[:, 2], yr[:, 0], yr[:, 1], yr[:, 2], ww[:, 0],
+                         ww[:, 1], ww[:, 2], front.astype(x.dtype), z[:, 0], z[:, 1], z[:, 2]],
+                        axis=1)
     return dict(count=count, edge=edge, boxes=boxes, resolve=resolve)
 
 
@@ -222,8 +227,12 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     lam = []
     for k in range(3):
         a, b = (k + 1) % 3, (k + 2) % 3
-        lam.append(((r[:, b] - r[:, a]) * (qy - r[:, 3 + a])
-                    - (r[:, 3 + b] - r[:, 3 + a]) * (qx - r[:, a])) * r[:, 9])
+        # the orientation's sign cancels in the normalization below
+        lam.append((r[:, b] - r[:, a]) * (qy - r[:, 3 + a])
+                   - (r[:, 3 + b] - r[:, 3 + a]) * (qx - r[:, a]))
+    lsum = lam[0] + lam[1] + lam[2]
+    lsum = jnp.where(hit & (lsum != 0), lsum, 1.0)
+    depth = (lam[0] * r[:, 10] + lam[1] * r[:, 11] + lam[2] * r[:, 12]) / lsum
     pw = [lam[k] / jnp.where(hit, r[:, 6 + k], 1.0) for k in range(3)]
     psum = pw[0] + pw[1] + pw[2]
     inv = jnp.where(hit & (psum != 0), 1.0 / jnp.where(psum != 0, psum, 1.0), 0.0)
@@ -231,8 +240,8 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     return Fragments(
         triangle_id=jnp.where(hit, ids, -1).reshape(height, width),
         barycentric=bary.reshape(height, width, 3),
-        depth=jnp.where(hit, zbuf, 1.0).reshape(height, width),
-        front_facing=(hit & (r[:, 10] > 0)).reshape(height, width),
+        depth=jnp.where(hit, jnp.clip(depth, 0.0, 1.0), 1.0).reshape(height, width),
+        front_facing=(hit & (r[:, 9] > 0)).reshape(height, width),
         n_chunks=total.astype(jnp.int32),
     )
 
