@@ -29,6 +29,18 @@ QUAD_F = np.array([[0, 1, 2], [0, 2, 3]])
 ORTHO = glr.ortho(-1, 1, -1, 1, 0.5, 10.0)
 EYE4 = np.eye(4)
 
+
+def _r32(x):
+    """Round to float32 and back: GL sees float32 inputs, so give ds.shade the same numbers."""
+    return np.asarray(x, dtype=np.float32).astype(np.float64)
+
+
+_POINTS_RNG = np.random.default_rng(5)
+_PTS = _r32(np.stack([_POINTS_RNG.uniform(-2, 2, 128), _POINTS_RNG.uniform(-2, 2, 128),
+                      _POINTS_RNG.uniform(-6, -1, 128)], -1))
+_NRM = _r32(_POINTS_RNG.normal(size=(128, 3)))
+
+
 RENDERERS = [
     ("glsl", "gouraud"), ("glsl", "phong"), ("glsl", "flat"),
     ("fixed", "gouraud"), ("fixed", "flat"),
@@ -208,6 +220,33 @@ def test_glsl_and_fixed_function_agree_on_a_sphere():
     np.testing.assert_allclose(a[ca], b[cb], atol=1e-5)
 
 
+def test_world_space_lights_and_batched_lights():
+    # Reference: glLight's own transform of world-space lights by the current model-view matrix
+    # (fixed function) for the GLSL path's CPU transform; and a batch of two lights must light
+    # exactly as the two lights given separately.
+    v, n, f = glr.uv_sphere(10, 20)
+    mv = glr.look_at((1.0, 1.5, 3.0), (0, 0, 0), (0, 1, 0))
+    proj = glr.perspective(45.0, 1.0, 0.5, 20.0)
+    spot = ds.SpotLight(position=(0.5, 2.5, 1.0), direction=(-0.3, -1.0, -0.4), cutoff=40.0,
+                        exponent=4.0, diffuse=0.7, specular=0.5, attenuation=(1.0, 0.1, 0.0))
+    sun = ds.DirectionalLight(direction=(1.0, 0.5, 0.2), diffuse=0.4, specular=0.3)
+    mat = ds.Material(specular=0.4, shininess=10.0)
+    kw = dict(lights_in="world", return_coverage=True)
+    a, ca = glr.render_glsl(v, n, f, [spot, sun], mat, mv, proj, 64, 64, **kw)
+    b, cb = glr.render_fixed_function(v, n, f, [spot, sun], mat, mv, proj, 64, 64, **kw)
+    assert ca.sum() > 500 and (ca == cb).all()
+    np.testing.assert_allclose(a[ca], b[cb], atol=1e-5)
+    pts, nrm = _PTS[:32], _NRM[:32]
+    pair = ds.PointLight(position=[(1.0, 2.0, 0.0), (-1.0, 0.5, -2.0)], diffuse=[[0.5], [0.25]],
+                         specular=0.5, attenuation=(1.0, 0.2, 0.0))
+    single = [ds.PointLight(position=(1.0, 2.0, 0.0), diffuse=0.5, specular=0.5,
+                            attenuation=(1.0, 0.2, 0.0)),
+              ds.PointLight(position=(-1.0, 0.5, -2.0), diffuse=0.25, specular=0.5,
+                            attenuation=(1.0, 0.2, 0.0))]
+    for fn in (glr.shade_glsl, glr.shade_fixed_function):
+        np.testing.assert_array_equal(fn(pts, nrm, pair, mat), fn(pts, nrm, single, mat))
+
+
 def test_fixed_function_subprocess_fallback_matches(monkeypatch):
     # The fallback used when PyOpenGL is bound to another platform gives the same image.
     light = ds.PointLight(position=(0.3, 0.2, 0.0), diffuse=0.8, specular=0.5)
@@ -274,11 +313,6 @@ def test_bad_inputs_raise_clear_errors():
 # diffshade.shade against Mesa's fixed-function lighting, vertex by vertex (GL_POINTS)
 
 SHININESS = [0.0, 1.0, 5.0, 20.0, 64.0, 128.0]
-
-
-def _r32(x):
-    """Round to float32 and back: GL sees float32 inputs, so give ds.shade the same numbers."""
-    return np.asarray(x, dtype=np.float32).astype(np.float64)
 
 
 def _attenuated(light):
@@ -462,12 +496,6 @@ def test_mesa_shininess_zero_quirk():
                                1.0, atol=1e-5)
     np.testing.assert_allclose(np.asarray(ds.shade(points, normals, att, mat, global_ambient=0.0)
                                           )[:, 0], 1.0, atol=1e-5)
-
-
-_POINTS_RNG = np.random.default_rng(5)
-_PTS = _r32(np.stack([_POINTS_RNG.uniform(-2, 2, 128), _POINTS_RNG.uniform(-2, 2, 128),
-                      _POINTS_RNG.uniform(-6, -1, 128)], -1))
-_NRM = _r32(_POINTS_RNG.normal(size=(128, 3)))
 
 
 @settings(max_examples=25)
