@@ -1,4 +1,4 @@
-"""Marching-cubes case table, constructed at import time (about 10 ms).
+"""Marching-cubes case table, constructed at import time (0.03-0.1 s on the CPU).
 
 The table is not typed in: it is derived from the geometry of the unit cube.
 
@@ -26,8 +26,15 @@ Construction, for every ``(case, face word)`` pair:
    joins the next end when the positive corners are connected, the previous end otherwise;
 2. each crossed cube edge belongs to two faces, where it is once a start and once an end, so
    the segments chain into closed loops;
-3. each loop of ``k`` edge points is triangulated as a fan (``k - 2`` triangles), wound so that the
-   right-hand normal of ``(p0, p1, p2)`` in index coordinates points to the positive side.
+3. each loop of ``k`` edge points is triangulated into ``k - 2`` triangles by the split of
+   least total diagonal length (between edge midpoints) among those with no diagonal joining two
+   points of one cube face: such a chord would lie in the face, where the neighbouring cell may
+   use the same chord, and the grid edge would then belong to four triangles. The few loops that
+   cannot avoid one (8-, 9- and 12-point loops in cells with several ambiguous faces: 632 of
+   the 16384 rows) become a fan of ``k`` triangles around a centre vertex (edge id 12), the mean
+   of the loop's crossing points (``CENTER_MASK`` lists them);
+4. triangles are wound so that the right-hand normal of ``(p0, p1, p2)`` in index coordinates
+   points to the positive side.
 
 Hence every cell's triangles form a surface whose boundary lies on the cube faces and is exactly
 the union of the faces' marching-squares segments; neighbours compute the same segments on a
@@ -37,6 +44,8 @@ are not resolved, so such cells never contain a tunnel.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -156,6 +165,17 @@ def _cofacial(e0: int, e1: int) -> bool:
     return bool(_EDGE_FACES[e0] & _EDGE_FACES[e1])
 
 
+_MID = CORNER_OFFSETS[EDGE_CORNERS].mean(1)  # (12, 3) edge midpoints
+# cost of a diagonal between two edge points: its length, plus 1000 for a chord in a cube face
+_CHORD_COST = [[float(np.linalg.norm(_MID[a] - _MID[b])) + (1000.0 if _cofacial(a, b) else 0.0)
+                for b in range(N_EDGES)] for a in range(N_EDGES)]
+
+
+@functools.lru_cache(maxsize=None)
+def _triangulate_cached(loop: tuple[int, ...]) -> tuple[tuple[int, int, int], ...]:
+    return tuple(_triangulate(list(loop)))
+
+
 def _triangulate(loop: list[int]) -> list[tuple[int, int, int]]:
     """Triangulate a loop of crossed edges (a polygon with ``k`` corners) into ``k - 2`` triangles.
 
@@ -167,13 +187,11 @@ def _triangulate(loop: list[int]) -> list[tuple[int, int, int]]:
     k = len(loop)
     if k == 3:
         return [tuple(loop)]
-    mid = CORNER_OFFSETS[EDGE_CORNERS[loop]].mean(1)
 
     def cost(i: int, j: int) -> float:
         if (j - i) % k in (1, k - 1):
             return 0.0
-        bad = 1000.0 if _cofacial(loop[i], loop[j]) else 0.0
-        return bad + float(np.linalg.norm(mid[i] - mid[j]))
+        return _CHORD_COST[loop[i]][loop[j]]
 
     best: dict[tuple[int, int], tuple[float, int]] = {}
     for span in range(2, k):
@@ -224,7 +242,7 @@ def cell_triangles(case: int, word: int) -> tuple[list[tuple[int, int, int]], in
     tris = []
     center_mask = 0
     for loop in cell_loops(case, word):
-        lt = _triangulate(loop)
+        lt = list(_triangulate_cached(tuple(loop)))
         if _chord_count(loop, lt):
             assert center_mask == 0  # at most one such loop per cell
             center_mask = sum(1 << e for e in loop)
@@ -246,26 +264,27 @@ def build_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ntri: (16384,) int8 triangle count; center_mask: (16384,) int16 edges averaged into the
     centre vertex (0 when the row has none).
     """
-    per_key: dict[tuple[int, int], tuple] = {}
-    rows = []
+    amb_mask = np.zeros(256, dtype=np.int64)
+    uid = np.full((256, 64), -1, dtype=np.int64)
+    uniq = []
     for case in range(256):
-        amb = [f for f in range(N_FACES) if face_ambiguous(case, f)]
+        amb_mask[case] = sum(1 << f for f in range(N_FACES) if face_ambiguous(case, f))
         for word in range(64):
-            rel = sum(((word >> f) & 1) << f for f in amb)
-            key = (case, rel)
-            if key not in per_key:
-                per_key[key] = cell_triangles(case, rel)
-            rows.append(per_key[key])
-    max_tris = max(len(r[0]) for r in rows)
-    tris = np.full((256 * 64, max_tris, 3), -1, dtype=np.int8)
-    ntri = np.zeros(256 * 64, dtype=np.int8)
-    center = np.zeros(256 * 64, dtype=np.int16)
-    for i, (r, cm) in enumerate(rows):
-        ntri[i] = len(r)
-        center[i] = cm
+            if word & ~amb_mask[case]:
+                continue  # only the ambiguous faces' bits matter
+            uid[case, word] = len(uniq)
+            uniq.append(cell_triangles(case, word))
+    max_tris = max(len(r[0]) for r in uniq)
+    u_tris = np.full((len(uniq), max_tris, 3), -1, dtype=np.int8)
+    u_ntri = np.array([len(r[0]) for r in uniq], dtype=np.int8)
+    u_center = np.array([r[1] for r in uniq], dtype=np.int16)
+    for i, (r, _) in enumerate(uniq):
         if r:
-            tris[i, : len(r)] = r
-    return tris, ntri, center
+            u_tris[i, : len(r)] = r
+    case = np.arange(256 * 64) >> 6
+    word = np.arange(256 * 64) & 63
+    row_uid = uid[case, word & amb_mask[case]]
+    return u_tris[row_uid], u_ntri[row_uid], u_center[row_uid]
 
 
 TRIS, NTRI, CENTER_MASK = build_table()

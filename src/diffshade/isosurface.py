@@ -19,7 +19,9 @@ The table (16384 rows = 256 sign cases x 64 face words) is *constructed* at impo
 cube's geometry, not typed in: on each face the marching-squares segments are formed with the
 positive side on their left seen from outside, they chain into closed loops (each crossed edge
 belongs to two faces, and is a segment start on one and an end on the other), and each loop is
-triangulated as a fan. ``tests/test_isosurface.py`` checks every row: interior triangle edges are
+triangulated without chords lying in a cube face (a few loops around several ambiguous faces need
+an extra vertex at the mean of the loop's points, like Lewiner's "vertex 12"; such a vertex is
+appended after the edge vertices). ``tests/test_isosurface.py`` checks every row: interior triangle edges are
 shared by exactly two triangles with opposite orientations, and the boundary edges are exactly the
 faces' segments, so neighbouring cells stitch without cracks.
 
@@ -305,8 +307,10 @@ def marching_cubes(
             towards higher values, in index order (i0, i1, i2); "ascent": the reverse winding.
 
     Returns:
-        verts: (V, 3) float, ``(i0, i1, i2) * spacing`` of each vertex; every vertex lies on a
-            crossed grid edge and is shared by all triangles that use that edge.
+        verts: (V, 3) float, ``(i0, i1, i2) * spacing`` of each vertex. Vertices on crossed
+            grid edges come first, ordered by (grid point, axis), each shared by all the
+            triangles that use its edge (no duplicates); then the rare centre vertices (mean of
+            a loop's crossing points, see the module docstring), one per cell that needs one.
         faces: (F, 3) int64 indices into ``verts``.
         normals: (V, 3) float unit vectors ``-grad f / |grad f|`` in physical coordinates.
         values: (V,) float, ``|df/di0| + |df/di1| + |df/di2|`` (index units) at each vertex.
