@@ -156,6 +156,22 @@ def _build_table() -> np.ndarray:
 
 
 _TABLE = _build_table()
+
+def _pack_table(tbl: np.ndarray) -> np.ndarray:
+    """int32 words [half, joined, slot, end] holding edge + 1 in 3 bits per case: cases 0-9
+    in half 0, cases 10-15 in half 1 (30 bits at most, fits without x64)."""
+    words = np.zeros((2, 2, 2, 2), np.int64)
+    for case in range(16):
+        half, pos = divmod(case, 10)
+        for j in range(2):
+            for sl in range(2):
+                for k in range(2):
+                    words[half, j, sl, k] |= int(tbl[case, j, sl, k] + 1) << (3 * pos)
+    assert words.max() < 2**31
+    return words.astype(np.int32)
+
+
+_PACKED = _pack_table(_TABLE)
 _FIRST = np.array([0, 2, 0, 1])  # corner (ul ur ll lr = 0 1 2 3) where each edge T B L R starts
 _SECOND = np.array([1, 3, 2, 3])  # ... and ends; t runs from the first to the second corner
 
@@ -284,7 +300,9 @@ def _ms_single(f, level, mask, interpolation, saddle, tie_above):
         # q != p on a crossed edge, but q - p may flush to 0 (denormals): then t is moot
         use = (up != uq) & (den != 0)
         t = _fraction(jnp.where(use, level - p, 0.5), jnp.where(use, den, 1.0))
-        return jnp.clip(jnp.where(use, t, 0.5), 0.0, 1.0).astype(dt)
+        # no clip needed: |level - p| <= |q - p| on a crossed edge, and IEEE rounding is
+        # monotonic, so t is in [0, 1] (a clip would halve the gradient at t = 0 or 1)
+        return jnp.where(use, t, 0.5).astype(dt)
 
     rr = jnp.arange(H - 1, dtype=dt)[:, None] * jnp.ones((1, W - 1), dt)
     cc = jnp.arange(W - 1, dtype=dt)[None, :] * jnp.ones((H - 1, 1), dt)
@@ -313,8 +331,16 @@ def _ms_single(f, level, mask, interpolation, saddle, tie_above):
         else:
             joined_high = jnp.where(den > 0, num > 0, num < 0)
 
-    tbl = jnp.asarray(_TABLE, dtype=jnp.int32)
-    e = tbl[case, joined_high.astype(jnp.int32)]  # (H-1, W-1, 2 slots, 2 ends)
+    # table lookup by shifts of packed int32 constants (elementwise; XLA's CPU gather is slow)
+    low_half = case < 10
+    shift = 3 * jnp.where(low_half, case, case - 10)
+
+    def edge_of(slot, k):
+        w = [[int(_PACKED[h, j, slot, k]) for j in range(2)] for h in range(2)]
+        word = jnp.where(low_half, jnp.where(joined_high, w[0][1], w[0][0]),
+                         jnp.where(joined_high, w[1][1], w[1][0])).astype(jnp.int32)
+        return ((word >> shift) & 7) - 1  # -1: empty slot
+
     centre_r, centre_c = rr + 0.5, cc + 0.5
 
     def pick(edge):  # edge: (H-1, W-1) int -> (H-1, W-1, 2) point, centre if -1
@@ -326,9 +352,10 @@ def _ms_single(f, level, mask, interpolation, saddle, tie_above):
             col = jnp.where(sel, pts[k][1], col)
         return jnp.stack([r, col], axis=-1)
 
-    start = jnp.stack([pick(e[:, :, s, 0]) for s in range(2)], axis=2)
-    end = jnp.stack([pick(e[:, :, s, 1]) for s in range(2)], axis=2)
-    valid = (e[:, :, :, 0] >= 0) & cell_ok[:, :, None]
+    e_from = [edge_of(sl, 0) for sl in range(2)]
+    start = jnp.stack([pick(e_from[sl]) for sl in range(2)], axis=2)
+    end = jnp.stack([pick(edge_of(sl, 1)) for sl in range(2)], axis=2)
+    valid = jnp.stack([e_from[sl] >= 0 for sl in range(2)], axis=2) & cell_ok[:, :, None]
     case = jnp.where(cell_ok, case, -1)
     return Segments(start=start, end=end, valid=valid, case=case)
 
@@ -670,21 +697,24 @@ def _stitch_sequential(pf, pt, nf, nt):
 def _stitch(pf, pt, nf, nt):
     """Joins oriented segments (scan order) into polylines.
 
-    Returns a list of (m, 2) arrays ordered by their first segment in scan order; a closed
-    polyline starts at the end point of its last segment in scan order and repeats its first
-    point, an open one starts at its free start (the same output as scikit-image's assembly).
+    Returns (polylines, first): a list of (m, 2) arrays ordered by their first segment in
+    scan order, and the index (into the inputs) of that first segment.  A closed polyline
+    starts at the end point of its last segment in scan order and repeats its first point; an
+    open one starts at its free start (the same output as scikit-image's assembly).
     Components where a point starts or ends several segments (samples equal to the level) are
-    joined greedily in scan order, as scikit-image does; the rest is vectorized.
+    joined greedily in scan order, as scikit-image does; the rest is vectorized.  Segments of
+    different levels can be joined in one call when their node ids are disjoint.
     """
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
 
-    keep = nf != nt  # zero-length segments at a sample equal to the level
-    if not keep.all():
+    empty = ([], np.zeros(0, np.int64))
+    keep = np.flatnonzero(nf != nt)  # drop zero-length segments (a sample at the level)
+    if keep.size < nf.size:
         pf, pt, nf, nt = pf[keep], pt[keep], nf[keep], nt[keep]
     n = nf.size
     if n == 0:
-        return []
+        return empty
     of = np.argsort(nf)
     sf = nf[of]
     ot = np.argsort(nt)
@@ -692,7 +722,8 @@ def _stitch(pf, pt, nf, nt):
     dup_f = sf[1:] == sf[:-1]
     dup_t = st[1:] == st[:-1]
     if not (dup_f.any() or dup_t.any()):
-        return _stitch_manifold(pf, pt, nf, nt, of, sf, ot, st)[0]
+        lines, first = _stitch_manifold(pf, pt, nf, nt, of, sf, ot, st)
+        return lines, keep[first]
     # non-manifold nodes: separate the components (segments linked by shared points) that
     # touch one, join those greedily, the rest vectorized; then merge by first segment
     bad_nodes = np.union1d(sf[1:][dup_f], st[1:][dup_t])
@@ -716,8 +747,9 @@ def _stitch(pf, pt, nf, nt):
     else:
         lines_g, first_g = [], np.zeros(0, np.int64)
     lines = lines_g + lines_b
-    order = np.argsort(np.concatenate([first_g, first_b]), kind="stable")
-    return [lines[k] for k in order]
+    first = np.concatenate([first_g, first_b])
+    order = np.argsort(first, kind="stable")
+    return [lines[k] for k in order], keep[first[order]]
 
 
 def _stitch_manifold(pf, pt, nf, nt, of, sf, ot, st):
@@ -822,18 +854,23 @@ def find_contours_multi(
     # one level: a dense comparison; several: tile min/max once, then only candidate tiles
     ranges = _tile_ranges(f, T) if lv.size > 1 else None
     flat = f.reshape(-1)
-    out = []
-    for level in lv:
+    n_nodes = H * (W - 1) + (H - 1) * W + H * W  # node ids per level (edges, then samples)
+    parts = []
+    for i, level in enumerate(lv):
         ids = _active_cells(f, float(level), tie_above, T, ranges)
         if ids.size == 0:
-            out.append([])
             continue
         pf, pt, nf, nt = _cell_segments(f, flat, mflat, ids, float(level), interpolation,
                                         saddle, tie_above)
-        lines = _stitch(pf, pt, nf, nt)
-        if positive_orientation == "high":
-            lines = [ln[::-1] for ln in lines]
-        out.append(lines)
+        parts.append((i, pf, pt, nf + i * n_nodes, nt + i * n_nodes))
+    out = [[] for _ in lv]
+    if not parts:
+        return out
+    # all levels joined in one vectorized pass: node ids are disjoint between levels
+    seg_level = np.concatenate([np.full(p[1].shape[0], p[0]) for p in parts])
+    lines, first = _stitch(*(np.concatenate([p[k] for p in parts]) for k in range(1, 5)))
+    for ln, lev in zip(lines, seg_level[first], strict=True):
+        out[lev].append(ln[::-1] if positive_orientation == "high" else ln)
     return out
 
 
