@@ -243,12 +243,12 @@ def test_clipping_rules_near_plane_and_behind_the_eye():
     assert np.asarray(frags.depth)[cov].min() >= 0.0
 
 
-def test_capacity_rerun_and_traced_capacity_error():
+def test_capacity_too_small_and_traced_capacity_error():
     mesh = icosphere(1)
     kw = dict(model_view=T.translate((0, 0, -3)), projection=T.perspective(45, 1, 0.5, 10),
               width=40, height=40)
     ref = rasterize(mesh, chunk=4, **kw)
-    # too small: re-run on the host (with the capacity `ref` used, so no new compilation)
+    # too small for concrete geometry: replaced by the host count (the capacity `ref` used)
     small = rasterize(mesh, capacity=64, chunk=4, **kw)
     assert int(small.n_chunks) > 64
     np.testing.assert_array_equal(small.triangle_id, ref.triangle_id)

@@ -29,11 +29,12 @@ Speed: the cost grows with the number of fragments tested, not pixels x triangle
 triangle's pixel bounding box is cut into chunks of `chunk` x `chunk` pixels; every chunk tests its
 pixels and the depths are resolved by scatter-min into the z-buffer (then a second scatter-min picks
 the smallest triangle index among the nearest fragments). Under jit the number of chunks must be
-static: `capacity` chunk slots. When `rasterize` is called with concrete geometry it counts the
-chunks first and picks the capacity itself (the next power of two, so that recompilations are
-rare); when the geometry is traced (the caller jits over the mesh) `capacity` must be given, and a
-frame that needs more chunks raises an error at run time (`equinox.error_if`): a triangle is never
-silently missing.
+static: `capacity` chunk slots. When `rasterize` is called with concrete geometry (also inside a
+caller's jit that closes over the mesh) it counts the chunks first on the host and picks the
+capacity itself (rounded up to 2^k times 1, 1.25, 1.5 or 1.75, so that recompilations are rare),
+and the chunk size (4, 8 or 16) that tests the fewest pixels. When the geometry is traced (the
+caller jits over the mesh) `capacity` must be given, and a frame that needs more chunks raises an
+error at run time (`equinox.error_if`): a triangle is never silently missing.
 
 Rasterization is not differentiated: coverage is piecewise constant in the geometry. Shading
 (`diffshade.render`) differentiates through the values interpolated at fixed coverage.
@@ -160,11 +161,11 @@ def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
     return dict(count=count, edge=edge, boxes=boxes, resolve=resolve)
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces"))
-def _count(vertices, faces, mvp, *, width, height, cull_backfaces):
-    """Chunk slots needed for each chunk size in _CHUNKS."""
+@functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunks"))
+def _count(vertices, faces, mvp, *, width, height, cull_backfaces, chunks=_CHUNKS):
+    """Chunk slots needed for each chunk size in `chunks`."""
     return jnp.stack([jnp.sum(_setup(vertices, faces, mvp, width, height, cull_backfaces,
-                                     c)["count"]) for c in _CHUNKS])
+                                     c)["count"]) for c in chunks])
 
 
 def _take(table, idx):
@@ -264,14 +265,19 @@ def _prepare(mesh, model_view, projection, width, height):
         raise TypeError(f"`mesh` must be a diffshade Mesh, got {type(mesh).__name__}")
     width = _check_size(width, "width")
     height = _check_size(height, "height")
-    mv = as_float_array(model_view, "model_view")
-    pr = as_float_array(projection, "projection")
-    for name, m in (("model_view", mv), ("projection", pr)):
+    mats = []
+    for name, m in (("model_view", model_view), ("projection", projection)):
+        m = np.asarray(m, dtype=np.float64) if is_concrete(m) else as_float_array(m, name)
         if m.shape != (4, 4):
             raise ValueError(f"`{name}` must be a 4x4 matrix, got shape {tuple(m.shape)}")
+        mats.append(m)
     if mesh.n_faces == 0:
         raise ValueError("`mesh` has no faces")
-    mvp = (pr @ mv).astype(mesh.vertices.dtype)
+    mv, pr = mats
+    if isinstance(mv, np.ndarray) and isinstance(pr, np.ndarray):
+        mvp = np.asarray(pr @ mv, dtype=mesh.vertices.dtype)    # stays concrete under a trace
+    else:
+        mvp = (jnp.asarray(pr) @ jnp.asarray(mv)).astype(mesh.vertices.dtype)
     return mvp, width, height
 
 
@@ -305,10 +311,9 @@ def rasterize(
         cull_backfaces: drop clockwise (back-facing) triangles, as glCullFace(GL_BACK).
         chunk: side in pixels of the square chunks that triangles' boxes are cut into (static).
             None: the size among 4, 8, 16 that tests the fewest pixels (8 when traced).
-        capacity: number of chunk slots (static). None: counted from the (concrete) geometry and
-            rounded up; if a given capacity is too small for concrete geometry the frame is
-            re-run with a larger one. Required when the geometry is traced; exceeding it then
-            raises a runtime error.
+        capacity: number of chunk slots (static). With concrete geometry the slots are always
+            counted first, and a missing or too small capacity is replaced by the count rounded
+            up. Required when the geometry is traced; exceeding it then raises a runtime error.
 
     Returns:
         `Fragments` with (height, width) images, row 0 at the top.
@@ -320,29 +325,24 @@ def rasterize(
         capacity = _check_size(capacity, "capacity")
     verts, faces = mesh.vertices, mesh.faces
     kw = dict(width=width, height=height, cull_backfaces=bool(cull_backfaces))
-    concrete = all(is_concrete(a) for a in (verts, faces, mvp))
-    if not concrete:
-        if capacity is None:
-            raise ValueError(
-                "`capacity` (number of chunk slots) must be given when the mesh or matrices are "
-                "traced (e.g. under jit over the mesh); size it with count_chunks beforehand"
-            )
-        frags = _raster(verts, faces, mvp, chunk=chunk or 8, capacity=capacity, **kw)
-        return eqx.error_if(frags, frags.n_chunks > capacity,
-                            "rasterize: the frame needs more chunk slots than `capacity`; "
-                            "raise `capacity` (see diffshade.raster.count_chunks)")
-    if capacity is None or chunk is None:
-        counts = dict(zip(_CHUNKS, np.asarray(_count(verts, faces, mvp, **kw)).tolist(),
-                          strict=True))
+    if all(is_concrete(a) for a in (verts, faces, mvp)):
+        # Count the chunks on the host (also when called inside someone's jit over other
+        # arguments): the capacity is then always sufficient.
+        chunks = _CHUNKS if chunk is None else (chunk,)
+        with jax.ensure_compile_time_eval():
+            counts = np.asarray(_count(verts, faces, mvp, chunks=chunks, **kw)).tolist()
+        counts = dict(zip(chunks, counts, strict=True))
         if chunk is None:
-            chunk = min(_CHUNKS, key=lambda c: _round_capacity(counts[c]) * c * c)
-        if capacity is None:
-            capacity = _round_capacity(counts.get(chunk, 0)) if chunk in counts else None
-    if capacity is None:   # an explicit chunk size outside _CHUNKS
-        probe = _raster(verts, faces, mvp, chunk=chunk, capacity=64, **kw)
-        capacity = _round_capacity(int(probe.n_chunks))
-    frags = _raster(verts, faces, mvp, chunk=chunk, capacity=capacity, **kw)
-    needed = int(frags.n_chunks)
-    if needed > capacity:   # automatic re-run: never a silently missing triangle
-        frags = _raster(verts, faces, mvp, chunk=chunk, capacity=_round_capacity(needed), **kw)
-    return frags
+            chunk = min(chunks, key=lambda c: _round_capacity(counts[c]) * c * c)
+        need = _round_capacity(counts[chunk])
+        capacity = need if capacity is None or capacity < counts[chunk] else capacity
+        return _raster(verts, faces, mvp, chunk=chunk, capacity=capacity, **kw)
+    if capacity is None:
+        raise ValueError(
+            "`capacity` (number of chunk slots) must be given when the mesh or matrices are "
+            "traced (e.g. under jit over the mesh); size it with count_chunks beforehand"
+        )
+    frags = _raster(verts, faces, mvp, chunk=chunk or 8, capacity=capacity, **kw)
+    return eqx.error_if(frags, frags.n_chunks > capacity,
+                        "rasterize: the frame needs more chunk slots than `capacity`; "
+                        "raise `capacity` (see diffshade.raster.count_chunks)")

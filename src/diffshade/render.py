@@ -18,8 +18,8 @@ Shading modes (`shading=`):
   LAST vertex with that vertex's normal (the provoking vertex).
 * "gouraud": lighting at the vertices (vertex normals), colours interpolated with the
   perspective-correct barycentrics (as GL_SMOOTH).
-* "phong": eye-space positions and normals interpolated per pixel (perspective-correct), normals
-  renormalized, lighting per pixel.
+* "phong": eye-space positions and unit vertex normals interpolated per pixel
+  (perspective-correct), normals renormalized, lighting per pixel.
 
 Vertex normals are `mesh.normals` when given, else area-weighted averages of the face normals.
 `clamp_vertex_colors=True` reproduces the fixed-function pipeline, which clamps each vertex colour
@@ -51,7 +51,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._validate import as_float_array, check_choice, rgb
 from .geometry.mesh import Mesh
-from .geometry.normals import face_normals, vertex_normals
+from .geometry.normals import face_normals, safe_normalize, vertex_normals
 from .lighting import MODELS, shade
 from .lights import DirectionalLight, Light, PointLight, SpotLight
 from .materials import Material
@@ -150,7 +150,7 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
 
     def vertex_normals_eye():
         n = normals if normals is not None else vertex_normals(vertices, faces)
-        return n.astype(dt) @ nm.T
+        return safe_normalize(n.astype(dt) @ nm.T)     # unit before interpolation
 
     if shading == "phong":
         table = jnp.concatenate([pe, vertex_normals_eye()], 1)          # (n, 6)
