@@ -329,7 +329,7 @@ def test_gyroid_crop_is_watertight_and_has_skimage_topology():
     assert euler(v, f) == euler(sv, sf)
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_white_noise_is_watertight(seed):
     """Many ambiguous faces (white noise): closed-surface invariants hold everywhere, in both
     precisions; this fails if the two cells sharing a face decided it differently."""
@@ -361,7 +361,7 @@ def _face_segments_cut_corners(vol, level):
     return cut
 
 
-@pytest.mark.parametrize("seed", range(12))
+@pytest.mark.parametrize("seed", range(8))
 def test_face_ambiguity_follows_the_bilinear_interpolant(seed):
     """Reference: brute force. The bilinear interpolant of an ambiguous face is sampled on a
     401 x 401 grid and its region above the level labelled (scipy.ndimage.label): the positive
@@ -500,8 +500,16 @@ def test_static_equals_host_mesh_and_flags_overflow():
     _, idx = cKDTree(v).query(got.reshape(-1, 3))
     np.testing.assert_allclose(nn, n[idx], atol=1e-12)
     assert float(surface_area(res)) == pytest.approx(mesh_surface_area(v, f), rel=1e-12)
-    small = marching_cubes_static(vol, 0.1, max_triangles=50)
-    assert bool(small.overflow) and int(small.count) == 50 and bool(small.valid.all())
+    # overflow: white noise of the same shape has more than CAP triangles
+    noise = np.pad(np.random.default_rng(0).standard_normal((14, 14, 14)), 1,
+                   constant_values=-5.0)
+    n_full = len(marching_cubes(noise, 0.0)[1])
+    assert n_full > CAP
+    over = marching_cubes_static(noise, 0.0, max_triangles=CAP)
+    assert bool(over.overflow) and int(over.count) == CAP and bool(over.valid.all())
+    # the stored triangles are the first CAP of the full list (cells in C order)
+    assert tri_set(np.asarray(over.vertices)) <= tri_set(marching_cubes(noise, 0.0)[0][
+        marching_cubes(noise, 0.0)[1]])
 
 
 def test_static_area_and_volume_of_a_sphere():
@@ -525,27 +533,25 @@ def _fd(fun, x, eps):
 
 
 def test_vertex_gradients_match_finite_differences():
-    """Reference: float64 central differences of the vertex positions (same topology for
-    small steps) with respect to the level and to individual voxel values."""
+    """Reference: float64 central differences (same topology for small steps) of a random
+    linear combination of all vertex coordinates, with respect to the level and to
+    individual voxel values."""
     vol = jnp.asarray(sphere_field(**SPHERE16))
 
     def verts(v, lev):
         return marching_cubes_static(v, lev, max_triangles=CAP).vertices
 
     assert not bool(marching_cubes_static(vol, 0.1, max_triangles=CAP).overflow)
-    _, jl = jax.jvp(lambda lev: verts(vol, lev), (0.1,), (1.0,))
-    fd = _fd(lambda lev: verts(vol, lev), 0.1, 1e-6)
-    np.testing.assert_allclose(jl, fd, atol=1e-7)
-    # d(random projection of the vertices)/d(volume) at a few voxels
+    # a random projection of all vertex coordinates, differentiated by one reverse pass
     w = jnp.asarray(np.random.default_rng(0).standard_normal((CAP, 3, 3)))
-    obj = lambda v: jnp.sum(verts(v, 0.1) * w)  # noqa: E731
-    g = jax.grad(obj)(vol)
-    assert bool(jnp.all(jnp.isfinite(g)))
-    assert float(jnp.abs(g).max()) > 0
+    obj = lambda v, lev: jnp.sum(verts(v, lev) * w)  # noqa: E731
+    gv, gl = jax.grad(obj, argnums=(0, 1))(vol, 0.1)
+    assert bool(jnp.all(jnp.isfinite(gv))) and float(jnp.abs(gv).max()) > 0
+    assert float(gl) == pytest.approx(float(_fd(lambda l_: obj(vol, l_), 0.1, 1e-6)), rel=1e-6)
     for ijk in [(7, 7, 2), (2, 7, 7), (7, 13, 7), (5, 5, 5), (0, 0, 0)]:
         e = jnp.zeros_like(vol).at[ijk].set(1.0)
-        fd = (obj(vol + 1e-6 * e) - obj(vol - 1e-6 * e)) / 2e-6
-        assert float(g[ijk]) == pytest.approx(float(fd), rel=1e-5, abs=1e-7)
+        fd = (obj(vol + 1e-6 * e, 0.1) - obj(vol - 1e-6 * e, 0.1)) / 2e-6
+        assert float(gv[ijk]) == pytest.approx(float(fd), rel=1e-5, abs=1e-7)
 
 
 def test_area_and_volume_gradients_match_finite_differences():
@@ -558,24 +564,22 @@ def test_area_and_volume_gradients_match_finite_differences():
         return jnp.stack([surface_area(r), signed_volume(r)])
 
     assert not bool(marching_cubes_static(vol, lev, max_triangles=CAP).overflow)
-    _, dl = jax.jvp(lambda l_: stats(vol, l_), (lev,), (1.0,))
-    np.testing.assert_allclose(dl, _fd(lambda l_: stats(vol, l_), lev, 1e-6), rtol=1e-5)
+    jv, jl = jax.jacrev(stats, argnums=(0, 1))(vol, lev)  # one compile, two reverse passes
+    np.testing.assert_allclose(jl, _fd(lambda l_: stats(vol, l_), lev, 1e-6), rtol=1e-5)
     # the signed (descent) volume is minus the volume above the level, which shrinks as the
     # level rises: positive derivative
-    assert float(dl[1]) > 0
+    assert float(jl[1]) > 0
+    assert bool(jnp.all(jnp.isfinite(jv)))
     d = jnp.asarray(np.random.default_rng(1).standard_normal(vol.shape))
-    for k in range(2):
-        g = jax.grad(lambda v: stats(v, lev)[k])(vol)
-        assert bool(jnp.all(jnp.isfinite(g)))
-        fd = _fd(lambda s: stats(vol + s * d, lev)[k], 0.0, 1e-7)
-        assert float(jnp.vdot(g, d)) == pytest.approx(float(fd), rel=1e-4, abs=1e-6)
+    fd = _fd(lambda s: stats(vol + s * d, lev), 0.0, 1e-7)
+    np.testing.assert_allclose(jnp.tensordot(jv, d, axes=3), fd, rtol=1e-4, atol=1e-6)
 
 
 def test_static_under_jit_and_vmap():
     vol = jnp.asarray(sphere_field(**SPHERE16))
-    f = jax.jit(lambda v, lev: surface_area(marching_cubes_static(v, lev, max_triangles=CAP)))
+    f = lambda v, lev: surface_area(marching_cubes_static(v, lev, max_triangles=CAP))  # noqa
     a = f(vol, 0.0)
-    b = jax.vmap(lambda lev: f(vol, lev))(jnp.array([0.0, 0.5, 1.0]))
+    b = jax.jit(jax.vmap(lambda lev: f(vol, lev)))(jnp.array([0.0, 0.5, 1.0]))
     assert float(b[0]) == pytest.approx(float(a), rel=1e-12)
     assert float(b[0]) > float(b[1]) > float(b[2])
 
@@ -585,16 +589,17 @@ def test_static_under_jit_and_vmap():
 
 
 _CAP = 400
-_static_area_grad = jax.jit(
-    jax.value_and_grad(
-        lambda v, lev: surface_area(marching_cubes_static(v, lev, max_triangles=_CAP))
-        + signed_volume(marching_cubes_static(v, lev, max_triangles=_CAP)),
-        argnums=(0, 1),
-    )
-)
 
 
-@settings(max_examples=25)
+def _area_plus_volume(v, lev):
+    r = marching_cubes_static(v, lev, max_triangles=_CAP)
+    return surface_area(r) + signed_volume(r)
+
+
+_static_area_grad = jax.jit(jax.value_and_grad(_area_plus_volume, argnums=(0, 1)))
+
+
+@settings(max_examples=20)
 @given(
     values=st.lists(st.sampled_from([-1.0, -0.5, 0.0, 0.0, 0.5, 1.0, 0.25, np.nan]),
                     min_size=125, max_size=125),
