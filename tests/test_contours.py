@@ -172,6 +172,22 @@ def test_marching_squares_segments_match_skimage(saddle):
     assert directed_segment_set(list(segs.to_numpy())) == directed_segment_set(ref)
 
 
+def test_compact_segments_match_skimage_and_flag_overflow():
+    rng = np.random.default_rng(12)
+    f = smooth_field(rng, (30, 35), 1.5)
+    ref = skimage.measure.find_contours(f, 0.02)
+    n_ref = sum(len(ln) - 1 for ln in ref)  # no sample equals the level: no empty segments
+    fn = jax.jit(lambda x, cap: dc.compact_segments(marching_squares(x, 0.02), cap),
+                 static_argnums=1)
+    c = fn(jnp.asarray(f), n_ref + 7)
+    assert int(c.count) == n_ref and not bool(c.overflow)
+    pairs = np.stack([np.asarray(c.start), np.asarray(c.end)], axis=1)[:n_ref]
+    assert directed_segment_set(list(pairs)) == directed_segment_set(ref)
+    assert not np.asarray(c.start)[n_ref:].any()
+    small = fn(jnp.asarray(f), n_ref - 1)
+    assert bool(small.overflow) and int(small.count) == n_ref - 1
+
+
 def test_find_contours_and_marching_squares_agree_for_all_saddle_rules():
     rng = np.random.default_rng(6)
     f = rng.normal(size=(30, 41))  # white noise: many saddle cells

@@ -157,6 +157,7 @@ def _build_table() -> np.ndarray:
 
 _TABLE = _build_table()
 
+
 def _pack_table(tbl: np.ndarray) -> np.ndarray:
     """int32 words [half, joined, slot, end] holding edge + 1 in 3 bits per case: cases 0-9
     in half 0, cases 10-15 in half 1 (30 bits at most, fits without x64)."""
@@ -441,10 +442,11 @@ def marching_squares(
 class CompactSegments(NamedTuple):
     """Fixed-capacity list of segments from :func:`compact_segments`.
 
-    ``start``/``end``: ``(capacity, 2)`` (row, col), the first ``count`` rows valid in scan
-    order, the rest filled with the first valid segment (or 0); ``count``: number of valid
-    segments kept; ``overflow``: True when more than ``capacity`` segments existed (the extra
-    ones were dropped).
+    * ``start``, ``end``: ``(capacity, 2)`` (row, col); rows ``[0, count)`` hold the valid
+      segments in scan order (cells row-major, then slot), the remaining rows are 0.
+    * ``count``: ``()`` int, number of segments kept (at most ``capacity``).
+    * ``overflow``: ``()`` bool, True when more than ``capacity`` segments existed (the last
+      ones in scan order were dropped).
     """
 
     start: Float[Array, "capacity 2"]
@@ -456,8 +458,9 @@ class CompactSegments(NamedTuple):
 def compact_segments(segments: Segments, capacity: int) -> CompactSegments:
     """Compacts the valid slots of a single-level :class:`Segments` into ``capacity`` rows.
 
-    jit-able (``capacity`` is static).  On the CPU this compaction (``nonzero(size=)``) costs
-    several times the classification itself; prefer masking with ``segments.valid``.
+    jit-able and differentiable (``capacity`` is a static Python int).  The compaction is an
+    O(cells) ``nonzero(size=capacity)`` pass; on the CPU it costs about as much as
+    :func:`marching_squares` itself, so masking with ``segments.valid`` is usually cheaper.
     """
     if segments.valid.ndim != 3:
         raise ValueError(
@@ -469,8 +472,9 @@ def compact_segments(segments: Segments, capacity: int) -> CompactSegments:
     v = segments.valid.reshape(-1)
     (idx,) = jnp.nonzero(v, size=capacity, fill_value=0)
     n = jnp.sum(v)
-    s = segments.start.reshape(-1, 2)[idx]
-    e = segments.end.reshape(-1, 2)[idx]
+    keep = (jnp.arange(capacity) < n)[:, None]
+    s = jnp.where(keep, segments.start.reshape(-1, 2)[idx], 0)
+    e = jnp.where(keep, segments.end.reshape(-1, 2)[idx], 0)
     return CompactSegments(start=s, end=e, count=jnp.minimum(n, capacity),
                            overflow=n > capacity)
 
