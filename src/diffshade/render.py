@@ -23,7 +23,8 @@ Shading modes (`shading=`):
 
 Vertex normals are `mesh.normals` when given, else area-weighted averages of the face normals.
 `clamp_vertex_colors=True` reproduces the fixed-function pipeline, which clamps each vertex colour
-to [0, 1] before interpolation (gouraud; per face/provoking vertex for flat). `two_sided=True`
+to [0, 1] before interpolation (gouraud; per face/provoking vertex for flat; no effect with
+"phong", which has no vertex colours). `two_sided=True`
 lights back faces (clockwise in window space) with the flipped normal and `back_material`.
 
 Output: (height, width, 4) float RGBA, row 0 at the TOP, linear and unclamped (`clamp=True` clips
@@ -156,8 +157,6 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
         table = jnp.concatenate([pe, vertex_normals_eye()], 1)          # (n, 6)
         att = sum(bary[:, k:k + 1] * _take(table, corner[:, k]) for k in range(3))
         colour = lit(att[:, :3], att[:, 3:], front if two_sided else True)
-        if clamp_vertex_colors:
-            colour = jnp.clip(colour, 0.0, 1.0)
     elif shading == "gouraud" or flat_rule == "last_vertex":
         tables = per_element(pe, vertex_normals_eye())
         if shading == "gouraud":
