@@ -153,11 +153,7 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
     print(f"[{NAME}] 1% noise: {noisy['successes']}/{n_starts} successes, median max error "
           f"{noisy['median_max_error_success']}", flush=True)
 
-    # The failures measured here are one local minimum: the two lights swap roles (the directional
-light takes the point light's direction, the point light drifts far away, where its attenuated
-light imitates the weak directional one); LM then crawls towards infinity until max_steps.
-
-Batched multi-start: vmap over solve (target passed as an argument, see the README).
+    # Batched multi-start: vmap over solve (target passed as an argument, see the README).
     batched = {}
     try:
         solver = optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL)
