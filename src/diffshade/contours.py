@@ -80,9 +80,12 @@ scikit-image does not exclude inf).
 Two entry points
 ----------------
 * :func:`marching_squares` (JAX): static output shapes, one slot pair per cell -
-  ``Segments(start, end, valid, case)`` with ``start``/``end`` of shape ``(H-1, W-1, 2, 2)``
-  (cell row, cell col, slot, (row, col)).  jit-, vmap- and grad-able with respect to the field
-  values and the level; many levels at once by passing a 1-D ``level`` array.
+  ``Segments`` with ``start``/``end`` of shape ``(H-1, W-1, 2, 2)`` (cell row, cell col,
+  slot, (row, col)), a ``valid`` mask ``(H-1, W-1, 2)`` and the ``case`` of every cell.
+  jit-, vmap- and grad-able with respect to the field values and the level; many levels at
+  once by passing a 1-D ``level`` array.  (Measured: this dense per-cell layout is cheaper
+  on the CPU than compacting to a fixed capacity, whose ``nonzero(size=)`` pass costs about
+  as much as the whole classification; :func:`compact_segments` offers it anyway.)
 * :func:`find_contours` / :func:`find_contours_multi` (host, NumPy): polylines as in
   scikit-image.  The dense work is a tile min/max pre-pass (shared by all levels), the rest
   only touches the cells a contour passes through; the stitching is vectorized (graph
@@ -199,10 +202,14 @@ class Segments(eqx.Module):
     Shapes, for an ``(H, W)`` field and a scalar level (a 1-D ``level`` of length ``L``
     prepends an ``L`` axis to every field; ``jax.vmap`` prepends its own):
 
-    * ``start``, ``end``: ``Float[Array, "*batch H-1 W-1 2 2"]`` - per cell, per slot, the
-      segment's end points as ``(row, col)`` (row 0 at the top).  Segments run with values
-      below the level on their left on screen (scikit-image's ``positive_orientation="low"``).
-      Empty slots hold the cell centre for both points (finite, zero length, zero gradient).
+    * ``start_row``, ``start_col``, ``end_row``, ``end_col``:
+      ``Float[Array, "*batch H-1 W-1 2"]`` - per cell and slot, the segment's end points in
+      ``(row, col)`` coordinates (row 0 at the top).  Stored as four arrays because XLA on the
+      CPU is several times slower on arrays whose last axis has length 2; the properties
+      ``start`` / ``end`` stack them into ``Float[Array, "*batch H-1 W-1 2 2"]`` (cell row,
+      cell col, slot, (row, col)).  Segments run with values below the level on their left on
+      screen (scikit-image's ``positive_orientation="low"``).  Empty slots hold the cell centre
+      for both points (finite, zero length, zero gradient).
     * ``valid``: ``Bool[Array, "*batch H-1 W-1 2"]`` - which slots hold a segment.  Slot 1 is
       only used by the saddle cases 6 and 9.  A valid segment may have zero length when a
       corner equals the level.
@@ -211,15 +218,28 @@ class Segments(eqx.Module):
       corner.
     """
 
-    start: Float[Array, "*batch rows cols 2 2"]
-    end: Float[Array, "*batch rows cols 2 2"]
+    start_row: Float[Array, "*batch rows cols 2"]
+    start_col: Float[Array, "*batch rows cols 2"]
+    end_row: Float[Array, "*batch rows cols 2"]
+    end_col: Float[Array, "*batch rows cols 2"]
     valid: Bool[Array, "*batch rows cols 2"]
     case: Int[Array, "*batch rows cols"]
 
+    @property
+    def start(self) -> Float[Array, "*batch rows cols 2 2"]:
+        """Segment start points, ``(..., H-1, W-1, 2 slots, 2)`` as (row, col)."""
+        return jnp.stack([self.start_row, self.start_col], axis=-1)
+
+    @property
+    def end(self) -> Float[Array, "*batch rows cols 2 2"]:
+        """Segment end points, ``(..., H-1, W-1, 2 slots, 2)`` as (row, col)."""
+        return jnp.stack([self.end_row, self.end_col], axis=-1)
+
     def lengths(self) -> Float[Array, "*batch rows cols 2"]:
         """Euclidean length of every slot's segment, 0 for empty slots; finite gradients."""
-        d = self.end - self.start
-        sq = jnp.sum(d * d, axis=-1)
+        dr = self.end_row - self.start_row
+        dc = self.end_col - self.start_col
+        sq = dr * dr + dc * dc
         pos = self.valid & (sq > 0)
         # double where: sqrt'(0) is infinite
         return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
@@ -241,9 +261,9 @@ class Segments(eqx.Module):
                 f"got valid of shape {self.valid.shape}; index the level axis first"
             )
         v = np.asarray(self.valid)
-        s = np.asarray(self.start)[v]
-        e = np.asarray(self.end)[v]
-        return np.stack([s, e], axis=1)
+        comps = [np.asarray(x)[v] for x in (self.start_row, self.start_col, self.end_row,
+                                             self.end_col)]
+        return np.stack(comps, axis=1).reshape(-1, 2, 2)
 
 
 def _check_choice(name: str, value, options) -> None:
@@ -344,21 +364,25 @@ def _ms_single(f, level, mask, interpolation, saddle, tie_above):
 
     centre_r, centre_c = rr + 0.5, cc + 0.5
 
-    def pick(edge):  # edge: (H-1, W-1) int -> (H-1, W-1, 2) point, centre if -1
+    def pick(edge):  # edge: (H-1, W-1) int -> row, col of that edge's point (centre if -1)
         r = centre_r
         col = centre_c
         for k in range(4):
             sel = edge == k
             r = jnp.where(sel, pts[k][0], r)
             col = jnp.where(sel, pts[k][1], col)
-        return jnp.stack([r, col], axis=-1)
+        return r, col
 
     e_from = [edge_of(sl, 0) for sl in range(2)]
-    start = jnp.stack([pick(e_from[sl]) for sl in range(2)], axis=2)
-    end = jnp.stack([pick(edge_of(sl, 1)) for sl in range(2)], axis=2)
+    p_from = [pick(e_from[sl]) for sl in range(2)]
+    p_to = [pick(edge_of(sl, 1)) for sl in range(2)]
     valid = jnp.stack([e_from[sl] >= 0 for sl in range(2)], axis=2) & cell_ok[:, :, None]
+
+    def slots(pairs, k):
+        return jnp.stack([pairs[0][k], pairs[1][k]], axis=2)
     case = jnp.where(cell_ok, case, -1)
-    return Segments(start=start, end=end, valid=valid, case=case)
+    return Segments(start_row=slots(p_from, 0), start_col=slots(p_from, 1),
+                    end_row=slots(p_to, 0), end_col=slots(p_to, 1), valid=valid, case=case)
 
 
 _ms_jit = jax.jit(_ms_single, static_argnames=("interpolation", "saddle", "tie_above"))
@@ -424,10 +448,10 @@ def marching_squares(
     H, W = field.shape
     if H < 2 or W < 2:
         lead = level.shape
-        z = jnp.zeros((*lead, max(H - 1, 0), max(W - 1, 0), 2, 2), field.dtype)
+        z = jnp.zeros((*lead, max(H - 1, 0), max(W - 1, 0), 2), field.dtype)
         return Segments(
-            start=z, end=z, valid=jnp.zeros(z.shape[:-1], bool),
-            case=jnp.zeros(z.shape[:-2], jnp.int32),
+            start_row=z, start_col=z, end_row=z, end_col=z, valid=jnp.zeros(z.shape, bool),
+            case=jnp.zeros(z.shape[:-1], jnp.int32),
         )
 
     def one(lv):
@@ -473,8 +497,11 @@ def compact_segments(segments: Segments, capacity: int) -> CompactSegments:
     (idx,) = jnp.nonzero(v, size=capacity, fill_value=0)
     n = jnp.sum(v)
     keep = (jnp.arange(capacity) < n)[:, None]
-    s = jnp.where(keep, segments.start.reshape(-1, 2)[idx], 0)
-    e = jnp.where(keep, segments.end.reshape(-1, 2)[idx], 0)
+    def take(x):
+        return jnp.where(keep[:, 0], x.reshape(-1)[idx], 0)
+
+    s = jnp.stack([take(segments.start_row), take(segments.start_col)], axis=-1)
+    e = jnp.stack([take(segments.end_row), take(segments.end_col)], axis=-1)
     return CompactSegments(start=s, end=e, count=jnp.minimum(n, capacity),
                            overflow=n > capacity)
 
