@@ -39,6 +39,9 @@ def save_png(path: str | os.PathLike, image: ArrayLike) -> str:
     os.close(fd)
     try:
         iio.imwrite(tmp, data, extension=".png")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600; give the usual file mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
