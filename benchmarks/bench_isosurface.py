@@ -13,6 +13,7 @@ Compile times are reported separately (first call minus the median). Also:
 Usage: .venv/bin/python benchmarks/bench_isosurface.py [--quick] [--reps N]
 """
 
+# ruff: noqa: B023  (the timed lambdas run inside the loop iteration that defines them)
 from __future__ import annotations
 
 import argparse
@@ -91,7 +92,8 @@ def main():
 
         xnz, _ = timeit(lambda: xla_nonzero(vj), reps)
         rest, _ = timeit(
-            lambda: iso._mesh_from_arrays(vol, 0.0, *out[:4], bool(out[4]), np.ones(3), "descent"), reps
+            lambda: iso._mesh_from_arrays(vol, 0.0, *out[:4], bool(out[4]), np.ones(3),
+                                          "descent"), reps
         )
         print(f"{n:<6}{cls:>10.1f}{npnz:>16.1f}{xnz - cls:>20.1f}{rest:>11.1f}")
     print("(jnp.nonzero column: the classify+nonzero kernel minus the classify kernel)")

@@ -60,7 +60,8 @@ def genus2(X, Y, Z):
 def gyroid_ball(X, Y, Z):
     """A gyroid sheet (thickened level set) intersected with a ball: a closed surface."""
     k = 2.0 * np.pi / 0.9
-    g = np.sin(k * X) * np.cos(k * Y) + np.sin(k * Y) * np.cos(k * Z) + np.sin(k * Z) * np.cos(k * X)
+    g = (np.sin(k * X) * np.cos(k * Y) + np.sin(k * Y) * np.cos(k * Z)
+         + np.sin(k * Z) * np.cos(k * X))
     return np.minimum(0.6 - np.abs(g), 3.0 * (0.85 - np.sqrt(X**2 + Y**2 + Z**2)))
 
 
@@ -157,7 +158,7 @@ def plot_render(meshes, path, size=256):
                       shininess=40.0)
     fig, axes = plt.subplots(2, 2, figsize=(8, 8), dpi=90)
     times = {}
-    for ax, (name, (v, f, n)) in zip(axes.ravel(), meshes.items()):
+    for ax, (name, (v, f, n)) in zip(axes.ravel(), meshes.items(), strict=True):
         mesh = Mesh(v, f, n)
         t0 = time.perf_counter()
         img = np.asarray(render(mesh, [light], mat, model_view=mv, projection=proj, width=size,

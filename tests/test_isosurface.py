@@ -73,7 +73,8 @@ def genus2_field(n=30):
 def gyroid_crop(n=32):
     X, Y, Z = grid(n, -1.1, 1.1)
     k = 2 * np.pi
-    gy = np.sin(k * X) * np.cos(k * Y) + np.sin(k * Y) * np.cos(k * Z) + np.sin(k * Z) * np.cos(k * X)
+    gy = (np.sin(k * X) * np.cos(k * Y) + np.sin(k * Y) * np.cos(k * Z)
+          + np.sin(k * Z) * np.cos(k * X))
     box = 1.0 - np.maximum.reduce([abs(X), abs(Y), abs(Z)])
     return np.pad(np.minimum(gy, box), 1, constant_values=-3.0)
 
@@ -401,6 +402,7 @@ def test_nan_voxels_emit_nothing_and_never_nan():
     vol[3, 12, 12] = np.inf
     v, f, n, val = marching_cubes(vol, 0.0)
     assert np.all(np.isfinite(v)) and np.all(np.isfinite(n)) and np.all(np.isfinite(val))
+    assert np.array_equal(np.unique(f), np.arange(len(v)))  # no unused vertex
     cell = np.floor(v[f].mean(1)).astype(int)  # the cell of each triangle
     for c in np.unique(cell, axis=0):
         cube = vol[c[0]:c[0] + 2, c[1]:c[1] + 2, c[2]:c[2] + 2]
@@ -419,6 +421,7 @@ def test_mask_limits_the_cells():
     mask = np.zeros(vol.shape, bool)
     mask[:13] = True
     v, f, _, _ = marching_cubes(vol, 0.0, mask=mask)
+    assert np.array_equal(np.unique(f), np.arange(len(v)))  # no unused vertex
     v0, f0, _, _ = marching_cubes(vol, 0.0)
     keep = v0[f0].mean(1)[:, 0] < 12.0
     assert len(f) == keep.sum()

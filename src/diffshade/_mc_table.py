@@ -171,7 +171,7 @@ _CHORD_COST = [[float(np.linalg.norm(_MID[a] - _MID[b])) + (1000.0 if _cofacial(
                 for b in range(N_EDGES)] for a in range(N_EDGES)]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _triangulate_cached(loop: tuple[int, ...]) -> tuple[tuple[int, int, int], ...]:
     return tuple(_triangulate(list(loop)))
 

@@ -21,9 +21,9 @@ positive side on their left seen from outside, they chain into closed loops (eac
 belongs to two faces, and is a segment start on one and an end on the other), and each loop is
 triangulated without chords lying in a cube face (a few loops around several ambiguous faces need
 an extra vertex at the mean of the loop's points, like Lewiner's "vertex 12"; such a vertex is
-appended after the edge vertices). ``tests/test_isosurface.py`` checks every row: interior triangle edges are
-shared by exactly two triangles with opposite orientations, and the boundary edges are exactly the
-faces' segments, so neighbouring cells stitch without cracks.
+appended after the edge vertices). ``tests/test_isosurface.py`` checks every row: interior
+triangle edges are shared by exactly two triangles with opposite orientations, and the boundary
+edges are exactly the faces' segments, so neighbouring cells stitch without cracks.
 
 Ambiguity rule. A face whose positive corners lie on one diagonal and non-positive corners on the
 other is decided by the *asymptotic decider* (Nielson and Hamann 1991): with ``g = f - level`` at
@@ -340,7 +340,7 @@ def marching_cubes(
     out = _host_arrays_jit(jax.device_put(vol), lev, None if m is None else jnp.asarray(m))
     keys, active, code, crossed, finite = (np.asarray(x) for x in out)
     return _mesh_from_arrays(vol, float(lev), keys, active, code, crossed, bool(finite), sp,
-                             gradient_direction)
+                             gradient_direction, masked=m is not None)
 
 
 def _np_gradient(vf, shape, strides, lin, ijk, all_finite):
@@ -391,7 +391,7 @@ def _aligned(a: np.ndarray, dtype) -> np.ndarray:
 
 
 def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, sp,
-                      gradient_direction):
+                      gradient_direction, masked=False):
     n0, n1, n2 = vol.shape
     strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
     c1, c2 = keys.shape[1], keys.shape[2]
@@ -428,16 +428,16 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, sp,
     lo_off = np.append(_EDGE_LO @ strides, 0)
     cell_of = np.repeat(np.arange(cells.size), nt)
     tp = cbase[cell_of][:, None] + lo_off[tri]  # (T, 3) low grid point of each corner's edge
-    is_c = tri == _t.CENTER
     faces = vmap[tp] + _RANK_FLAT[codef[tp] * 3 + np.append(_EDGE_AXIS, 0)[tri]]
-    if np.any(is_c):
-        ccells = np.flatnonzero(_t.CENTER_MASK[k])  # cells (in `cells`) with a centre vertex
+    ccells = np.flatnonzero(_t.CENTER_MASK[k])  # cells (in `cells`) with a centre vertex
+    has_centre = ccells.size > 0
+    if has_centre:
         cid = np.full(cells.size, -1, dtype=np.int64)
         cid[ccells] = n_edge + np.arange(ccells.size)
-        faces = np.where(is_c, cid[cell_of][:, None], faces)
+        rows, cols = np.nonzero(tri == _t.CENTER)
+        faces[rows, cols] = cid[cell_of[rows]]
     if gradient_direction == "ascent":
-        faces = faces[:, ::-1]
-    faces = np.ascontiguousarray(faces)
+        faces = np.ascontiguousarray(faces[:, ::-1])
 
     q = p + strides[axis]
     vf = vol.reshape(-1)
@@ -470,7 +470,7 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, sp,
     for d in range(3):
         normals[:, d] = -gp[d] / nrm
 
-    if np.any(is_c):
+    if has_centre:
         # centre vertices: mean of the crossing points of the loop they close (table mask)
         member = (_t.CENTER_MASK[k[ccells]][:, None].astype(np.int64) >> np.arange(12)) & 1
         ep = cbase[ccells][:, None] + lo_off[None, :12]  # (C, 12)
@@ -485,10 +485,12 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, sp,
         normals = np.concatenate([normals, cn])
         values = np.concatenate([values, cval])
 
-    # crossed edges next to NaN or masked-out cells only may be unused: drop them
-    used = np.zeros(verts.shape[0], dtype=bool)
-    used[faces] = True
-    if not used.all():
+    # crossed edges next to NaN or masked-out cells only may be unused: drop them (without
+    # those, every crossed edge lies in a cell that emits triangles with it)
+    if not (all_finite and not masked):
+        used = np.zeros(verts.shape[0], dtype=bool)
+        used[faces] = True
+    if not (all_finite and not masked) and not used.all():
         remap = np.cumsum(used) - 1
         faces = remap[faces]
         verts, normals, values = verts[used], normals[used], values[used]
