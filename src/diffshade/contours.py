@@ -13,19 +13,19 @@ by straight segments.  Joining the segments of neighbouring cells gives polyline
 Corner convention
 -----------------
 Each corner is classified as ABOVE (``f >= level``) or BELOW (``f < level``): **a corner exactly
-equal to the level counts as ABOVE**.  (scikit-image and contourpy count it as below; for
-samples that differ from the level the two conventions give identical contours, and where a
-sample equals the level both give a contour through that sample.  ``find_contours`` offers
-``ties="below"`` to reproduce scikit-image bit for bit in that situation.)
+equal to the level counts as ABOVE**: the contour is the boundary of ``{f >= level}``.
+scikit-image and contourpy count it as below (the boundary of ``{f > level}``).  The two agree
+whenever no sample equals the level; where one does (integer data, plateaus) they can differ,
+and ``find_contours(..., ties="below")`` reproduces scikit-image bit for bit.
 
 The 16 cases
 ------------
 With the bits ``ul = 1, ur = 2, ll = 4, lr = 8`` set for ABOVE corners (``ul`` = ``f[r, c]``,
 ``ur`` = ``f[r, c+1]``, ``ll`` = ``f[r+1, c]``, ``lr`` = ``f[r+1, c+1]``), every cell gets a case
-index in ``0..15``.  Cases 0 and 15 emit nothing; 14 cases have one or more edges crossed.  An
-edge is crossed when its two corners are classified differently; a cell has 0, 2 or 4 crossed
-edges.  With 2 crossed edges the segment is unique (cases 1-5, 7, 8, 10-14).  The edges are
-named T (top, ``ul``-``ur``), B (bottom, ``ll``-``lr``), L (left, ``ul``-``ll``), R (right,
+index in ``0..15``.  An edge is crossed when its two corners are classified differently;
+cases 0 and 15 have no crossed edge and emit nothing, the other 14 have two or four.  With
+two crossed edges the segment is unique (cases 1-5, 7, 8, 10-14).  The edges are named T
+(top, ``ul``-``ur``), B (bottom, ``ll``-``lr``), L (left, ``ul``-``ll``), R (right,
 ``ur``-``lr``)::
 
     case  above      segment(s), oriented with BELOW on the left (see "Orientation")
@@ -87,9 +87,14 @@ Two entry points
   on the CPU than compacting to a fixed capacity, whose ``nonzero(size=)`` pass costs about
   as much as the whole classification; :func:`compact_segments` offers it anyway.)
 * :func:`find_contours` / :func:`find_contours_multi` (host, NumPy): polylines as in
-  scikit-image.  The dense work is a tile min/max pre-pass (shared by all levels), the rest
-  only touches the cells a contour passes through; the stitching is vectorized (graph
-  traversal in scipy's csgraph) and reproduces scikit-image's output order and orientation.
+  scikit-image.  The only dense work is one comparison pass (one level) or a tile min/max
+  pre-pass shared by all levels (many); the rest only touches the tiles and cells a contour
+  passes through.  The stitching is vectorized (graph traversal with scipy's csgraph) and
+  reproduces scikit-image's output, order and orientation; only connected pieces through a
+  sample exactly at the level, where several segments meet in one point, are joined greedily
+  in Python as scikit-image does.  (Doing the classification in XLA instead was measured
+  slower: the host-to-device copy of a 4096^2 float64 field alone costs more than the NumPy
+  pass.)
 """
 
 from __future__ import annotations
@@ -916,7 +921,10 @@ def find_contours(
     interpolation: Interpolation = "linear",
     ties: Literal["above", "below"] = "above",
 ) -> list[np.ndarray]:
-    """Iso-contours of a 2-D field as polylines (host-side; a drop-in for scikit-image's).
+    """Iso-contours of a 2-D field as polylines (a drop-in for scikit-image's).
+
+    Runs on the host in NumPy (float64): not traceable by ``jax.jit`` and not differentiable;
+    use :func:`marching_squares` for that.  Many levels: :func:`find_contours_multi`.
 
     Args:
         field: ``(H, W)`` real array (NumPy or JAX); computed in float64.  ``H < 2`` or
