@@ -202,9 +202,13 @@ CASES = {
 def test_matches_skimage_vertices_and_area(name, dtype):
     """Reference: skimage.measure.marching_cubes (lorensen and lewiner), mesh_surface_area.
 
-    The vertex sets agree to float32 precision (scikit-image computes in float32); areas agree to
-    the triangulation difference; face counts agree with Lorensen's table where no face is
-    ambiguous (the smooth cases), and differ from Lewiner's only where it adds a centre vertex.
+    The vertex sets agree to the last bit of float32, scikit-image's precision (here: within two
+    float32 ulps of the largest coordinate; float32 input mostly gives identical bits, float64
+    input differs by scikit-image's rounding to float32; the float64 placement itself is checked
+    to 1e-12 in `test_vertices_lie_on_the_isosurface_of_the_edge_interpolant`). Areas agree to
+    the triangulation difference; face and vertex counts agree with both methods where no face is
+    ambiguous (the smooth closed cases). The default level is the midpoint of the data range in
+    both.
     """
     vol = CASES[name]().astype(dtype)
     level = 0.0 if name != "ellipsoid" else 0.05
@@ -212,15 +216,23 @@ def test_matches_skimage_vertices_and_area(name, dtype):
     assert v.dtype == dtype and n.dtype == dtype and val.dtype == dtype and f.dtype == np.int64
     sv, sf, sn, sval = sk_marching_cubes(vol, level, method="lewiner")
     lv, lf, _, _ = sk_marching_cubes(vol, level, method="lorensen")
-    assert match_vertices(v, lv, 0) < 2e-5
+    ulp2 = 2 * float(np.spacing(np.float32(np.abs(v).max())))
+    assert match_vertices(v.astype(np.float64), lv.astype(np.float64), 0) <= ulp2
     # lewiner may add centre vertices inside cells: ours must all be among its vertices
-    assert cKDTree(sv).query(v)[0].max() < 2e-5
+    assert cKDTree(sv).query(v)[0].max() <= ulp2
     area = mesh_surface_area(v, f)
     assert area == pytest.approx(mesh_surface_area(sv, sf), rel=2e-3)
     assert area == pytest.approx(mesh_surface_area(lv, lf), rel=2e-3)
     if name in ("sphere", "ellipsoid", "torus"):
         assert len(f) == len(lf) == len(sf)
         assert len(v) == len(lv)
+        vd, fd, _, _ = marching_cubes(vol)
+        sd, sfd, _, _ = sk_marching_cubes(vol)
+        mid = 0.5 * (float(vol.min()) + float(vol.max()))
+        np.testing.assert_array_equal(vd, marching_cubes(vol, mid)[0])
+        # scikit-image takes the midpoint of its float32 copy: same faces, vertices close
+        assert len(fd) == len(sfd)
+        assert match_vertices(vd.astype(np.float64), sd.astype(np.float64), 0) < 1e-3
 
 
 @pytest.mark.parametrize("direction", ["descent", "ascent"])
