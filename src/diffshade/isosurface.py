@@ -12,8 +12,9 @@ Numbering (index coordinates, axes in the volume's order 0, 1, 2; see `diffshade
 corner ``c`` is at offset ``(c & 1, (c >> 1) & 1, (c >> 2) & 1)``; edge ``e = 4 a + m`` runs along
 axis ``a`` with offsets ``m = o_u + 2 o_v`` along the other two axes ``u < v``; face
 ``f = 2 a + side`` is the cube face at offset ``side`` along axis ``a``. A crossed grid edge is
-named globally by ``axis * n_points + flat index of its lower grid point``; vertices are shared
-through that name, so a mesh from `marching_cubes` has no duplicated vertices.
+named globally by its lower grid point and its axis; vertices are shared through that name, so
+`marching_cubes` stores one vertex per crossed grid edge (distinct edges can still give
+coinciding positions where a sample equals the level, t = 0, as in scikit-image).
 
 The table (16384 rows = 256 sign cases x 64 face words) is *constructed* at import time from the
 cube's geometry, not typed in: on each face the marching-squares segments are formed with the
@@ -58,7 +59,8 @@ Two entry points:
   `surface_area` and `signed_volume` on its result.
 
 NaN samples: every cell touching a NaN (or an infinite value) emits nothing, so no output is ever
-NaN; the surface stops at such cells and is open there.
+NaN; the surface stops at such cells and is open there. A ``mask`` works the same way: only cells
+whose 8 corners are all True emit triangles.
 """
 
 from __future__ import annotations
