@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import functools
 import math
+import weakref
 
 import equinox as eqx
 import jax
@@ -211,12 +212,17 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     inside = inside & (z >= 0) & (z <= 1)
     npix = width * height
     pix = jnp.where(inside, (height - 1 - py) * width + px, npix).ravel()
-    # The same stored depths feed both passes, so "equal to the minimum" is exact.
-    z = jax.lax.optimization_barrier(jnp.where(inside, z, jnp.inf).ravel())
+    # Materialize the fragments once: the same stored depths feed both passes (so "equal to the
+    # minimum" is exact), and XLA does not recompute the coverage test for each consumer.
+    # (A conditional on a run-time value is a fusion boundary XLA keeps: `total >= 0` always
+    # holds, the other branch only exists to stop XLA from fusing through.)
+    pix, z = jax.lax.cond(total >= 0, lambda a: a,
+                          lambda a: (jnp.full_like(a[0], npix), jnp.full_like(a[1], jnp.inf)),
+                          (pix, jnp.where(inside, z, jnp.inf).ravel()))
     zbuf = jnp.full((npix,), jnp.inf, dt).at[pix].min(z, mode="drop")
     zpix = jnp.take(zbuf, pix, mode="clip")
-    cand = jnp.where((z == zpix) & (pix < npix),
-                     jnp.broadcast_to(tri[:, None, None], px.shape).ravel(), _NO_TRI)
+    frag_tri = jnp.broadcast_to(tri[:, None], (capacity, chunk * chunk)).ravel()
+    cand = jnp.where((z == zpix) & (pix < npix), frag_tri, _NO_TRI)
     ids = jnp.full((npix,), _NO_TRI, jnp.int32).at[pix].min(cand, mode="drop")
     hit = ids != _NO_TRI
     r = _take(s["resolve"], jnp.where(hit, ids, 0))                    # (npix, 11)
@@ -281,6 +287,30 @@ def _prepare(mesh, model_view, projection, width, height):
     return mvp, width, height
 
 
+_COUNT_CACHE: dict = {}
+
+
+def _cached_counts(verts, faces, mvp, chunks, kw):
+    """Chunk counts per chunk size, remembered for the last few (mesh arrays, camera) pairs so
+    that re-rendering a scene (fitting, benchmarks) skips the counting pass and its host sync."""
+    key = (id(verts), id(faces), np.asarray(mvp).tobytes(), str(np.asarray(mvp).dtype), chunks,
+           tuple(sorted(kw.items())))
+    hit = _COUNT_CACHE.get(key)
+    if hit is not None and hit[0]() is verts and hit[1]() is faces:
+        return hit[2]
+    with jax.ensure_compile_time_eval():
+        counts = np.asarray(_count(verts, faces, mvp, chunks=chunks, **kw)).tolist()
+    counts = dict(zip(chunks, counts, strict=True))
+    try:
+        refs = (weakref.ref(verts), weakref.ref(faces))
+    except TypeError:          # arrays without weak references: do not cache
+        return counts
+    if len(_COUNT_CACHE) >= 32:
+        _COUNT_CACHE.pop(next(iter(_COUNT_CACHE)))
+    _COUNT_CACHE[key] = (*refs, counts)
+    return counts
+
+
 def count_chunks(mesh: Mesh, *, model_view, projection, width: int, height: int,
                  cull_backfaces: bool = False) -> dict[int, int]:
     """Chunk slots a frame needs, {chunk size: count} for chunk sizes 4, 8 and 16 (concrete
@@ -329,9 +359,7 @@ def rasterize(
         # Count the chunks on the host (also when called inside someone's jit over other
         # arguments): the capacity is then always sufficient.
         chunks = _CHUNKS if chunk is None else (chunk,)
-        with jax.ensure_compile_time_eval():
-            counts = np.asarray(_count(verts, faces, mvp, chunks=chunks, **kw)).tolist()
-        counts = dict(zip(chunks, counts, strict=True))
+        counts = _cached_counts(verts, faces, mvp, chunks, kw)
         if chunk is None:
             chunk = min(chunks, key=lambda c: _round_capacity(counts[c]) * c * c)
         need = _round_capacity(counts[chunk])

@@ -48,9 +48,10 @@ from collections.abc import Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._validate import as_float_array, check_choice, rgb
+from ._validate import as_float_array, check_choice
 from .geometry.mesh import Mesh
 from .geometry.normals import face_normals, safe_normalize, vertex_normals
 from .lighting import MODELS, shade
@@ -103,8 +104,30 @@ def lights_to_eye(lights: Light | Sequence[Light], model_view: Float[ArrayLike, 
     return out
 
 
+def _host_or_traced(x, name):
+    """Python/NumPy values stay NumPy (no device round trip, no sync with queued work); JAX
+    arrays and tracers go through `as_float_array`. Checked finite when concrete."""
+    if isinstance(x, jax.Array):
+        return as_float_array(x, name)
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"`{name}` must be real numbers, got {type(x).__name__}") from err
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"`{name}` must be finite, got {arr!r}")
+    return arr
+
+
 def _take(table, idx):
     return jnp.take(table, idx, axis=0, mode="clip")
+
+
+def _materialize(tree, always_true):
+    """`tree` unchanged, but computed once into buffers: XLA otherwise fuses small tables (colours
+    per face or vertex, interpolated attributes) into every consumer and recomputes the lighting
+    per pixel and per channel. A conditional on a run-time value is a fusion boundary it keeps."""
+    return jax.lax.cond(always_true, lambda t: t,
+                        lambda t: jax.tree.map(jnp.zeros_like, t), tree)
 
 
 @functools.partial(jax.jit, static_argnames=(
@@ -135,9 +158,10 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
         cols = [lit(points, nrm, True)] + ([lit(points, nrm, False)] if two_sided else [])
         if clamp_vertex_colors:
             cols = [jnp.clip(c, 0.0, 1.0) for c in cols]
-        return cols
+        return _materialize(cols, keep)
 
     h, w = fragments.triangle_id.shape
+    keep = fragments.n_chunks >= 0                          # always true, known at run time
     tri = fragments.triangle_id.reshape(-1)
     hit = tri >= 0
     corner = _take(faces, jnp.where(hit, tri, 0))            # (P, 3) vertex indices
@@ -156,7 +180,8 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
     if shading == "phong":
         table = jnp.concatenate([pe, vertex_normals_eye()], 1)          # (n, 6)
         att = sum(bary[:, k:k + 1] * _take(table, corner[:, k]) for k in range(3))
-        colour = lit(att[:, :3], att[:, 3:], front if two_sided else True)
+        att = _materialize(att, keep)
+        colour = _materialize(lit(att[:, :3], att[:, 3:], front if two_sided else True), keep)
     elif shading == "gouraud" or flat_rule == "last_vertex":
         tables = per_element(pe, vertex_normals_eye())
         if shading == "gouraud":
@@ -235,13 +260,20 @@ def shade_fragments(
         raise TypeError(f"`back_material` must be a Material or None, got "
                         f"{type(back_material).__name__}")
     lights = _light_list(lights)
-    mv = as_float_array(model_view, "model_view")
+    mv = _host_or_traced(model_view, "model_view")
     if mv.shape != (4, 4):
         raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
-    bg = as_float_array(background, "background")
+    bg = _host_or_traced(background, "background")
     if bg.shape != (4,):
         raise ValueError(f"`background` must be RGBA of shape (4,), got shape {tuple(bg.shape)}")
-    ga = rgb(global_ambient, "global_ambient")
+    ga = _host_or_traced(global_ambient, "global_ambient")
+    if ga.ndim == 0 or ga.shape == (1,):
+        ga = (np.broadcast_to(ga, (3,)) if isinstance(ga, np.ndarray)
+              else jnp.broadcast_to(ga, (3,)))
+    if ga.shape != (3,):
+        raise ValueError(f"`global_ambient` must be a scalar or RGB (3,), got shape {ga.shape}")
+    if isinstance(ga, np.ndarray) and np.any(ga < 0):
+        raise ValueError(f"`global_ambient` must be >= 0, got {ga!r}")
     return _shade_core(fragments, mesh.vertices, mesh.faces, mesh.normals, lights, material,
                        back_material, mv, bg, ga, shading=shading, model=model,
                        lights_in=lights_in, local_viewer=bool(local_viewer),
