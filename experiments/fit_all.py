@@ -41,11 +41,19 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 import optimistix as optx
+from fit_material import (
+    ROOT,
+    add_noise,
+    display,
+    parse_args,
+    quiet_fit,
+    rel_err,
+    save_figure,
+    write_json,
+)
 
 import diffshade as ds
 from diffshade.fitting import solve
-from fit_material import (ROOT, add_noise, display, parse_args, quiet_fit, rel_err, save_figure,
-                          write_json)
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_fit import problem  # noqa: E402

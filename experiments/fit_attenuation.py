@@ -1,8 +1,8 @@
 """Fit the distance attenuation (kc, kl, kq) of a point light from scenes spanning many depths.
 
 Two exact (ray-cast) G-buffers: a floor-like tilted plane seen at a grazing angle (distances to
-the light from about 3 to 24) and three spheres at depths 3, 6 and 11 (distances 2 to 10). The light sits near the
-eye; its colours and the material are known.
+the light from about 3 to 24) and three spheres at depths 3, 6 and 11 (distances 2 to 10).
+The light sits near the eye; its colours and the material are known.
 
 Case A, kc, kl, kq free (3 numbers): identifiable because the scene spans a range of distances
 d (a single distance would only fix kc + kl d + kq d^2). Noise-free and with 1% noise.
@@ -24,18 +24,29 @@ import equinox as eqx
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
+from fit_material import (
+    ROOT,
+    add_noise,
+    display,
+    fit_summary,
+    gbuffer_renderer,
+    parse_args,
+    plane_gbuffer,
+    quiet_fit,
+    rel_err,
+    save_figure,
+    write_json,
+)
 
 import diffshade as ds
 from diffshade.gbuffer import GBuffer, sphere_gbuffer
-from fit_material import (ROOT, add_noise, display, fit_summary, gbuffer_renderer, parse_args,
-                          plane_gbuffer, quiet_fit, rel_err, save_figure, write_json)
 
 NAME = "fit_attenuation"
 TRUE_ATT = np.array([1.0, 0.12, 0.03])
 START_ATT = np.array([0.5, 0.5, 0.5])
 LIGHT = ds.PointLight(position=(0.0, 1.0, -1.0), ambient=0.2, diffuse=(1.6, 1.5, 1.3),
                       specular=1.0, attenuation=TRUE_ATT)
-START_LIGHT = eqx.tree_at(lambda l: (l.attenuation, l.ambient, l.diffuse, l.specular), LIGHT,
+START_LIGHT = eqx.tree_at(lambda q: (q.attenuation, q.ambient, q.diffuse, q.specular), LIGHT,
                           (jnp.asarray(START_ATT), jnp.full(3, 0.5), jnp.full(3, 0.5),
                            jnp.full(3, 0.5)))
 MATERIAL = ds.Material(ambient=0.3, diffuse=(0.7, 0.6, 0.5), specular=0.4, shininess=15.0)
@@ -87,7 +98,7 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
         render = gbuffer_renderer(g, global_ambient=0.05)
         target = render(([LIGHT], MATERIAL))
         base = {"scene": label, "distance_range": distances(g)}
-        start = ([eqx.tree_at(lambda l: l.attenuation, LIGHT, jnp.asarray(START_ATT))], MATERIAL)
+        start = ([eqx.tree_at(lambda q: q.attenuation, LIGHT, jnp.asarray(START_ATT))], MATERIAL)
         r = quiet_fit(render, start, target, free=FREE_A)
         att = np.asarray(r.params[0][0].attenuation)
         rows.append({**base, "case": "A: kc, kl, kq", **fit_summary(r), "fitted": att,

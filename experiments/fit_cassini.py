@@ -1,4 +1,5 @@
-"""Fit a Cassini oval's (a, b) and level to a target contour, through differentiable marching squares.
+"""Fit a Cassini oval's (a, b) and level to a target contour through differentiable marching
+squares.
 
 f(x, y) = (x^2 + y^2 + a^2)^2 - 4 a^2 x^2 - b^4; the contour f = level is the target. Target
 points are EXACT points of the true curve (polar form r^2 = a^2 cos 2t + sqrt(a^4 cos^2 2t + b^4
@@ -34,10 +35,10 @@ import jax
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
+from fit_material import ROOT, fit_summary, parse_args, quiet_fit, rel_err, save_figure, write_json
 from jaxtyping import Array, Float
 
 from diffshade.contours import marching_squares
-from fit_material import ROOT, fit_summary, parse_args, quiet_fit, rel_err, save_figure, write_json
 
 NAME = "fit_cassini"
 L = 2.0

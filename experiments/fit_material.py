@@ -125,7 +125,8 @@ def display(img) -> np.ndarray:
 
 
 def sphere_renderer(size: int, *, center=(0.0, 0.0, -3.0), global_ambient=0.1, background=0.0):
-    """params = (lights, material) -> (size, size, 3) image of the analytic sphere (local viewer)."""
+    """params = (lights, material) -> (size, size, 3) image of the ray-cast sphere; and its
+    G-buffer."""
     g = sphere_gbuffer(size, size, center=center)
     return gbuffer_renderer(g, global_ambient=global_ambient, background=background), g
 
@@ -200,8 +201,8 @@ def material_dict(m) -> dict:
 def run_case(render, target, start, truth, label, clean_target=None) -> tuple[dict, object]:
     r = quiet_fit(render, start, target, free=FREE_MATERIAL)
     warm = quiet_fit(render, start, target, free=FREE_MATERIAL)  # compiled: the solve alone
-    row = {"scene": label, **fit_summary(r), "seconds_warm": warm.seconds, "errors": field_errors(r.params[1], truth[1],
-                                                                   MATERIAL_FIELDS),
+    row = {"scene": label, **fit_summary(r), "seconds_warm": warm.seconds,
+           "errors": field_errors(r.params[1], truth[1], MATERIAL_FIELDS),
            "fitted": material_dict(r.params[1])}
     row["max_rel_error"] = max(row["errors"].values())
     if clean_target is not None:

@@ -19,14 +19,24 @@ from pathlib import Path
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
+from fit_material import (
+    FREE_MATERIAL,
+    ROOT,
+    display,
+    fit_summary,
+    material_dict,
+    parse_args,
+    quiet_fit,
+    rel_err,
+    save_figure,
+    write_json,
+)
 
 import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry.primitives import icosphere
 from diffshade.raster import rasterize
 from diffshade.render import shade_fragments
-from fit_material import (FREE_MATERIAL, ROOT, display, fit_summary, material_dict, parse_args,
-                          quiet_fit, rel_err, save_figure, write_json)
 
 NAME = "fit_model_mismatch"
 LIGHT = ds.PointLight(position=(1.5, 1.5, 1.0), ambient=0.1, diffuse=1.0, specular=1.0)

@@ -25,6 +25,18 @@ from pathlib import Path
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
+from fit_material import (
+    ROOT,
+    display,
+    field_errors,
+    fit_summary,
+    material_dict,
+    parse_args,
+    quiet_fit,
+    rel_err,
+    save_figure,
+    write_json,
+)
 
 import diffshade as ds
 from diffshade import transforms as T
@@ -32,8 +44,6 @@ from diffshade.geometry.bezier import teapot
 from diffshade.geometry.primitives import icosphere
 from diffshade.raster import rasterize
 from diffshade.render import shade_fragments
-from fit_material import (ROOT, display, field_errors, fit_summary, material_dict, parse_args,
-                          quiet_fit, rel_err, save_figure, write_json)
 
 NAME = "fit_opengl_target"
 LIGHT = ds.PointLight(position=(2.0, 2.5, 1.0), ambient=0.1, diffuse=(0.9, 0.85, 0.8),

@@ -17,13 +17,21 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
+from fit_material import (
+    ROOT,
+    display,
+    field_errors,
+    fit_summary,
+    parse_args,
+    quiet_fit,
+    save_figure,
+    sphere_renderer,
+    write_json,
+)
 
 import diffshade as ds
-from fit_material import (ROOT, display, field_errors, fit_summary, parse_args, quiet_fit,
-                          save_figure, sphere_renderer, write_json)
 
 NAME = "fit_point_light"
 FIELDS = ("position", "ambient", "diffuse", "specular")

@@ -23,7 +23,6 @@ import matplotlib.pyplot as plt
 import numpy as np
 import optax
 import optimistix as optx
-
 from fit_all import errors
 from fit_material import ROOT, parse_args, quiet_fit, save_figure, write_json
 

@@ -1,4 +1,5 @@
-"""Fit a spotlight's direction, cutoff and exponent to a hard-edged (OpenGL) target, by continuation.
+"""Fit a spotlight's direction, cutoff and exponent to a hard-edged (OpenGL) target by
+continuation.
 
 Scene: an analytic tilted plane (exact ray-cast G-buffer) lit by one spotlight with OpenGL's hard
 cone edge (softness 0), colours and position known. With the hard edge the loss is piecewise
@@ -25,10 +26,19 @@ import equinox as eqx
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
+from fit_material import (
+    ROOT,
+    display,
+    fit_summary,
+    gbuffer_renderer,
+    parse_args,
+    plane_gbuffer,
+    quiet_fit,
+    save_figure,
+    write_json,
+)
 
 import diffshade as ds
-from fit_material import (ROOT, display, fit_summary, gbuffer_renderer, parse_args, plane_gbuffer,
-                          quiet_fit, save_figure, write_json)
 
 NAME = "fit_spotlight"
 POSITION = np.array([1.0, 1.2, -1.0])
