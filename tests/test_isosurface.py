@@ -515,6 +515,13 @@ def test_static_equals_host_mesh_and_flags_overflow():
     _, idx = cKDTree(v).query(got.reshape(-1, 3))
     np.testing.assert_allclose(nn, n[idx], atol=1e-12)
     assert float(surface_area(res)) == pytest.approx(mesh_surface_area(v, f), rel=1e-12)
+    # a mask: the same cells as the host path
+    mask = np.zeros(vol.shape, bool)
+    mask[:, :9] = True
+    vm, fm, _, _ = marching_cubes(vol, 0.1, mask=mask)
+    resm = marching_cubes_static(vol, 0.1, max_triangles=CAP, mask=mask)
+    assert 0 < int(resm.count) == len(fm) < len(f)
+    assert tri_set(np.asarray(resm.vertices)[np.asarray(resm.valid)]) == tri_set(vm[fm])
     # overflow: white noise of the same shape has more than CAP triangles
     noise = np.pad(np.random.default_rng(0).standard_normal((14, 14, 14)), 1,
                    constant_values=-5.0)
