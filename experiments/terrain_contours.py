@@ -4,9 +4,9 @@ Data: the Jacksboro fault DEM shipped with matplotlib (344 x 403 int16 elevation
 3 arc-second spacing, converted to metres here).  Measured:
 
 1. contours every 20 m with ``find_contours_multi`` (one call for all levels); the polylines
-   equal scikit-image's level by level (with ``ties="below"``: the DEM is integer-valued, so
-   integer levels hit samples exactly; the count of levels where the default ``ties="above"``
-   differs is reported), and the time against scikit-image (a loop) and contourpy
+   equal scikit-image's level by level (the default ``ties="below"``: the DEM is integer-valued,
+   so integer levels hit samples exactly; the count of levels where ``ties="above"``, the
+   convention of ``marching_squares``, differs is reported), and the time against scikit-image (a loop) and contourpy
    (``multi_lines``) in the same run;
 2. hill shading with ``diffshade.shade`` (a directional light, Lambert only, viewer along +z)
    against ``matplotlib.colors.LightSource.hillshade``: where the two models coincide (pure
@@ -102,8 +102,8 @@ def main():
     levels = np.arange(np.ceil(z.min() / args.step) * args.step, z.max(), args.step)
 
     # 1. contours ---------------------------------------------------------------------------
-    lines = find_contours_multi(z, levels)
-    below = find_contours_multi(z, levels, ties="below")
+    lines = find_contours_multi(z, levels, ties="above")
+    below = find_contours_multi(z, levels)
     sk = [skimage.measure.find_contours(z, lv) for lv in levels]
 
     def same(a, b):
@@ -189,7 +189,7 @@ def main():
         "closed_lines": n_closed,
         "vertices": n_pts,
         "levels_equal_to_skimage_ties_below": f"{equal_below}/{len(levels)}",
-        "levels_equal_to_skimage_ties_above_default": f"{equal_above}/{len(levels)}",
+        "levels_equal_to_skimage_ties_above": f"{equal_above}/{len(levels)}",
         "time_ms": {"diffshade_find_contours_multi": t_ds, "skimage_loop": t_sk,
                     "contourpy_multi_lines": t_cp},
         "hillshade": {"azimuth": az, "altitude": alt, **cmp},

@@ -129,7 +129,7 @@ def test_ties_above_is_skimage_of_the_mirrored_field():
         lv = float(rng.integers(0, 4))
         for fc, other in (("low", "high"), ("high", "low")):
             ref = skimage.measure.find_contours(-f, -lv, other, "high")
-            ours = find_contours(f, lv, fully_connected=fc)
+            ours = find_contours(f, lv, fully_connected=fc, ties="above")
             # same directed segments and the same number of polylines (the start point of
             # a closed one and the list order follow the scan, which the mirror changes)
             assert len(ours) == len(ref)

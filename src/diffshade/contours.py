@@ -16,7 +16,8 @@ Each corner is classified as ABOVE (``f >= level``) or BELOW (``f < level``): **
 equal to the level counts as ABOVE**: the contour is the boundary of ``{f >= level}``.
 scikit-image and contourpy count it as below (the boundary of ``{f > level}``).  The two agree
 whenever no sample equals the level; where one does (integer data, plateaus) they can differ,
-and ``find_contours(..., ties="below")`` reproduces scikit-image bit for bit.
+and ``find_contours``, a drop-in for scikit-image's, defaults to ``ties="below"`` and reproduces
+it bit for bit (``ties="above"`` gives this module's convention there too).
 
 The 16 cases
 ------------
@@ -861,7 +862,7 @@ def find_contours_multi(
     mask=None,
     saddle: SaddleRule | None = None,
     interpolation: Interpolation = "linear",
-    ties: Literal["above", "below"] = "above",
+    ties: Literal["above", "below"] = "below",
 ) -> list[list[np.ndarray]]:
     """Polylines at many levels in one call: ``result[i]`` is ``find_contours(field, levels[i])``.
 
@@ -919,7 +920,7 @@ def find_contours(
     mask=None,
     saddle: SaddleRule | None = None,
     interpolation: Interpolation = "linear",
-    ties: Literal["above", "below"] = "above",
+    ties: Literal["above", "below"] = "below",
 ) -> list[np.ndarray]:
     """Iso-contours of a 2-D field as polylines (a drop-in for scikit-image's).
 
@@ -940,14 +941,13 @@ def find_contours(
         saddle: ``"asymptotic"``, ``"mean"``, ``"low"`` or ``"high"`` (see the module
             docstring); default ``None`` means ``fully_connected``, i.e. scikit-image's rule.
         interpolation: ``"linear"`` or ``"midpoint"``.
-        ties: ``"above"`` (default, this module's convention): a sample equal to the level
-            counts as ABOVE; ``"below"`` counts it as below, as scikit-image and contourpy do
-            (only matters when samples equal the level).
+        ties: ``"below"`` (default, as scikit-image and contourpy): a sample equal to the
+            level counts as below; ``"above"`` counts it as ABOVE, the convention of
+            :func:`marching_squares` (only matters when samples equal the level).
 
     Returns:
         List of ``(n, 2)`` float64 arrays of ``(row, col)`` vertices.  A closed contour
-        repeats its first point at the end.  With the default settings (and ``ties="below"``
-        when samples equal the level exactly) the list equals
+        repeats its first point at the end.  With the default settings the list equals
         ``skimage.measure.find_contours(field, level, fully_connected, positive_orientation,
         mask=mask)``: same polylines, same vertices, same orientation, same order (by the
         first cell, row-major, that each contour passes through).
