@@ -22,8 +22,13 @@ system-deps:
 test: $(STAMP) system-deps
 	$(PY) -m pytest -n 2 --nbmake tests notebooks
 
+# Each benchmark times diffshade and its peers in the same run and prints ratios.
 bench: $(STAMP)
-	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+	$(PY) benchmarks/bench_shading.py
+	$(PY) benchmarks/bench_render.py --quick
+	$(PY) benchmarks/bench_contours.py --quick
+	$(PY) benchmarks/bench_isosurface.py --quick
+	$(PY) benchmarks/bench_fit.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests experiments benchmarks
