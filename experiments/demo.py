@@ -182,7 +182,53 @@ def fit_section(out: Path) -> dict:
                      for name, r in runs.items()}}
 
 
-SECTIONS = [("lighting", lighting_section), ("fit", fit_section)]
+def contours_section(out: Path) -> dict:
+    """Contours of a real terrain over diffshade's hill shading; the Oval of Cassini's regimes."""
+    from matplotlib import cbook
+
+    dem = cbook.get_sample_data("jacksboro_fault_dem.npz")
+    z = np.asarray(dem["elevation"], np.float64)
+    lat = np.radians(0.5 * (float(dem["ymin"]) + float(dem["ymax"])))
+    dx, dy = float(dem["dx"]) * 111320.0 * np.cos(lat), float(dem["dy"]) * 110574.0
+    normals = ds.terrain_normals(z, dx=dx, dy=dy, vert_exag=2.0)
+    sun = ds.DirectionalLight(direction=tuple(ds.sun_direction(315.0, 45.0)), diffuse=1.0,
+                              specular=0.0)
+    shade = ds.shade(jnp.zeros_like(normals), normals, sun, ds.Material(ambient=0.0, diffuse=1.0),
+                     global_ambient=0.0)[..., 0]
+    levels = np.arange(np.ceil(z.min() / 50) * 50, z.max(), 50)
+    t = time.perf_counter()
+    lines = ds.find_contours_multi(z, levels)
+    contour_ms = 1e3 * (time.perf_counter() - t)
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    axes[0].imshow(np.asarray(shade), cmap="gray", vmin=0, vmax=1)
+    cmap = plt.get_cmap("terrain")
+    for lv, ls in zip(levels, lines, strict=True):
+        colour = cmap((lv - levels[0]) / max(levels[-1] - levels[0], 1))
+        for c in ls:
+            axes[0].plot(c[:, 1], c[:, 0], lw=0.5, color=colour, alpha=0.9)
+    axes[0].set_title(f"Jacksboro DEM: {sum(map(len, lines))} contours at {len(levels)} levels")
+    axes[0].axis("off")
+    # Oval of Cassini (x^2 + y^2 + a^2)^2 - 4 a^2 x^2 - b^4 = 0 for a = 1 and several b.
+    y, x = np.mgrid[-1.6:1.6:321j, -2.0:2.0:401j]
+    counts = {}
+    for b, colour in ((0.8, "tab:blue"), (1.0, "tab:purple"), (1.2, "tab:red")):
+        f = (x**2 + y**2 + 1.0) ** 2 - 4 * x**2 - b**4
+        curves = ds.find_contours(f, 0.0)
+        counts[f"b={b:g}"] = len(curves)
+        for c in curves:
+            axes[1].plot(-2.0 + c[:, 1] * 0.01, -1.6 + c[:, 0] * 0.01, color=colour,
+                         label=f"b = {b:g}" if c is curves[0] else None)
+    axes[1].set_aspect("equal")
+    axes[1].legend()
+    axes[1].set_title("Ovals of Cassini, a = 1")
+    save_figure(fig, out / "contours.png")
+    return {"figures": ["contours.png"], "dem_levels": len(levels),
+            "dem_contours": sum(map(len, lines)), "dem_contour_ms": round(contour_ms, 1),
+            "cassini_curve_counts": counts}
+
+
+SECTIONS = [("lighting", lighting_section), ("fit", fit_section), ("contours", contours_section)]
 
 
 def main(argv=None) -> int:
