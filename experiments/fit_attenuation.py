@@ -93,6 +93,8 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
                                       normal=(0.0, 0.85, 0.25), far=25.0),
         "three spheres": spheres_gbuffer(size),
     }
+    if quick:  # tests: one scene, no noise
+        scenes.pop("three spheres")
     rows, figs = [], []
     for label, g in scenes.items():
         render = gbuffer_renderer(g, global_ambient=0.05)
@@ -109,6 +111,8 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
         print(f"[{NAME}] {label} A: {r.message}, max rel error {rows[-1]['max_rel_error']:.2e}",
               flush=True)
 
+        if quick:
+            continue
         noisy, sigma = add_noise(target, 0.01, seed=2)
         r = quiet_fit(render, start, noisy, free=FREE_A)
         att = np.asarray(r.params[0][0].attenuation)

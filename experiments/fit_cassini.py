@@ -141,8 +141,8 @@ def errors(p, truth):
 def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
     t0 = time.perf_counter()
     out = Path(out_dir) if out_dir is not None else ROOT / "out" / NAME
-    grids = (32,) if quick else (24, 32, 48, 64)
-    full_grid = 32 if quick else 48  # the grid on which all three choices of `free` are run
+    grids = (24,) if quick else (24, 32, 48, 64)
+    full_grid = 24 if quick else 48  # the grid on which all three choices of `free` are run
     pts = target_points(N_POINTS, **TRUE)
     start = Cassini(**START)
     frees = {"(a, b), level 0": lambda p: (p.a, p.b),
@@ -155,7 +155,7 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
             if loss_name == "implicit" and n_grid != grids[0]:
                 continue  # no grid involved
             for free_name, free in frees.items():
-                if quick and free_name.startswith("(a, b, level)"):
+                if quick and not free_name.startswith("(a, b),"):
                     continue
                 if (loss_name == "chamfer" and n_grid != full_grid
                         and not free_name.startswith("(a, b),")):

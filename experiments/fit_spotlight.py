@@ -103,7 +103,7 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
                              (jnp.asarray(START["direction"]), jnp.asarray(START["cutoff"]),
                               jnp.asarray(START["exponent"])))
     start = ([start_spot], MATERIAL)
-    schedule = SOFTNESS[:4] if quick else SOFTNESS
+    schedule = SOFTNESS
 
     stages, params, seconds, steps = [], start, 0.0, 0
     for s in schedule:
