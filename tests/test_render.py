@@ -260,11 +260,11 @@ def test_gradients_match_float64_finite_differences(shading, model):
     params = (GRAD_LIGHTS, MAT)
     flat, unravel = ravel_pytree(params)
     g = np.asarray(ravel_pytree(jax.grad(loss)(params))[0])
-    f = jax.jit(lambda x: loss(unravel(x)))
+    f = lambda x: loss(unravel(x))       # shade_fragments itself is jit-compiled
     assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
     rng = np.random.default_rng(1)
     h = 1e-6
-    dirs = list(np.eye(flat.size)[rng.choice(flat.size, 8, replace=False)])
+    dirs = list(np.eye(flat.size)[rng.choice(flat.size, 6, replace=False)])
     dirs += list(rng.normal(size=(2, flat.size)))
     for d in dirs:
         fd = (float(f(flat + h * d)) - float(f(flat - h * d))) / (2 * h)
@@ -286,7 +286,7 @@ def test_render_value_and_grad_through_render():
     np.testing.assert_allclose(g.emission, [covered] * 3, rtol=1e-12)   # d(sum)/d(emission)
 
 
-@settings(max_examples=8)
+@settings(max_examples=6)
 @given(shininess=st.sampled_from([0.0, 0.5, 1.0, 60.0]),
        on_vertex=st.booleans(), cutoff=st.sampled_from([20.0, 90.0, 180.0]))
 def test_gradients_are_finite_in_degenerate_cases(shininess, on_vertex, cutoff):

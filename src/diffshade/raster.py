@@ -156,9 +156,10 @@ def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
     edge = jnp.stack(sum(cols.values(), []) + [z[:, 0], z[:, 1], z[:, 2], inv_area], axis=1)
     boxes = jnp.stack([x_lo, y_lo, x_hi, y_hi, nx], axis=1)
     # Interpolation uses the unsnapped positions: exact barycentrics of the true geometry.
-    resolve = jnp.stack([xr[:, 0], xr[:, 1], xr[:, 2], yr[:, 0], yr[:, 1], yr[:, 2], ww[:, 0],
-                         ww[:, 1], ww[:, 2], front.astype(x.dtype), z[:, 0], z[:, 1], z[:, 2]],
-                        axis=1)
+    inv_w = jnp.where(ww > 0, 1.0 / jnp.where(ww > 0, ww, 1.0), 0.0)
+    resolve = jnp.stack([xr[:, 0], xr[:, 1], xr[:, 2], yr[:, 0], yr[:, 1], yr[:, 2], inv_w[:, 0],
+                         inv_w[:, 1], inv_w[:, 2], front.astype(x.dtype), z[:, 0], z[:, 1],
+                         z[:, 2]], axis=1)
     return dict(count=count, edge=edge, boxes=boxes, resolve=resolve)
 
 
@@ -167,6 +168,14 @@ def _count(vertices, faces, mvp, *, width, height, cull_backfaces, chunks=_CHUNK
     """Chunk slots needed for each chunk size in `chunks`."""
     return jnp.stack([jnp.sum(_setup(vertices, faces, mvp, width, height, cull_backfaces,
                                      c)["count"]) for c in chunks])
+
+
+def _materialize(tree, always_true):
+    """`tree` unchanged, computed once into buffers. XLA keeps a conditional on a run-time value
+    as a fusion boundary (an optimization barrier does not stop it from fusing producers into
+    each consumer); `always_true` must hold at run time, the other branch is never taken."""
+    return jax.lax.cond(always_true, lambda t: t,
+                        lambda t: jax.tree.map(jnp.zeros_like, t), tree)
 
 
 def _take(table, idx):
@@ -181,6 +190,9 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     incl = jnp.cumsum(count)
     total = incl[-1]
     excl = incl - count
+    # Per-triangle tables are computed once: otherwise XLA fuses their construction into every
+    # gather and rebuilds a triangle's row for each fragment and each pixel.
+    s = _materialize({k: s[k] for k in ("edge", "boxes", "resolve")}, total >= 0)
 
     # Which triangle and which of its chunks each slot holds.
     slot = jnp.arange(capacity, dtype=jnp.int32)
@@ -211,18 +223,17 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     z = (ev[0] * col(e, 18) + ev[1] * col(e, 19) + ev[2] * col(e, 20)) * col(e, 21)
     inside = inside & (z >= 0) & (z <= 1)
     npix = width * height
-    pix = jnp.where(inside, (height - 1 - py) * width + px, npix).ravel()
-    # Materialize the fragments once: the same stored depths feed both passes (so "equal to the
+    # Only the depths carry the coverage test (inf = not covered): a scatter-min of inf changes
+    # nothing, so the pixel index needs no test and is cheap to recompute wherever XLA fuses it.
+    pix = jnp.clip((height - 1 - py) * width + px, 0, npix - 1).ravel()
+    z = jnp.where(inside, z, jnp.inf).ravel()
+    # Materialize the depths once: the same stored values feed both passes (so "equal to the
     # minimum" is exact), and XLA does not recompute the coverage test for each consumer.
-    # (A conditional on a run-time value is a fusion boundary XLA keeps: `total >= 0` always
-    # holds, the other branch only exists to stop XLA from fusing through.)
-    pix, z = jax.lax.cond(total >= 0, lambda a: a,
-                          lambda a: (jnp.full_like(a[0], npix), jnp.full_like(a[1], jnp.inf)),
-                          (pix, jnp.where(inside, z, jnp.inf).ravel()))
+    z = _materialize(z, total >= 0)
     zbuf = jnp.full((npix,), jnp.inf, dt).at[pix].min(z, mode="drop")
     zpix = jnp.take(zbuf, pix, mode="clip")
     frag_tri = jnp.broadcast_to(tri[:, None], (capacity, chunk * chunk)).ravel()
-    cand = jnp.where((z == zpix) & (pix < npix), frag_tri, _NO_TRI)
+    cand = jnp.where((z == zpix) & (z < jnp.inf), frag_tri, _NO_TRI)
     ids = jnp.full((npix,), _NO_TRI, jnp.int32).at[pix].min(cand, mode="drop")
     hit = ids != _NO_TRI
     r = _take(s["resolve"], jnp.where(hit, ids, 0))                    # (npix, 11)
@@ -234,16 +245,17 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     lam = []
     for k in range(3):
         a, b = (k + 1) % 3, (k + 2) % 3
-        # the orientation's sign cancels in the normalization below
+        # the orientation's sign cancels in the normalizations below
         lam.append((r[:, b] - r[:, a]) * (qy - r[:, 3 + a])
                    - (r[:, 3 + b] - r[:, 3 + a]) * (qx - r[:, a]))
-    lsum = lam[0] + lam[1] + lam[2]
-    lsum = jnp.where(hit & (lsum != 0), lsum, 1.0)
-    depth = (lam[0] * r[:, 10] + lam[1] * r[:, 11] + lam[2] * r[:, 12]) / lsum
-    pw = [lam[k] / jnp.where(hit, r[:, 6 + k], 1.0) for k in range(3)]
-    psum = pw[0] + pw[1] + pw[2]
-    inv = jnp.where(hit & (psum != 0), 1.0 / jnp.where(psum != 0, psum, 1.0), 0.0)
-    bary = jnp.stack([c * inv for c in pw], -1)
+    q = [lam[k] * r[:, 6 + k] for k in range(3)]                # r[:, 6:9] holds 1 / w
+    lsum, qsum = lam[0] + lam[1] + lam[2], q[0] + q[1] + q[2]
+    ok = hit & (lsum != 0) & (qsum != 0)
+    inv_q = jnp.where(ok, 1.0 / jnp.where(ok, qsum, 1.0), 0.0)
+    inv_l = jnp.where(ok, 1.0 / jnp.where(ok, lsum, 1.0), 0.0)
+    depth = (lam[0] * r[:, 10] + lam[1] * r[:, 11] + lam[2] * r[:, 12]) * inv_l
+    b0, b1, b2, depth = _materialize((q[0] * inv_q, q[1] * inv_q, q[2] * inv_q, depth), total >= 0)
+    bary = jnp.stack([b0, b1, b2], -1)
     return Fragments(
         triangle_id=jnp.where(hit, ids, -1).reshape(height, width),
         barycentric=bary.reshape(height, width, 3),

@@ -6,9 +6,11 @@ from .bezier import bezier_patch as bezier_patch
 from .bezier import bezier_patch_normals as bezier_patch_normals
 from .bezier import revolve_profile as revolve_profile
 from .bezier import teapot as teapot
+from .bezier import teapot_patches as teapot_patches
 from .bezier import tessellate_patches as tessellate_patches
 from .bezier import tube_patches as tube_patches
 from .mesh import Mesh as Mesh
+from .io import load_mesh as load_mesh
 from .mesh import concatenate as concatenate
 from .normals import face_areas as face_areas
 from .normals import face_normals as face_normals

@@ -38,6 +38,7 @@ __all__ = [
     "revolve_profile",
     "tube_patches",
     "teapot",
+    "teapot_patches",
 ]
 
 _KAPPA = 4.0 / 3.0 * math.tan(math.pi / 8)   # cubic quarter-circle handle length
@@ -225,12 +226,13 @@ _HANDLE_R = [0.07, 0.07, 0.07, 0.07]
 
 
 def teapot_patches() -> Float[Array, "p 4 4 3"]:
-    """Control nets (40, 4, 4, 3) of the teapot: body 12, lid 8, spout 4, handle 4... see `teapot`."""
+    """Control nets (28, 4, 4, 3) of the teapot: body 12, lid 8, spout 4, handle 4 (see `teapot`)."""
     return jnp.concatenate([revolve_profile(_BODY), revolve_profile(_LID),
                             tube_patches(_SPOUT, _SPOUT_R), tube_patches(_HANDLE, _HANDLE_R)])
 
 
 def teapot(n: int = 8) -> Mesh:
-    """The teapot as a mesh: each bicubic patch tessellated on an (n + 1)^2 grid (see module
-    docstring). About 2 x 28 x n^2 faces; centred on the z axis, 0 <= z <= 1.92."""
+    """The teapot as a mesh: each of its 28 bicubic patches tessellated on an (n + 1)^2 grid (see
+    the module docstring): 56 n^2 faces, 28 (n + 1)^2 vertices; z up, the body centred on the z
+    axis, 0 <= z <= 1.92, spout towards +x. Open tubes (spout, handle) are seen from both sides."""
     return tessellate_patches(teapot_patches(), n)
