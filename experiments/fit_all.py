@@ -60,6 +60,7 @@ from bench_fit import problem  # noqa: E402
 
 NAME = "fit_all"
 MAX_STEPS = 50
+REPEATS = 2  # timings: minimum of this many runs (other jobs share the 2 cores)
 RTOL = ATOL = 1e-8
 MAT_FIELDS = ("ambient", "diffuse", "specular", "shininess")
 
@@ -171,9 +172,18 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
         tc = time.perf_counter()
         compiled = fn.lower(stacked, target).compile()
         batched_compile = time.perf_counter() - tc
-        tr = time.perf_counter()
-        fitted = jax.block_until_ready(compiled(stacked, target))
-        batched_s = time.perf_counter() - tr
+        # Interleaved repeats; wall time (min) and this process's CPU time (all threads), the
+        # latter less sensitive to other jobs on the machine.
+        batched_times, loop_times = [], []
+        for _ in range(REPEATS):
+            tr, cr = time.perf_counter(), time.process_time()
+            fitted = jax.block_until_ready(compiled(stacked, target))
+            batched_times.append((time.perf_counter() - tr, time.process_time() - cr))
+            tr, cr = time.perf_counter(), time.process_time()
+            run_loop(render, starts, target, free, truth, lambda r: True, [])
+            loop_times.append((time.perf_counter() - tr, time.process_time() - cr))
+        batched_s, batched_cpu = (min(t[i] for t in batched_times) for i in (0, 1))
+        loop_s, loop_cpu = (min(t[i] for t in loop_times) for i in (0, 1))
         b_rows = []
         for k in range(n_starts):
             p = index_tree(fitted, k)
@@ -185,18 +195,29 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
                  (c["max_error"] > 1e-4) for b, c in zip(b_rows, clean_rows, strict=True)]
         batched = {"works": True, "successes": int(sum(b_ok)), "success_rate": sum(b_ok) / n_starts,
                    "same_outcome_as_loop": bool(all(agree)), "seconds": batched_s,
-                   "compile_seconds": batched_compile, "loop_seconds": clean_s,
-                   "speedup_vs_loop": clean_s / batched_s,
+                   "compile_seconds": batched_compile, "loop_seconds": loop_s,
+                   "speedup_vs_loop": loop_s / batched_s,
+                   "cpu_seconds": batched_cpu, "loop_cpu_seconds": loop_cpu,
+                   "cpu_speedup_vs_loop": loop_cpu / batched_cpu,
+                   "batched_repeats_wall_cpu": batched_times, "loop_repeats_wall_cpu": loop_times,
+                   "timing": f"minimum of {REPEATS} interleaved repeats each, wall and process "
+                             "CPU time (the machine is shared)",
                    "loop_total_steps": int(sum(r["steps"] for r in clean_rows)),
                    "batched_lane_steps": "every start runs until the last one stops "
                                          f"(<= {MAX_STEPS} x {n_starts})"}
-        batched["verdict"] = ("batched is faster" if batched_s < clean_s else
+        ratio = loop_cpu / batched_cpu
+        batched["verdict"] = ("batched is faster" if ratio > 1.15 else
+                              "about the same work: each vmapped step is cheaper per start, but "
+                              "the vmapped while loop runs every start until the slowest (stuck) "
+                              "start reaches max_steps and lax.cond becomes select (both "
+                              "branches every step)" if ratio > 1 / 1.15 else
                               "batched is slower: the vmapped while loop runs every start until "
                               "the slowest (stuck) start reaches max_steps, and lax.cond "
                               "becomes select (both branches every step); the loop stops each "
                               "start at its own convergence")
         print(f"[{NAME}] batched vmap(solve): {batched['successes']}/{n_starts} successes, "
-              f"{batched_s:.1f} s vs loop {clean_s:.1f} s (compile {batched_compile:.1f} s)",
+              f"{batched_s:.2f} s vs loop {loop_s:.2f} s wall, {batched_cpu:.2f} vs "
+              f"{loop_cpu:.2f} s CPU (min of {REPEATS}; compile {batched_compile:.1f} s)",
               flush=True)
     except Exception as err:  # report the failure instead of hiding it
         batched = {"works": False, "error": f"{type(err).__name__}: {str(err)[:500]}"}

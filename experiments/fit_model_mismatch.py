@@ -90,7 +90,7 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
                    "residual_rms_at_truth": float(np.sqrt(np.mean(
                        np.asarray(render(truth) - target)[mask] ** 2)))}
             rows.append(row)
-            panels.append((f"{sub} subdiv: {tgt_mode} target, {fit_mode} fit", target,
+            panels.append((f"{n_faces} faces: {tgt_mode} target, {fit_mode} model", target,
                            render(r.params), np.abs(res).max(-1)))
             print(f"[{NAME}] {sub} subdivisions, {tgt_mode} target / {fit_mode} model: "
                   f"shininess {float(m.shininess):.2f} (true 40), ks "
@@ -100,11 +100,11 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
     fig, axes = plt.subplots(len(panels), 3, figsize=(7.5, 2.4 * len(panels)), squeeze=False)
     for (label, tgt, ft, res), ax in zip(panels, axes, strict=True):
         ax[0].imshow(display(tgt))
-        ax[0].set_title("target", fontsize=7)
+        ax[0].set_title(label.split(", ")[0], fontsize=7)
         ax[1].imshow(display(ft))
-        ax[1].set_title(f"fit ({label.split(', ')[1]})", fontsize=7)
+        ax[1].set_title(f"fit: {label.split(', ')[1]}", fontsize=7)
         im = ax[2].imshow(res, cmap="magma")
-        ax[2].set_title(f"|residual|, {label.split(':')[0]}", fontsize=7)
+        ax[2].set_title("|fit - target|", fontsize=7)
         fig.colorbar(im, ax=ax[2], fraction=0.046)
         for a in ax:
             a.axis("off")

@@ -3,7 +3,8 @@
 The problem and start of benchmarks/bench_fit.py (imported from there): material ka, kd, ks
 (RGB) and shininess, a point light's position and a directional light's direction, on the
 analytic sphere, noise-free target, float64. Each solver runs through `fit` (minimisers minimise
-the same 0.5 * sum of squared residuals); each is run twice and the second (compiled) run timed.
+the same 0.5 * sum of squared residuals); each is run three times and the faster of the last two
+(compiled) runs timed, since other jobs share the machine.
 We report the steps and seconds until the best loss so far falls below two levels, 1e-4 and
 1e-9 times the starting loss, and the final loss and parameter error.
 
@@ -57,9 +58,12 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
     rows, histories = {}, {}
     for name, (solver, max_steps) in solvers.items():
         first = quiet_fit(render, start, target, free=free, solver=solver, max_steps=max_steps)
-        r = quiet_fit(render, start, target, free=free, solver=solver, max_steps=max_steps)
+        runs = [quiet_fit(render, start, target, free=free, solver=solver, max_steps=max_steps)
+                for _ in range(2)]
+        r = min(runs, key=lambda x: x.seconds)  # identical solves; the least disturbed timing
         e = errors(r.params, truth)
         row = {"steps": r.steps, "seconds": r.seconds, "compile_seconds": first.seconds - r.seconds,
+               "seconds_repeats": [x.seconds for x in runs],
                "seconds_per_step": r.seconds / max(r.steps, 1), "final_loss": r.loss,
                "converged": r.converged, "message": r.message, "max_param_error": max(e.values()),
                "errors": e}
@@ -104,7 +108,7 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
               "start_loss": loss0, "levels_relative_to_start": list(LEVELS),
               "problem": "benchmarks/bench_fit.py problem(size), its start, noise-free",
               "solvers": rows, "ratios_vs_lm": ratios,
-              "note": "seconds are of the second (compiled) run; the machine is shared, so "
+              "note": "seconds: the faster of two compiled runs; the machine is shared, so "
                       "compare ratios within this run",
               "seconds_total": time.perf_counter() - t0}
     write_json(NAME, result, results_dir)

@@ -144,7 +144,8 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
               flush=True)
 
     # Figure: target, start, continuation result (hard edge), its residual, loss per stage.
-    fig, ax = plt.subplots(1, 5, figsize=(13, 2.7))
+    fig, ax = plt.subplots(1, 5, figsize=(15, 2.8))
+    fig.subplots_adjust(wspace=0.5)
     imgs = [target, render(with_softness(start, 0.0)), render(with_softness(params, 0.0))]
     for a, img, t in zip(ax[:3], imgs, ["target (hard edge)", "start",
                                         "continuation result, hard edge"], strict=True):
