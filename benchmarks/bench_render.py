@@ -128,10 +128,12 @@ def _fmt(r):
          f"forward {r['forward_ms']:8.2f} ms (raster {r['raster_ms']:7.2f}, shade "
          f"{r['shade_ms']:7.2f})")
     if "value_and_grad_ms" in r:
-        s += (f"  value_and_grad {r['value_and_grad_ms']:7.2f} ms (x{r['value_and_grad_ms'] / r['forward_ms']:.2f}"
+        vg = r["value_and_grad_ms"]
+        s += (f"  value_and_grad {vg:7.2f} ms (x{vg / r['forward_ms']:.2f}"
               f" fwd; through render {r['value_and_grad_render_ms']:.2f})")
     if "llvmpipe_ms" in r:
-        s += f"  llvmpipe {r['llvmpipe_ms']:6.2f} ms  ratio x{r['forward_ms'] / r['llvmpipe_ms']:.2f}"
+        gl = r["llvmpipe_ms"]
+        s += f"  llvmpipe {gl:6.2f} ms  ratio x{r['forward_ms'] / gl:.2f}"
     elif "llvmpipe_error" in r:
         s += f"  llvmpipe error: {r['llvmpipe_error']}"
     return s
@@ -167,7 +169,8 @@ def main(argv=None):
         print(_fmt(r))
     head = results["headline"][0]
     print("\nsummary (256^2, 4096 triangles):")
-    print(f"  forward {head['forward_ms']:.2f} ms; value_and_grad {head['value_and_grad_ms']:.2f} ms"
+    print(f"  forward {head['forward_ms']:.2f} ms; "
+          f"value_and_grad {head['value_and_grad_ms']:.2f} ms"
           f" = x{head['value_and_grad_ms'] / head['forward_ms']:.2f} forward (target <= x3)")
     if "llvmpipe_ms" in head:
         print(f"  llvmpipe {head['llvmpipe_ms']:.2f} ms: forward = x"

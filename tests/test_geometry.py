@@ -16,13 +16,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from diffshade import geometry as g
-from diffshade.geometry import bezier, surfaces
+from diffshade.geometry import surfaces
 
 
 def _edges_consistent(faces):
     """Closed, consistently oriented: each directed edge once, its reverse exactly once."""
     f = np.asarray(faces)
-    directed = [tuple(e) for tri in f for e in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0]))]
+    directed = [tuple(e) for tri in f
+                for e in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0]))]
     s = set(directed)
     return len(s) == len(directed) and all((b, a) in s for a, b in directed)
 

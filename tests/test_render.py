@@ -16,13 +16,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.flatten_util import ravel_pytree
-from opengl21_numpy import shade_point
 
 import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry import Mesh, icosphere, plane
 from diffshade.raster import rasterize
 from diffshade.render import lights_to_eye, render, shade_fragments
+from opengl21_numpy import shade_point
 
 W, H = 48, 40
 FOVY = 40.0
@@ -302,8 +302,8 @@ def test_gradients_are_finite_in_degenerate_cases(shininess, on_vertex, cutoff):
                            exponent=shininess, softness=0.0 if cutoff == 180.0 else 5.0)]
     mat = ds.Material(specular=0.5, shininess=shininess)
     for shading in ("flat", "phong"):
-        g = jax.grad(lambda p: jnp.sum(render(mesh, p[0], p[1], shading=shading, **SMALL)))(
-            (lights, mat))
+        g = jax.grad(lambda p, shading=shading: jnp.sum(
+            render(mesh, p[0], p[1], shading=shading, **SMALL)))((lights, mat))
         assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(g))
 
 

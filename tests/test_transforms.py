@@ -38,7 +38,7 @@ def test_perspective_maps_frustum_corners():
 
 
 def test_frustum_corners_and_equivalence_with_perspective():
-    l, r, b, t, n, f = -0.3, 0.5, -0.2, 0.4, 0.7, 9.0
+    l, r, b, t, n, f = -0.3, 0.5, -0.2, 0.4, 0.7, 9.0  # noqa: E741
     F = T.frustum(l, r, b, t, n, f)
     np.testing.assert_allclose(_ndc(F, (l, b, -n)), (-1, -1, -1), atol=1e-12)
     np.testing.assert_allclose(_ndc(F, (r, t, -n)), (1, 1, -1), atol=1e-12)
@@ -49,8 +49,9 @@ def test_frustum_corners_and_equivalence_with_perspective():
 
 
 def test_ortho_matches_gl_manual_matrix_and_corners():
-    l, r, b, t, n, f = -2.0, 3.0, -1.0, 4.0, 0.5, 8.0
-    ref = np.array([[2 / (r - l), 0, 0, -(r + l) / (r - l)], [0, 2 / (t - b), 0, -(t + b) / (t - b)],
+    l, r, b, t, n, f = -2.0, 3.0, -1.0, 4.0, 0.5, 8.0  # noqa: E741
+    ref = np.array([[2 / (r - l), 0, 0, -(r + l) / (r - l)],
+                    [0, 2 / (t - b), 0, -(t + b) / (t - b)],
                     [0, 0, -2 / (f - n), -(f + n) / (f - n)], [0, 0, 0, 1]])
     np.testing.assert_allclose(T.ortho(l, r, b, t, n, f), ref, rtol=1e-14)
     np.testing.assert_allclose(_ndc(ref, (l, b, -n)), (-1, -1, -1), atol=1e-14)
@@ -58,7 +59,8 @@ def test_ortho_matches_gl_manual_matrix_and_corners():
 
 
 def test_look_at_matches_glu_construction():
-    eye, center, up = np.array([1.0, 2.0, 3.0]), np.array([-1.0, 0.5, 0.0]), np.array([0.0, 1.0, 0.2])
+    eye, center = np.array([1.0, 2.0, 3.0]), np.array([-1.0, 0.5, 0.0])
+    up = np.array([0.0, 1.0, 0.2])
     # gluLookAt manual: F = center - eye, f = F/|F|, s = f x up', u = s' x f (s' = s / |s|)
     fwd = (center - eye) / np.linalg.norm(center - eye)
     s = np.cross(fwd, up / np.linalg.norm(up))
@@ -111,7 +113,8 @@ def test_normal_matrix_under_non_uniform_scale():
 
 
 def test_viewport_and_helpers():
-    w = np.asarray(T.viewport(jnp.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [0, 0, 0]]), 640, 480))
+    ndc = jnp.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [0, 0, 0]])
+    w = np.asarray(T.viewport(ndc, 640, 480))
     np.testing.assert_allclose(w, [[0, 0, 0], [640, 480, 1], [320, 240, 0.5]])
     p = T.transform_points(T.translate((1, 0, 0)), jnp.zeros((2, 3)))
     np.testing.assert_allclose(p, [[1, 0, 0, 1]] * 2)

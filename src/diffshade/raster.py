@@ -43,7 +43,6 @@ Rasterization is not differentiated: coverage is piecewise constant in the geome
 from __future__ import annotations
 
 import functools
-import math
 import weakref
 
 import equinox as eqx

@@ -79,7 +79,8 @@ def _light_list(lights) -> list[Light]:
     return list(lights)
 
 
-def lights_to_eye(lights: Light | Sequence[Light], model_view: Float[ArrayLike, "4 4"]) -> list[Light]:
+def lights_to_eye(lights: Light | Sequence[Light],
+                  model_view: Float[ArrayLike, "4 4"]) -> list[Light]:
     """World-space lights mapped to eye space by `model_view` (4, 4), as glLight does.
 
     Positions are transformed as points (with the w divide), directional-light directions and
@@ -92,14 +93,15 @@ def lights_to_eye(lights: Light | Sequence[Light], model_view: Float[ArrayLike, 
     for light in _light_list(lights):
         if isinstance(light, DirectionalLight):
             d = light.direction @ mv[:3, :3].T.astype(light.direction.dtype)
-            out.append(eqx.tree_at(lambda l: l.direction, light, d))
+            out.append(eqx.tree_at(lambda lt: lt.direction, light, d))
             continue
         p4 = light.position @ mv[:3, :3].T + mv[:3, 3]
         w = light.position @ mv[3, :3] + mv[3, 3]
-        new = eqx.tree_at(lambda l: l.position, light, (p4 / w[..., None]).astype(light.position.dtype))
+        pos = (p4 / w[..., None]).astype(light.position.dtype)
+        new = eqx.tree_at(lambda lt: lt.position, light, pos)
         if isinstance(light, SpotLight):
             s = light.direction @ mv[:3, :3].T
-            new = eqx.tree_at(lambda l: l.direction, new, s.astype(light.direction.dtype))
+            new = eqx.tree_at(lambda lt: lt.direction, new, s.astype(light.direction.dtype))
         out.append(new)
     return out
 

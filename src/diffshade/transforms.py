@@ -121,10 +121,10 @@ def frustum(left: float, right: float, bottom: float, top: float, near: float,
             far: float) -> Float[Array, "4 4"]:
     """Perspective projection of the frustum, as `glFrustum` (0 < near < far). Returns (4, 4)."""
     if not (near > 0 and far > near):
-        raise ValueError(f"`near` and `far` must satisfy 0 < near < far, got near={near}, far={far}")
+        raise ValueError(f"`near` and `far` must satisfy 0 < near < far, got {near}, {far}")
     if right == left or top == bottom:
         raise ValueError("`left` != `right` and `bottom` != `top` are required")
-    l, r, b, t, n, f = (float(v) for v in (left, right, bottom, top, near, far))
+    l, r, b, t, n, f = (float(v) for v in (left, right, bottom, top, near, far))  # noqa: E741
     return jnp.array([
         [2 * n / (r - l), 0.0, (r + l) / (r - l), 0.0],
         [0.0, 2 * n / (t - b), (t + b) / (t - b), 0.0],
@@ -146,7 +146,7 @@ def perspective(fovy: float, aspect: float, near: float, far: float) -> Float[Ar
     if not aspect > 0:
         raise ValueError(f"`aspect` must be > 0, got {aspect}")
     if not (near > 0 and far > near):
-        raise ValueError(f"`near` and `far` must satisfy 0 < near < far, got near={near}, far={far}")
+        raise ValueError(f"`near` and `far` must satisfy 0 < near < far, got {near}, {far}")
     f = 1.0 / math.tan(math.radians(fovy) / 2.0)
     n, fa = float(near), float(far)
     return jnp.array([
@@ -162,7 +162,7 @@ def ortho(left: float, right: float, bottom: float, top: float, near: float = -1
     """Orthographic projection, as `glOrtho` (near != far; may be negative). Returns (4, 4)."""
     if right == left or top == bottom or near == far:
         raise ValueError("`ortho` needs left != right, bottom != top and near != far")
-    l, r, b, t, n, f = (float(v) for v in (left, right, bottom, top, near, far))
+    l, r, b, t, n, f = (float(v) for v in (left, right, bottom, top, near, far))  # noqa: E741
     return jnp.array([
         [2 / (r - l), 0.0, 0.0, -(r + l) / (r - l)],
         [0.0, 2 / (t - b), 0.0, -(t + b) / (t - b)],
@@ -192,14 +192,15 @@ def transform_points(m: Float[ArrayLike, "4 4"],
 
 def transform_vectors(m: Float[ArrayLike, "3 3"] | Float[ArrayLike, "4 4"],
                       vectors: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
-    """Directions (*batch, 3) mapped by the upper 3x3 of `m` ((3, 3) or (4, 4)); returns (*batch, 3)."""
+    """Directions (*batch, 3) mapped by the upper 3x3 of `m` ((3, 3) or (4, 4)): (*batch, 3)."""
     m = as_float_array(m, "m")
     if m.shape not in ((3, 3), (4, 4)):
         raise ValueError(f"`m` must be 3x3 or 4x4, got shape {tuple(m.shape)}")
     return as_float_array(vectors, "vectors") @ m[:3, :3].T
 
 
-def viewport(ndc: Float[ArrayLike, "*batch 3"], width: int, height: int) -> Float[Array, "*batch 3"]:
+def viewport(ndc: Float[ArrayLike, "*batch 3"], width: int,
+             height: int) -> Float[Array, "*batch 3"]:
     """NDC (*batch, 3) -> window coordinates (x_w, y_w, z_w) for glViewport(0, 0, width, height)
     and glDepthRange(0, 1). Window y is up (see the module docstring)."""
     d = as_float_array(ndc, "ndc")

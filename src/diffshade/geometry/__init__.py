@@ -9,8 +9,8 @@ from .bezier import teapot as teapot
 from .bezier import teapot_patches as teapot_patches
 from .bezier import tessellate_patches as tessellate_patches
 from .bezier import tube_patches as tube_patches
-from .mesh import Mesh as Mesh
 from .io import load_mesh as load_mesh
+from .mesh import Mesh as Mesh
 from .mesh import concatenate as concatenate
 from .normals import face_areas as face_areas
 from .normals import face_normals as face_normals
@@ -26,10 +26,10 @@ from .primitives import tetra_sphere as tetra_sphere
 from .primitives import torus as torus
 from .primitives import uv_sphere as uv_sphere
 from .surfaces import ellipsoid as ellipsoid
+from .surfaces import ellipsoid_param as ellipsoid_param
 from .surfaces import implicit_mesh as implicit_mesh
+from .surfaces import implicit_torus as implicit_torus
 from .surfaces import parametric_mesh as parametric_mesh
 from .surfaces import quadric as quadric
-from .surfaces import implicit_torus as implicit_torus
 from .surfaces import sphere_param as sphere_param
 from .surfaces import torus_param as torus_param
-from .surfaces import ellipsoid_param as ellipsoid_param

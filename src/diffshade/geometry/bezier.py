@@ -3,7 +3,8 @@
 A degree-n Bezier curve with control points P_0..P_n is c(t) = sum_i B_{i,n}(t) P_i with the
 Bernstein polynomials B_{i,n}(t) = C(n, i) t^i (1 - t)^(n - i), t in [0, 1]. A patch with control
 net P_ij ((n+1) x (m+1) points, bicubic: 4 x 4) is p(u, v) = sum_ij B_{i,n}(u) B_{j,m}(v) P_ij.
-Its normal is dp/du x dp/dv (partials from the derivative of the Bernstein basis), normalized; where that cross product vanishes
+Its normal is dp/du x dp/dv (partials from the derivative of the Bernstein basis), normalized;
+where that cross product vanishes
 (a collapsed row of the net, e.g. at the apex of a surface of revolution) the normal is taken a
 tiny step inside the patch.
 
@@ -52,7 +53,8 @@ def bernstein(n: int, i: int, t: Float[ArrayLike, "*batch"]) -> Float[Array, "*b
     return math.comb(n, i) * t**i * (1 - t) ** (n - i)
 
 
-def bezier_curve(ctrl: Float[ArrayLike, "k d"], t: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch d"]:
+def bezier_curve(ctrl: Float[ArrayLike, "k d"],
+                 t: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch d"]:  # noqa: F821
     """Point of the Bezier curve with control points `ctrl` (n + 1, d) at `t` (*batch,)."""
     c = as_float_array(ctrl, "ctrl")
     if c.ndim != 2 or c.shape[0] < 1:
@@ -143,7 +145,7 @@ def tessellate_patches(ctrl: Float[ArrayLike, "k a b 3"], n: int = 8) -> Mesh:
 
 
 def _quarter_arcs():
-    """Control points (4 arcs, 4, 2) of a unit circle as four cubic quarter arcs, counter-clockwise."""
+    """Control points (4 arcs, 4, 2) of the unit circle as four cubic quarter arcs (CCW)."""
     arcs = []
     for q in range(4):
         a0, a1 = q * math.pi / 2, (q + 1) * math.pi / 2
@@ -182,7 +184,7 @@ def revolve_profile(profile: Float[ArrayLike, "k 2"]) -> Float[Array, "p 4 4 3"]
     return jnp.asarray(np.asarray(nets), dtype=jnp.result_type(float))
 
 
-def tube_patches(spine: Float[ArrayLike, "k 3"], radii: Float[ArrayLike, "k"],
+def tube_patches(spine: Float[ArrayLike, "k 3"], radii: Float[ArrayLike, "k"],  # noqa: F821
                  up: Float[ArrayLike, "3"] = (0.0, 1.0, 0.0)) -> Float[Array, "p 4 4 3"]:
     """Bicubic patches of a tube around a piecewise-cubic spine (3 s + 1, 3) with radii (3 s + 1,).
 
@@ -226,7 +228,7 @@ _HANDLE_R = [0.07, 0.07, 0.07, 0.07]
 
 
 def teapot_patches() -> Float[Array, "p 4 4 3"]:
-    """Control nets (28, 4, 4, 3) of the teapot: body 12, lid 8, spout 4, handle 4 (see `teapot`)."""
+    """Control nets (28, 4, 4, 3) of the teapot: body 12, lid 8, spout 4, handle 4."""
     return jnp.concatenate([revolve_profile(_BODY), revolve_profile(_LID),
                             tube_patches(_SPOUT, _SPOUT_R), tube_patches(_HANDLE, _HANDLE_R)])
 

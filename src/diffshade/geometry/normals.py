@@ -3,7 +3,8 @@
 * Face normal of a triangle (p0, p1, p2): n = (p1 - p0) x (p2 - p0) / |...| (right-hand rule:
   counter-clockwise vertices seen from the side the normal points to).
 * Vertex normals: the normalized sum of the adjacent faces' normals, either each unit face normal
-  counted once ("uniform") or weighted by the face's area ("area": the sum of the raw cross products,
+  counted once ("uniform") or weighted by the face's area ("area": the sum of the raw cross
+  products,
   which are twice the areas times the unit normals).
 * Implicit surface f(p) = 0: n = grad f / |grad f| (pointing towards increasing f), via `jax.grad`.
 * Parametric surface p(u, v): n = dp/du x dp/dv normalized, via `jax.jacfwd`.
@@ -66,7 +67,8 @@ def face_normals(vertices: Float[ArrayLike, "n 3"], faces: Int[ArrayLike, "m 3"]
     return _face_normals(as_float_array(vertices, "vertices"), jnp.asarray(faces), bool(normalized))
 
 
-def face_areas(vertices: Float[ArrayLike, "n 3"], faces: Int[ArrayLike, "m 3"]) -> Float[Array, "m"]:
+def face_areas(vertices: Float[ArrayLike, "n 3"],
+               faces: Int[ArrayLike, "m 3"]) -> Float[Array, "m"]:  # noqa: F821
     """Triangle areas (m,), finite gradient at zero area."""
     n = face_normals(vertices, faces, normalized=False)
     sq = jnp.sum(n * n, -1)

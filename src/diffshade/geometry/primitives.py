@@ -57,7 +57,7 @@ def _subdivide_sphere(v, f, subdivisions):
     for _ in range(subdivisions):
         cache: dict[tuple[int, int], int] = {}
 
-        def mid(a, b):
+        def mid(a, b, cache=cache):
             key = (a, b) if a < b else (b, a)
             if key not in cache:
                 p = v[a] + v[b]
