@@ -37,29 +37,36 @@ def scene(dtype=jnp.float32):
 
 
 def numpy_shade(p, n, spot, point, mat, ga=0.2):
-    """Plain NumPy, (H, W, 3) arrays: the same equation, written the obvious way."""
-    v = -p / np.linalg.norm(p, axis=-1, keepdims=True)
-    out = mat["emission"] + mat["ambient"] * ga
+    """NumPy, float32, vectors as separate x, y, z planes (faster than (H, W, 3) with .sum(-1))."""
+    f32 = np.float32
+    px, py, pz = p
+    nx, ny, nz = n
+    vn = np.sqrt(px * px + py * py + pz * pz)
+    vx, vy, vz = -px / vn, -py / vn, -pz / vn
+    out = [np.full(px.shape, mat["emission"][c] + mat["ambient"][c] * f32(ga), f32)
+           for c in range(3)]
     for light in (spot, point):
-        L = light["position"] - p
-        d = np.linalg.norm(L, axis=-1, keepdims=True)
-        l = L / d
+        lx, ly, lz = (light["position"][i] - q for i, q in enumerate((px, py, pz)))
+        d = np.sqrt(lx * lx + ly * ly + lz * lz)
+        lx, ly, lz = lx / d, ly / d, lz / d
         kc, kl, kq = light["attenuation"]
-        att = 1.0 / (kc + kl * d + kq * d * d)
+        att = f32(1) / (kc + kl * d + kq * d * d)
         if "cutoff" in light:
             s = light["direction"] / np.linalg.norm(light["direction"])
-            c = np.sum(-l * s, axis=-1, keepdims=True)
+            c = -(lx * s[0] + ly * s[1] + lz * s[2])
             inside = c >= np.cos(np.radians(light["cutoff"]))
-            att = att * np.where(inside, np.maximum(c, 0) ** light["exponent"], 0.0)
-        ndl = np.sum(n * l, axis=-1, keepdims=True)
-        h = l + v
-        h /= np.linalg.norm(h, axis=-1, keepdims=True)
-        ndh = np.maximum(np.sum(n * h, axis=-1, keepdims=True), 0)
-        spec = np.where(ndl > 0, ndh ** mat["shininess"], 0.0)
-        out = out + att * (mat["ambient"] * light["ambient"]
-                           + np.maximum(ndl, 0) * mat["diffuse"] * light["diffuse"]
-                           + spec * mat["specular"] * light["specular"])
-    return out
+            att = att * np.where(inside, np.maximum(c, f32(0)) ** light["exponent"], f32(0))
+        ndl = nx * lx + ny * ly + nz * lz
+        hx, hy, hz = lx + vx, ly + vy, lz + vz
+        hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+        ndh = np.maximum((nx * hx + ny * hy + nz * hz) / hn, f32(0))
+        spec = np.where(ndl > 0, ndh ** mat["shininess"], f32(0))
+        diff = np.maximum(ndl, f32(0))
+        for ch in range(3):
+            out[ch] += att * (mat["ambient"][ch] * light["ambient"][ch]
+                              + diff * (mat["diffuse"][ch] * light["diffuse"][ch])
+                              + spec * (mat["specular"][ch] * light["specular"][ch]))
+    return np.stack(out, -1)
 
 
 def median_ms(fn, repeats):
@@ -99,7 +106,8 @@ def main():
 
     to_np = lambda m: {k: np.asarray(v, np.float32) for k, v in vars(m).items()}
     spot_np, point_np, mat_np = to_np(lights[0]), to_np(lights[1]), to_np(mat)
-    p_np, n_np = np.asarray(points), np.asarray(normals)
+    p_np = tuple(np.ascontiguousarray(np.asarray(points)[..., i]) for i in range(3))
+    n_np = tuple(np.ascontiguousarray(np.asarray(normals)[..., i]) for i in range(3))
     ref = numpy_shade(p_np, n_np, spot_np, point_np, mat_np)
     got = np.asarray(forward(lights, mat))
     err = float(np.max(np.abs(got - ref)))

@@ -361,4 +361,18 @@ def shade(
         rgb_back = side(flipped, back_material if back_material is not None else material)
         rgb_front = tuple(jnp.where(facing, f, b) for f, b in zip(rgb_front, rgb_back, strict=True))
     out_shape = jnp.broadcast_shapes(points.shape, normals.shape)[:-1]
-    return jnp.stack([jnp.broadcast_to(c, out_shape) for c in rgb_front], axis=-1)
+    return _interleave(tuple(jnp.broadcast_to(c, out_shape) for c in rgb_front))
+
+
+def _interleave(channels):
+    """Stack the three channel arrays into (..., 3).
+
+    Fused into the (..., 3) concatenation, XLA's CPU backend would evaluate the whole lighting
+    equation once per channel, without vectorizing. A conditional is a fusion boundary: the
+    channels are computed by one loop first, then interleaved (1.5-3x faster here). Both
+    branches are the same stack, so the data-dependent predicate only keeps XLA from folding it.
+    """
+    stack = lambda c: jnp.stack(c, axis=-1)
+    if channels[0].size == 0:
+        return stack(channels)
+    return jax.lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), stack, stack, channels)
