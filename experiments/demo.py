@@ -228,7 +228,20 @@ def contours_section(out: Path) -> dict:
             "cassini_curve_counts": counts}
 
 
-SECTIONS = [("lighting", lighting_section), ("fit", fit_section), ("contours", contours_section)]
+def render_section(out: Path) -> dict:
+    """The course comparison through the rasterizer: flat vs Gouraud vs Phong on a coarse and a
+    fine sphere, the teapot material grid, a spotlight with attenuation on a plane."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from shading_comparison import flat_gouraud_phong, spotlight_plane, teapot_grid
+
+    spheres, pots, spots = flat_gouraud_phong(out), teapot_grid(out), spotlight_plane(out)
+    return {"figures": [Path(r["figure"]).name for r in (spheres, pots, spots)],
+            "sphere_timings_ms": spheres["timings_ms"], "teapot_triangles": pots["triangles"],
+            "spot_attenuations": spots["attenuations"]}
+
+
+SECTIONS = [("lighting", lighting_section), ("render", render_section), ("fit", fit_section),
+            ("contours", contours_section)]
 
 
 def main(argv=None) -> int:
