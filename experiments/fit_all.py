@@ -22,9 +22,10 @@ light takes the point light's direction, the point light drifts far away, where 
 light imitates the weak directional one); LM then crawls towards infinity until max_steps.
 
 Batched multi-start: `jax.vmap` over `diffshade.fitting.solve` with Levenberg-Marquardt, against
-the loop of `fit` calls. Under vmap the solver's while loop runs until the LAST start stops (the
-step limit for starts stuck in a local minimum) and both branches of every accept/reject
-condition are evaluated for all starts.
+a loop of the same jitted `solve` over the starts (and the loop of `fit` calls, which adds a
+per-step host callback for its loss history). Under vmap the solver's while loop runs until the
+LAST start stops (the step limit for starts stuck in a local minimum) and both branches of every
+accept/reject condition are evaluated for all starts.
 
     .venv/bin/python experiments/fit_all.py [--out out/fit_all] [--quick]
 """
@@ -174,13 +175,19 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
         batched_compile = time.perf_counter() - tc
         # Interleaved repeats; wall time (min) and this process's CPU time (all threads), the
         # latter less sensitive to other jobs on the machine.
+        # The loop is timed as a loop of the same jitted `solve` (no per-step history callback,
+        # which `fit` adds), so that the comparison isolates vmap.
+        one = jax.jit(lambda p0, t: solve(render, p0, t, free=free, solver=solver,
+                                          max_steps=MAX_STEPS))
+        one_c = one.lower(starts[0], target).compile()
         batched_times, loop_times = [], []
         for _ in range(REPEATS):
             tr, cr = time.perf_counter(), time.process_time()
             fitted = jax.block_until_ready(compiled(stacked, target))
             batched_times.append((time.perf_counter() - tr, time.process_time() - cr))
             tr, cr = time.perf_counter(), time.process_time()
-            run_loop(render, starts, target, free, truth, lambda r: True, [])
+            for st in starts:
+                jax.block_until_ready(one_c(st, target))
             loop_times.append((time.perf_counter() - tr, time.process_time() - cr))
         batched_s, batched_cpu = (min(t[i] for t in batched_times) for i in (0, 1))
         loop_s, loop_cpu = (min(t[i] for t in loop_times) for i in (0, 1))
@@ -196,6 +203,8 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
         batched = {"works": True, "successes": int(sum(b_ok)), "success_rate": sum(b_ok) / n_starts,
                    "same_outcome_as_loop": bool(all(agree)), "seconds": batched_s,
                    "compile_seconds": batched_compile, "loop_seconds": loop_s,
+                   "loop_of": "the same jitted solve, one start at a time",
+                   "fit_loop_seconds": clean_s,
                    "speedup_vs_loop": loop_s / batched_s,
                    "cpu_seconds": batched_cpu, "loop_cpu_seconds": loop_cpu,
                    "cpu_speedup_vs_loop": loop_cpu / batched_cpu,
@@ -206,6 +215,11 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
                    "batched_lane_steps": "every start runs until the last one stops "
                                          f"(<= {MAX_STEPS} x {n_starts})"}
         ratio = loop_cpu / batched_cpu
+        batched["verdict_caveat"] = (
+            "timings on this shared 2-core machine vary by up to 10x between repeats (see the "
+            "*_repeats fields); the work count is the stable measure: the loop takes "
+            f"{batched['loop_total_steps']} solver steps, the batched solve "
+            f"{MAX_STEPS} x {n_starts} = {MAX_STEPS * n_starts} start-steps")
         batched["verdict"] = ("batched is faster" if ratio > 1.15 else
                               "about the same work: each vmapped step is cheaper per start, but "
                               "the vmapped while loop runs every start until the slowest (stuck) "

@@ -138,7 +138,7 @@ def gbuffer_renderer(g: GBuffer, *, global_ambient=0.1, background=0.0, model="b
                        global_ambient=global_ambient)
         return jnp.where(g.mask[..., None], rgb, background)
 
-    return render
+    return jax.jit(render)  # fit traces through it; the figure and error evaluations reuse it
 
 
 def plane_gbuffer(width: int, height: int, *, point=(0.0, 0.0, -4.0), normal=(0.0, 0.6, 0.8),
