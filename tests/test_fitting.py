@@ -135,6 +135,23 @@ def test_gradient_through_solve_matches_finite_differences():
     np.testing.assert_allclose(jnp.sum(g * direction), fd, rtol=1e-4)
 
 
+def test_solve_under_jit_and_vmap_over_starts():
+    # The target closed over inside a jit, and a batch of starting shininess values.
+    target = render(([LIGHT], TRUE_MAT))
+    starts = jnp.array([5.0, 10.0, 60.0])
+
+    @jax.jit
+    def one(s):
+        m0 = eqx.tree_at(lambda m: m.shininess, TRUE_MAT, s)
+        p, sol = solve(render, ([LIGHT], m0), target, free=lambda p: p[1].shininess,
+                       return_solution=True)
+        return p[1].shininess, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+    shin, ok, steps = jax.vmap(one)(starts)
+    np.testing.assert_allclose(shin, 25.0, rtol=1e-6)
+    assert bool(jnp.all(ok)) and steps.shape == (3,)
+
+
 def test_huber_loss_resists_outliers():
     target = np.array(render(([LIGHT], TRUE_MAT)))
     target[10:13, 15:18] += 3.0  # a few corrupted pixels

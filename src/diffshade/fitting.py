@@ -202,7 +202,8 @@ def _setup(render_fn, params0, target, free, mask, weights, loss, huber_delta, b
     if not callable(render_fn):
         raise TypeError(f"`render_fn` must be callable, got {type(render_fn).__name__}")
     target = as_float_array(target, "target")
-    if not isinstance(target, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(target))):
+    # numpy, not jnp: inside a caller's jit a jnp reduction of even a concrete target is traced.
+    if not isinstance(target, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(target))):
         raise ValueError("`target` must be finite, got NaN or inf (mask such pixels with `mask`)")
     rendered = jax.eval_shape(render_fn, params0)
     if tuple(rendered.shape) != tuple(target.shape):
@@ -263,14 +264,17 @@ def _run(problem, solver, y0, args, max_steps):
 def solve(render_fn: Callable[[PyTree], Array], params0: PyTree, target, *, free,
           solver=None, mask=None, weights=None, loss: str = "l2", huber_delta: float = 0.1,
           bounded_colours: bool = False, max_steps: int = 100, rtol: float = 1e-8,
-          atol: float = 1e-8) -> PyTree:
-    """The fitted parameters only: pure, jit-able, and differentiable with respect to `target`
-    (and the fixed parameters) through optimistix's implicit adjoint. See `fit` for the arguments.
+          atol: float = 1e-8, return_solution: bool = False):
+    """The fitted parameters only: pure, jit- and vmap-able, and differentiable with respect to
+    `target` (and the fixed parameters) through optimistix's implicit adjoint. See `fit` for the
+    arguments. With `return_solution=True` returns `(params, solution)`, the optimistix
+    `Solution` giving `result` and `stats["num_steps"]` (per start under vmap).
     """
     problem, y0, args = _setup(render_fn, params0, target, free, mask, weights, loss,
                                huber_delta, bounded_colours)
     sol = _run(problem, solver or _default_solver(rtol, atol), y0, args, max_steps)
-    return problem.params(sol.value, args[1])
+    params = problem.params(sol.value, args[1])
+    return (params, sol) if return_solution else params
 
 
 # The per-step hook is one module-level function, so that the compiled solve is cached across
