@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -35,18 +33,9 @@ from matplotlib import cbook  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
 from diffshade.contours import CASE_NAMES, find_contours_multi, marching_squares  # noqa: E402
+from diffshade.io import save_figure, save_json  # noqa: E402
 
 RULES = ("asymptotic", "mean", "low", "high")
-
-
-def write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2)
-        fh.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
 
 
 def case_field(case: int, saddle_value: float = 0.0) -> np.ndarray:
@@ -97,7 +86,7 @@ def figure_cases(out: Path):
             draw_cell(ax, f, "asymptotic")
     fig.suptitle("the 16 cases (filled = ABOVE the level, a tie counts as above)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out / "cases.png", dpi=72)
+    save_figure(fig, out / "cases.png", dpi=72)
     plt.close(fig)
 
     fig, axes = plt.subplots(1, 5, figsize=(9, 2.4))
@@ -114,7 +103,7 @@ def figure_cases(out: Path):
     fig.suptitle("the four distinct cases up to symmetry (saddle: both interpretations)",
                  fontsize=9)
     fig.tight_layout()
-    fig.savefig(out / "unique_cases.png", dpi=72)
+    save_figure(fig, out / "unique_cases.png", dpi=72)
     plt.close(fig)
 
 
@@ -138,7 +127,7 @@ def disagreements(field: np.ndarray, levels: np.ndarray):
                 for r in RULES}
         for a, b in itertools.combinations(RULES, 2):
             pair_counts[f"{a}/{b}"] += int(np.any(ends[a] != ends[b], axis=-1).sum())
-    lines = {r: sum(len(x) for x in find_contours_multi(field, levels, saddle=r))
+    lines = {r: sum(len(x) for x in find_contours_multi(field, levels, saddle=r, ties="above"))
              for r in RULES}
     return {
         "levels": len(levels),
@@ -177,7 +166,7 @@ def main():
         "seed": args.seed,
     }
     res["seconds"] = round(time.perf_counter() - t0, 2)
-    write_json(args.results, res)
+    save_json(args.results, res)
     print(json.dumps(res, indent=1))
 
 

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,6 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffshade.contours import find_contours  # noqa: E402
+from diffshade.io import save_figure, save_json  # noqa: E402
 
 L = 2.0  # domain [-L, L]^2
 RULES = ("asymptotic", "mean", "low", "high")
@@ -79,16 +78,6 @@ def fit_order(h, err):
     return float(p[0])
 
 
-def write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2)
-        fh.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-
-
 def regimes(out: Path, n: int):
     a = 1.0
     cases = [("b = 0.02 (b << h)", 0.02), ("b = 0.8 < a", 0.8), ("b = a (lemniscate)", 1.0),
@@ -118,7 +107,7 @@ def regimes(out: Path, n: int):
     fig.suptitle(f"Cassini ovals at level 0, a = 1, {n} x {n} grid (asymptotic decider)",
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(out / "regimes.png", dpi=72)
+    save_figure(fig, out / "regimes.png", dpi=72)
     plt.close(fig)
     # the lemniscate's pinch is a saddle of f exactly at the level: which of 1 or 2 curves a
     # grid sees depends on where the pinch falls; tiny ovals vanish between samples
@@ -155,7 +144,7 @@ def crossings(out: Path):
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title(f"crossings on a {n} x {n} grid (a = 1, b = 1.2)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(out / "crossings.png", dpi=90)
+    save_figure(fig, out / "crossings.png", dpi=90)
     plt.close(fig)
 
 
@@ -191,7 +180,7 @@ def convergence(out: Path, sizes):
     ax.legend(fontsize=7)
     ax.grid(True, which="both", lw=0.3)
     fig.tight_layout()
-    fig.savefig(out / "convergence.png", dpi=90)
+    save_figure(fig, out / "convergence.png", dpi=90)
     plt.close(fig)
     return rows, out_orders
 
@@ -220,7 +209,7 @@ def main():
         "convergence": rows,
         "seconds": round(time.perf_counter() - t0, 2),
     }
-    write_json(args.results, res)
+    save_json(args.results, res)
     summary = {k: v["asymptotic"] for k, v in counts.items()}
     print(json.dumps({"orders": orders, "regimes_200": summary}, indent=1))
 

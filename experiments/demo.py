@@ -9,10 +9,7 @@ progress line; files are written atomically (temporary file, then rename).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -26,26 +23,10 @@ import numpy as np  # noqa: E402
 
 import diffshade as ds  # noqa: E402
 from diffshade.gbuffer import sphere_gbuffer  # noqa: E402
+from diffshade.io import save_figure, save_json  # noqa: E402
 from diffshade.shininess import blinn_exponent  # noqa: E402
 
 SIZE = 160
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
-
-
-def save_figure(fig, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
 
 
 def sphere_image(lights, material, *, model="blinn", size=SIZE, background=0.08):
@@ -86,7 +67,7 @@ def lighting_section(out: Path) -> dict:
         images.append(sphere_image(key, eqx_replace(mat, shininess=b), model="blinn"))
         titles.append(f"Blinn matched b={b:.1f}")
     save_figure(grid_figure(images, titles, 3, "Phong vs Blinn (modified Phong) highlights"),
-                out / "phong_vs_blinn.png")
+                out / "phong_vs_blinn.png", dpi=100, bbox_inches="tight")
 
     # Point vs directional vs spot light.
     lights = {
@@ -102,7 +83,8 @@ def lighting_section(out: Path) -> dict:
                                              softness=6.0),
     }
     images = [sphere_image(light, mat) for light in lights.values()]
-    save_figure(grid_figure(images, list(lights), 4, "Light types"), out / "light_types.png")
+    save_figure(grid_figure(images, list(lights), 4, "Light types"), out / "light_types.png",
+                dpi=100, bbox_inches="tight")
 
     # Materials that differ only in their modified-Phong parameters (ks and shininess).
     shin = [2.0, 10.0, 50.0, 250.0]
@@ -113,7 +95,7 @@ def lighting_section(out: Path) -> dict:
             images.append(sphere_image(key, eqx_replace(mat, specular=k, shininess=s)))
             titles.append(f"ks={k:g}, s={s:g}")
     save_figure(grid_figure(images, titles, len(shin), "Modified-Phong material grid"),
-                out / "material_grid.png")
+                out / "material_grid.png", dpi=100, bbox_inches="tight")
 
     table = {f"{a:g}": float(b / a) for a, b in zip(
         [1.0, 2, 5, 10, 20, 50, 100, 200, 500],
@@ -168,7 +150,7 @@ def fit_section(out: Path) -> dict:
     axes[3].set_ylabel("loss 0.5 sum r^2")
     axes[3].legend()
     axes[3].set_title("loss per step")
-    save_figure(fig, out / "fit_material.png")
+    save_figure(fig, out / "fit_material.png", dpi=100, bbox_inches="tight")
 
     def errors(m):
         return {n: float(np.max(np.abs(np.asarray(getattr(m, n)) - np.asarray(getattr(true, n)))
@@ -222,7 +204,7 @@ def contours_section(out: Path) -> dict:
     axes[1].set_aspect("equal")
     axes[1].legend()
     axes[1].set_title("Ovals of Cassini, a = 1")
-    save_figure(fig, out / "contours.png")
+    save_figure(fig, out / "contours.png", dpi=100, bbox_inches="tight")
     return {"figures": ["contours.png"], "dem_levels": len(levels),
             "dem_contours": sum(map(len, lines)), "dem_contour_ms": round(contour_ms, 1),
             "cassini_curve_counts": counts}
@@ -259,8 +241,9 @@ def main(argv=None) -> int:
         result["seconds"] = round(time.perf_counter() - t, 2)
         summary["sections"][name] = result
         print(f"[{i}/{len(SECTIONS)}] {name} done in {result['seconds']} s", flush=True)
-        atomic_write_bytes(out / "summary.json", json.dumps(summary, indent=2).encode())
-    print(f"wrote {out / 'summary.json'} and {sum(len(r.get('figures', [])) for r in summary['sections'].values())} figures")
+        save_json(out / "summary.json", summary)
+    n_figures = sum(len(r.get("figures", [])) for r in summary["sections"].values())
+    print(f"wrote {out / 'summary.json'} and {n_figures} figures")
     return 0
 
 

@@ -20,11 +20,8 @@ writing, the sphere and analytic tilted-plane G-buffers, error measures).
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -42,6 +39,8 @@ import numpy as np  # noqa: E402
 import diffshade as ds  # noqa: E402
 from diffshade.fitting import fit  # noqa: E402
 from diffshade.gbuffer import GBuffer, sphere_gbuffer  # noqa: E402
+from diffshade.io import save_figure as _save_figure  # noqa: E402
+from diffshade.io import save_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NAME = "fit_material"
@@ -55,26 +54,12 @@ MATERIAL_FIELDS = ("ambient", "diffuse", "specular", "shininess")
 def write_json(name: str, data: dict, results_dir: Path | None = None) -> Path:
     """Write results/<name>.json atomically (temporary file in the same folder, then rename)."""
     folder = Path(results_dir) if results_dir is not None else ROOT / "results"
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{name}.json"
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(to_jsonable(data), fh, indent=1)
-        fh.write("\n")
-    os.replace(tmp, path)
-    return path
+    return Path(save_json(folder / f"{name}.json", to_jsonable(data), indent=1))
 
 
 def save_figure(fig, path: Path, dpi: int = 90) -> Path:
     """Save a matplotlib figure atomically as PNG and close it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return Path(_save_figure(fig, path, dpi=dpi, bbox_inches="tight"))
 
 
 def to_jsonable(x):

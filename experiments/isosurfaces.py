@@ -18,10 +18,7 @@ Writes results/isosurfaces.json (atomically) and PNGs under --out. Seeded; about
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -34,6 +31,7 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 from skimage.measure import marching_cubes as sk_marching_cubes  # noqa: E402
 from skimage.measure import mesh_surface_area  # noqa: E402
 
+from diffshade.io import save_figure, save_json  # noqa: E402
 from diffshade.isosurface import marching_cubes  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,7 +137,7 @@ def plot_matplotlib(meshes, path):
         ax.set_axis_off()
         ax.set_title(f"{name}: {len(f)} faces")
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.95, wspace=0, hspace=0.05)
-    atomic_savefig(fig, path)
+    save_figure(fig, path)
 
 
 def plot_render(meshes, path, size=256):
@@ -169,28 +167,8 @@ def plot_render(meshes, path, size=256):
         ax.set_axis_off()
         ax.set_title(f"{name} (diffshade.render, phong)")
     fig.tight_layout()
-    atomic_savefig(fig, path)
+    save_figure(fig, path)
     return times
-
-
-def atomic_savefig(fig, path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.png")
-    os.close(fd)
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2)
-        fh.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------------------
@@ -277,7 +255,7 @@ def main(argv=None):
     ax.set_title(f"sphere R = {R_SPHERE}: mesh vs exact")
     ax.legend()
     fig.tight_layout()
-    atomic_savefig(fig, args.out / "isosurface_convergence.png")
+    save_figure(fig, args.out / "isosurface_convergence.png")
     plot_matplotlib(meshes_fig, args.out / "isosurface_matplotlib.png")
 
     render_info = "skipped (--quick)"
@@ -298,7 +276,7 @@ def main(argv=None):
         "ambiguity_rule": "face: asymptotic decider; interior (MC33) ambiguities not resolved",
         "command": " ".join(["experiments/isosurfaces.py"] + (argv or sys.argv[1:])),
     }
-    atomic_write_json(args.results, result)
+    save_json(args.results, result)
     print("wrote", args.results, "and figures under", args.out)
 
 

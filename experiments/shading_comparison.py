@@ -19,9 +19,7 @@ experiments/demo.py can call it. Deterministic (no randomness).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -36,31 +34,13 @@ import numpy as np  # noqa: E402
 import diffshade as ds  # noqa: E402
 from diffshade import transforms as T  # noqa: E402
 from diffshade.geometry import plane, teapot, tetra_sphere  # noqa: E402
-from diffshade.io import save_png  # noqa: E402
+from diffshade.io import save_figure, save_json, save_png  # noqa: E402
 from diffshade.render import render  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NAME = "shading_comparison"
 SIZE = 192
 BACKGROUND = (0.06, 0.06, 0.08, 1.0)
-
-
-def _atomic_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=1)
-    os.replace(tmp, path)
-
-
-def _save_fig(fig, path: Path) -> str:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return str(path)
 
 
 def _grid(images, titles, ncols, title, row_labels=None):
@@ -118,7 +98,8 @@ def flat_gouraud_phong(out: Path, size: int = SIZE) -> dict:
             times[f"{shading}_{mesh.n_faces}"] = {"first_call_ms": first, "ms": ms}
             save_png(out / f"sphere_{mesh.n_faces}_{shading}.png", np.clip(img, 0, 1))
     fig = _grid(images, titles, 3, "Flat vs Gouraud vs Phong shading (Blinn-Phong lighting)")
-    return {"figure": _save_fig(fig, out / "flat_gouraud_phong.png"), "timings_ms": times,
+    figure = save_figure(fig, out / "flat_gouraud_phong.png", dpi=90, bbox_inches="tight")
+    return {"figure": figure, "timings_ms": times,
             "images": images}
 
 
@@ -148,7 +129,8 @@ def teapot_grid(out: Path, size: int = 160, n: int = 8) -> dict:
     fig = _grid(list(imgs), titles, 3, "One teapot, materials differing only in shininess and ks")
     for i, img in enumerate(imgs):
         save_png(out / f"teapot_{i}.png", np.clip(np.asarray(img), 0, 1))
-    return {"figure": _save_fig(fig, out / "teapot_grid.png"), "triangles": mesh.n_faces,
+    figure = save_figure(fig, out / "teapot_grid.png", dpi=90, bbox_inches="tight")
+    return {"figure": figure, "triangles": mesh.n_faces,
             "shininess": ss.tolist(), "ks": kk.tolist(),
             "timings_ms": {"vmap_9_first_call": first, "vmap_9": ms}, "images": list(imgs)}
 
@@ -182,7 +164,8 @@ def spotlight_plane(out: Path, size: int = SIZE) -> dict:
     for i, img in enumerate(images):
         save_png(out / f"spot_{i}.png", np.clip(np.asarray(img), 0, 1))
     fig = _grid(images, titles, 3, "Spotlight (cutoff 28 deg, exponent 12) with attenuation")
-    return {"figure": _save_fig(fig, out / "spotlight_plane.png"), "timings_ms": times,
+    figure = save_figure(fig, out / "spotlight_plane.png", dpi=90, bbox_inches="tight")
+    return {"figure": figure, "timings_ms": times,
             "attenuations": [c[3] for c in cases], "images": images}
 
 
@@ -218,7 +201,7 @@ def main(out_dir: str | os.PathLike = f"out/{NAME}", *, docs: bool = False) -> d
             _strip(pots["images"][::4], img / "render_teapots.png", 1),
             _strip([spots["images"][i] for i in (0, 1, 4)], img / "render_spotlight.png", 2),
         ]
-    _atomic_json(ROOT / "results" / f"{NAME}.json", result)
+    save_json(ROOT / "results" / f"{NAME}.json", result)
     print(f"[{NAME}] done in {result['total_s']:.1f} s", flush=True)
     return result
 

@@ -6,8 +6,8 @@ Data: the Jacksboro fault DEM shipped with matplotlib (344 x 403 int16 elevation
 1. contours every 20 m with ``find_contours_multi`` (one call for all levels); the polylines
    equal scikit-image's level by level (the default ``ties="below"``: the DEM is integer-valued,
    so integer levels hit samples exactly; the count of levels where ``ties="above"``, the
-   convention of ``marching_squares``, differs is reported), and the time against scikit-image (a loop) and contourpy
-   (``multi_lines``) in the same run;
+   convention of ``marching_squares``, differs is reported), and the time against
+   scikit-image (a loop) and contourpy (``multi_lines``) in the same run;
 2. hill shading with ``diffshade.shade`` (a directional light, Lambert only, viewer along +z)
    against ``matplotlib.colors.LightSource.hillshade``: where the two models coincide (pure
    diffuse, no ambient, no slope facing away from the sun) they must agree to ~1e-6 after
@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import tempfile
 import time
 from pathlib import Path
 
@@ -43,16 +41,7 @@ from matplotlib.colors import LightSource  # noqa: E402
 
 import diffshade as ds  # noqa: E402
 from diffshade.contours import find_contours_multi, sun_direction, terrain_normals  # noqa: E402
-
-
-def write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2)
-        fh.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+from diffshade.io import save_figure, save_json  # noqa: E402
 
 
 def load_dem():
@@ -158,7 +147,7 @@ def main():
     ax.set_xticks([])
     ax.set_yticks([])
     fig.tight_layout()
-    fig.savefig(args.out / "terrain_contours.png", dpi=64)
+    save_figure(fig, args.out / "terrain_contours.png", dpi=64)
     plt.close(fig)
 
     n1 = terrain_normals(z, dx=dx, dy=dy, vert_exag=1.0)
@@ -176,7 +165,7 @@ def main():
         a_.set_xticks([])
         a_.set_yticks([])
     fig.tight_layout()
-    fig.savefig(args.out / "hillshade_vs_matplotlib.png", dpi=64)
+    save_figure(fig, args.out / "hillshade_vs_matplotlib.png", dpi=64)
     plt.close(fig)
 
     res = {
@@ -195,7 +184,7 @@ def main():
         "hillshade": {"azimuth": az, "altitude": alt, **cmp},
         "seconds": round(time.perf_counter() - t_start, 2),
     }
-    write_json(args.results, res)
+    save_json(args.results, res)
     print(json.dumps(res, indent=1))
 
 

@@ -6,9 +6,9 @@ checks that need values are skipped (shapes are still checked), so validation ne
 
 from __future__ import annotations
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def is_concrete(x) -> bool:

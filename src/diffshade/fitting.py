@@ -13,13 +13,15 @@ Parameter domains are declared once on the parameter classes (`PointLight.domain
 
 | domain        | fields                                   | map from unconstrained z     |
 |---------------|------------------------------------------|------------------------------|
-| nonnegative   | colours, intensities, spot exponent      | softplus(z) (sigmoid(z) for colours with `bounded_colours=True`) |
+| nonnegative   | colours, intensities, spot exponent      | softplus(z) (1)              |
 | positive      | shininess                                | exp(z)                       |
 | attenuation   | (kc, kl, kq)                             | softplus(z) per coefficient  |
 | unit_vector   | directions                               | z / |z|                      |
 | cutoff        | spot cutoff (degrees)                    | 90 sigmoid(z), in (0, 90)    |
 | unit_interval | alpha                                    | sigmoid(z)                   |
 | real          | positions                                | z                            |
+
+(1) sigmoid(z) for the colour coefficients when `bounded_colours=True`.
 
 Identifiability: when both a light's intensity and a material's reflectance of the same term are
 free, only their product (ka*Ia, kd*Id, ks*Is per channel) is determined by the image; fix one

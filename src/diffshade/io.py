@@ -1,4 +1,7 @@
-"""Image output: linear float images to 8-bit, PNG files written atomically (imageio).
+"""Output that is never left half-written: PNG images (imageio), JSON results, matplotlib figures.
+
+Every writer creates the folder, writes a temporary file beside the target and renames it into
+place (`os.replace`), so an interrupted run leaves either the old file or the new one.
 
 Images are (H, W), (H, W, 3) or (H, W, 4) float arrays, row 0 at the top, linear values where 1.0
 is full intensity. `to_uint8` clips to [0, 1] and rounds (no gamma: OpenGL without sRGB does the
@@ -7,13 +10,60 @@ same when it writes a normalized 8-bit framebuffer).
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 
 import numpy as np
 from jaxtyping import ArrayLike
 
-__all__ = ["to_uint8", "save_png", "load_png"]
+__all__ = ["to_uint8", "save_png", "load_png", "save_json", "save_figure"]
+
+
+def _atomic(path: str | os.PathLike, write, suffix: str) -> str:
+    """Call `write(tmp_path)`, then rename the temporary file to `path` (same folder)."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=suffix, dir=folder)
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600; give the usual file mode
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def save_json(path: str | os.PathLike, obj, *, indent: int = 2) -> str:
+    """Write `obj` as JSON (NumPy/JAX scalars and arrays converted), atomically."""
+
+    def default(x):
+        a = np.asarray(x)
+        return a.item() if a.ndim == 0 else a.tolist()
+
+    def write(tmp):
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=indent, default=default)
+            fh.write("\n")
+
+    return _atomic(path, write, ".json")
+
+
+def save_figure(fig, path: str | os.PathLike, *, dpi: int = 100, **savefig_kwargs) -> str:
+    """Save a matplotlib figure as PNG atomically, then close it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        return _atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png",
+                                                     **savefig_kwargs), ".png")
+    finally:
+        plt.close(fig)
 
 
 def to_uint8(image: ArrayLike) -> np.ndarray:
@@ -32,22 +82,7 @@ def save_png(path: str | os.PathLike, image: ArrayLike) -> str:
 
     a = np.asarray(image)
     data = a if a.dtype == np.uint8 else to_uint8(a)
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=folder)
-    os.close(fd)
-    try:
-        iio.imwrite(tmp, data, extension=".png")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600; give the usual file mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+    return _atomic(path, lambda tmp: iio.imwrite(tmp, data, extension=".png"), ".png")
 
 
 def load_png(path: str | os.PathLike) -> np.ndarray:

@@ -17,9 +17,9 @@ with optimistix's Levenberg-Marquardt. For large alpha both lobes are Gaussians 
 
 from __future__ import annotations
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
