@@ -54,8 +54,8 @@ from jaxtyping import Array, ArrayLike, Float
 from ._validate import as_float_array, check_choice
 from .geometry.mesh import Mesh
 from .geometry.normals import face_normals, safe_normalize, vertex_normals
-from .lighting import MODELS, shade
-from .lights import DirectionalLight, Light, PointLight, SpotLight
+from .lighting import MODELS, _as_light_list, shade
+from .lights import DirectionalLight, Light, SpotLight
 from .materials import Material
 from .raster import Fragments, rasterize
 
@@ -63,20 +63,6 @@ __all__ = ["render", "shade_fragments", "lights_to_eye", "SHADINGS"]
 
 SHADINGS = ("flat", "gouraud", "phong")
 _FLAT_RULES = ("centroid", "last_vertex")
-
-
-def _light_list(lights) -> list[Light]:
-    if isinstance(lights, Light):
-        return [lights]
-    if not isinstance(lights, Sequence) or isinstance(lights, str) or not lights:
-        raise TypeError(
-            "`lights` must be a light or a non-empty list of lights (PointLight, "
-            f"DirectionalLight, SpotLight), got {lights!r:.80}"
-        )
-    for i, light in enumerate(lights):
-        if not isinstance(light, (PointLight, DirectionalLight, SpotLight)):
-            raise TypeError(f"`lights[{i}]` must be a diffshade light, got {type(light).__name__}")
-    return list(lights)
 
 
 def lights_to_eye(lights: Light | Sequence[Light],
@@ -90,7 +76,7 @@ def lights_to_eye(lights: Light | Sequence[Light],
     if mv.shape != (4, 4):
         raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
     out = []
-    for light in _light_list(lights):
+    for light in _as_light_list(lights):
         if isinstance(light, DirectionalLight):
             d = light.direction @ mv[:3, :3].T.astype(light.direction.dtype)
             out.append(eqx.tree_at(lambda lt: lt.direction, light, d))
@@ -261,7 +247,7 @@ def shade_fragments(
     if back_material is not None and not isinstance(back_material, Material):
         raise TypeError(f"`back_material` must be a Material or None, got "
                         f"{type(back_material).__name__}")
-    lights = _light_list(lights)
+    lights = _as_light_list(lights)
     mv = _host_or_traced(model_view, "model_view")
     if mv.shape != (4, 4):
         raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
