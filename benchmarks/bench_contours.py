@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import skimage.measure
 
-import diffshade.contours as dc
+import diffshade.iso as dc
 
 
 def cassini(n: int, dtype=np.float64) -> np.ndarray:

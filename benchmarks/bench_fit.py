@@ -26,7 +26,7 @@ import optimistix as optx  # noqa: E402
 
 import diffshade as ds  # noqa: E402
 from diffshade.fitting import fit  # noqa: E402
-from diffshade.gbuffer import sphere_gbuffer  # noqa: E402
+from diffshade.raster.gbuffer import sphere_gbuffer  # noqa: E402
 
 
 def problem(size):

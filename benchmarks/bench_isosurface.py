@@ -25,7 +25,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 from skimage.measure import marching_cubes as sk_mc
 
-from diffshade import isosurface as iso
+from diffshade.iso import cubes as iso
 
 
 def timeit(fn, reps):

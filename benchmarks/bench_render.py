@@ -31,8 +31,7 @@ import numpy as np
 import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry import Mesh, tetra_sphere
-from diffshade.raster import rasterize
-from diffshade.render import render, shade_fragments
+from diffshade.raster import rasterize, render, shade_fragments
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
 try:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffshade as ds
-from diffshade.gbuffer import sphere_gbuffer
+from diffshade.raster.gbuffer import sphere_gbuffer
 
 
 def scene(dtype=jnp.float32):

@@ -32,8 +32,8 @@ import numpy as np  # noqa: E402
 from matplotlib import cbook  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
-from diffshade.contours import CASE_NAMES, find_contours_multi, marching_squares  # noqa: E402
 from diffshade.io import save_figure, save_json  # noqa: E402
+from diffshade.iso import CASE_NAMES, find_contours_multi, marching_squares  # noqa: E402
 
 RULES = ("asymptotic", "mean", "low", "high")
 

@@ -29,8 +29,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diffshade.contours import find_contours  # noqa: E402
 from diffshade.io import save_figure, save_json  # noqa: E402
+from diffshade.iso import find_contours  # noqa: E402
 
 L = 2.0  # domain [-L, L]^2
 RULES = ("asymptotic", "mean", "low", "high")

@@ -22,9 +22,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import diffshade as ds  # noqa: E402
-from diffshade.gbuffer import sphere_gbuffer  # noqa: E402
 from diffshade.io import save_figure, save_json  # noqa: E402
-from diffshade.shininess import blinn_exponent  # noqa: E402
+from diffshade.raster.gbuffer import sphere_gbuffer  # noqa: E402
+from diffshade.shading.shininess import blinn_exponent  # noqa: E402
 
 SIZE = 160
 

@@ -39,7 +39,7 @@ from fit_material import (
 )
 
 import diffshade as ds
-from diffshade.gbuffer import GBuffer, sphere_gbuffer
+from diffshade.raster.gbuffer import GBuffer, sphere_gbuffer
 
 NAME = "fit_attenuation"
 TRUE_ATT = np.array([1.0, 0.12, 0.03])

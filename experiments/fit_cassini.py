@@ -38,7 +38,7 @@ import numpy as np
 from fit_material import ROOT, fit_summary, parse_args, quiet_fit, rel_err, save_figure, write_json
 from jaxtyping import Array, Float
 
-from diffshade.contours import marching_squares
+from diffshade.iso import marching_squares
 
 NAME = "fit_cassini"
 L = 2.0

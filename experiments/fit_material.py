@@ -38,9 +38,9 @@ import numpy as np  # noqa: E402
 
 import diffshade as ds  # noqa: E402
 from diffshade.fitting import fit  # noqa: E402
-from diffshade.gbuffer import GBuffer, sphere_gbuffer  # noqa: E402
 from diffshade.io import save_figure as _save_figure  # noqa: E402
 from diffshade.io import save_json  # noqa: E402
+from diffshade.raster.gbuffer import GBuffer, sphere_gbuffer  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NAME = "fit_material"
@@ -199,8 +199,7 @@ def run_case(render, target, start, truth, label, clean_target=None) -> tuple[di
 def teapot_scene(quick: bool):
     from diffshade import transforms as T
     from diffshade.geometry.bezier import teapot
-    from diffshade.raster import rasterize
-    from diffshade.render import shade_fragments
+    from diffshade.raster import rasterize, shade_fragments
 
     size = 48 if quick else 96
     mesh = teapot(4 if quick else 6)

@@ -35,8 +35,7 @@ from fit_material import (
 import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry.primitives import icosphere
-from diffshade.raster import rasterize
-from diffshade.render import shade_fragments
+from diffshade.raster import rasterize, shade_fragments
 
 NAME = "fit_model_mismatch"
 LIGHT = ds.PointLight(position=(1.5, 1.5, 1.0), ambient=0.1, diffuse=1.0, specular=1.0)

@@ -42,8 +42,7 @@ import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry.bezier import teapot
 from diffshade.geometry.primitives import icosphere
-from diffshade.raster import rasterize
-from diffshade.render import shade_fragments
+from diffshade.raster import rasterize, shade_fragments
 
 NAME = "fit_opengl_target"
 LIGHT = ds.PointLight(position=(2.0, 2.5, 1.0), ambient=0.1, diffuse=(0.9, 0.85, 0.8),

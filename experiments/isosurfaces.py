@@ -32,7 +32,7 @@ from skimage.measure import marching_cubes as sk_marching_cubes  # noqa: E402
 from skimage.measure import mesh_surface_area  # noqa: E402
 
 from diffshade.io import save_figure, save_json  # noqa: E402
-from diffshade.isosurface import marching_cubes  # noqa: E402
+from diffshade.iso.cubes import marching_cubes  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 R_SPHERE = 0.7
@@ -145,8 +145,8 @@ def plot_render(meshes, path, size=256):
     try:
         import diffshade as ds
         from diffshade.geometry import Mesh
-        from diffshade.render import render
-        from diffshade.transforms import look_at, perspective
+        from diffshade.geometry.transforms import look_at, perspective
+        from diffshade.raster import render
     except ImportError as err:  # the renderer is optional here
         return f"diffshade.render not available: {err}"
     mv = look_at((2.2, 1.9, 2.6), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0))

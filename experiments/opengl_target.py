@@ -170,7 +170,7 @@ def main(argv=None) -> int:
     gl_ms = (time.perf_counter() - t0) * 1e3
 
     # How closely diffshade reproduces the target from the true parameters (where both cover).
-    from diffshade.render import render
+    from diffshade.raster import render
 
     t0 = time.perf_counter()
     ours = np.asarray(render(params["mesh"], params["lights"], params["material"],

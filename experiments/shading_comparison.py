@@ -35,7 +35,7 @@ import diffshade as ds  # noqa: E402
 from diffshade import transforms as T  # noqa: E402
 from diffshade.geometry import plane, teapot, tetra_sphere  # noqa: E402
 from diffshade.io import save_figure, save_json, save_png  # noqa: E402
-from diffshade.render import render  # noqa: E402
+from diffshade.raster import render  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NAME = "shading_comparison"

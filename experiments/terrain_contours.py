@@ -40,8 +40,9 @@ from matplotlib import cbook  # noqa: E402
 from matplotlib.colors import LightSource  # noqa: E402
 
 import diffshade as ds  # noqa: E402
-from diffshade.contours import find_contours_multi, sun_direction, terrain_normals  # noqa: E402
 from diffshade.io import save_figure, save_json  # noqa: E402
+from diffshade.iso import find_contours_multi  # noqa: E402
+from diffshade.shading.terrain import sun_direction, terrain_normals  # noqa: E402
 
 
 def load_dem():

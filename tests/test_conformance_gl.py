@@ -18,7 +18,7 @@ import pytest
 import diffshade as ds
 import gl_reference as glr
 from diffshade.geometry import Mesh
-from diffshade.render import render
+from diffshade.raster import render
 
 W = H = 128
 COLOUR_ATOL = 1e-4

@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 from matplotlib import cbook
 from scipy import ndimage
 
-import diffshade.contours as dc
-from diffshade.contours import find_contours, find_contours_multi, marching_squares
+import diffshade.iso as dc
+from diffshade.iso import find_contours, find_contours_multi, marching_squares
 
 RNG = np.random.default_rng(20261213)
 
@@ -458,7 +458,7 @@ def test_lambert_hillshade_matches_matplotlib():
     from matplotlib.colors import LightSource
 
     import diffshade as ds
-    from diffshade.contours import sun_direction, terrain_normals
+    from diffshade.shading.terrain import sun_direction, terrain_normals
 
     data = cbook.get_sample_data("jacksboro_fault_dem.npz")
     z = np.asarray(data["elevation"], np.float64)[:120, :150]

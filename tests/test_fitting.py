@@ -17,7 +17,7 @@ import pytest
 
 import diffshade as ds
 from diffshade.fitting import fit, free_leaf_domains, solve
-from diffshade.gbuffer import sphere_gbuffer
+from diffshade.raster.gbuffer import sphere_gbuffer
 
 G = sphere_gbuffer(40, 40, center=(0.0, 0.0, -3.0))
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from diffshade.gbuffer import sphere_gbuffer
+from diffshade.raster.gbuffer import sphere_gbuffer
 
 
 def test_points_on_sphere_and_normals():

@@ -19,8 +19,8 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes as sk_marching_cubes
 from skimage.measure import mesh_surface_area
 
-from diffshade import _mc_table as T
-from diffshade.isosurface import (
+from diffshade.iso import cube_table as T
+from diffshade.iso.cubes import (
     marching_cubes,
     marching_cubes_static,
     signed_volume,

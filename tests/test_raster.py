@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from diffshade import transforms as T
 from diffshade.geometry import Mesh, icosphere, plane
-from diffshade.raster import Fragments, count_chunks, rasterize
+from diffshade.raster.rasterizer import Fragments, count_chunks, rasterize
 
 W, H = 48, 40
 # Window coordinates = object x, y. Fixed sizes, chunk and capacity, and meshes padded to one size

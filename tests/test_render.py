@@ -20,8 +20,7 @@ from jax.flatten_util import ravel_pytree
 import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry import Mesh, icosphere, plane
-from diffshade.raster import rasterize
-from diffshade.render import lights_to_eye, render, shade_fragments
+from diffshade.raster import lights_to_eye, rasterize, render, shade_fragments
 from opengl21_numpy import shade_point
 
 W, H = 48, 40

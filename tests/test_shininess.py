@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from diffshade.shininess import blinn_exponent, lobe_mismatch
+from diffshade.shading.shininess import blinn_exponent, lobe_mismatch
 
 
 def test_matches_an_independent_scalar_minimiser():

@@ -1,5 +1,6 @@
 """Geometry: triangle meshes, primitives, normals, Bezier patches, parametric/implicit surfaces."""
 
+from . import transforms as transforms
 from .bezier import bernstein as bernstein
 from .bezier import bezier_curve as bezier_curve
 from .bezier import bezier_patch as bezier_patch

@@ -84,7 +84,7 @@ def _light_records(lights, model_view=None) -> list[dict]:
     With `model_view`, positions and spot directions are world space and transformed as glLight
     does (position by the full matrix, direction by its upper-left 3x3).
     """
-    from ..lights import DirectionalLight, Light, PointLight, SpotLight
+    from ..shading.lights import DirectionalLight, Light, PointLight, SpotLight
 
     if isinstance(lights, Light):
         lights = [lights]
@@ -151,7 +151,7 @@ def _light_records(lights, model_view=None) -> list[dict]:
 
 
 def _material_record(material) -> dict:
-    from ..materials import Material
+    from ..shading.materials import Material
 
     if not isinstance(material, Material):
         raise TypeError(f"`material` must be a diffshade.Material, got {type(material).__name__}")

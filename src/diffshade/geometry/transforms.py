@@ -27,7 +27,7 @@ import math
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._validate import as_float_array, check_finite, is_concrete
+from .._validate import as_float_array, check_finite, is_concrete
 
 __all__ = [
     "translate",

@@ -73,7 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from . import _mc_table as _t
+from . import cube_table as _t
 
 __all__ = [
     "Triangles",

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._validate import check_finite, is_concrete, rgb, scalar, vector3
+from .._validate import check_finite, is_concrete, rgb, scalar, vector3
 
 __all__ = ["Light", "PointLight", "DirectionalLight", "SpotLight", "from_homogeneous"]
 

@@ -23,7 +23,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
-from ._validate import as_float_array, check_finite
+from .._validate import as_float_array, check_finite
 
 __all__ = ["blinn_exponent", "lobe_mismatch"]
 

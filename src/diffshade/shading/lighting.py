@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._validate import as_float_array, check_choice, check_finite, rgb
+from .._validate import as_float_array, check_choice, check_finite, rgb
 from .lights import DirectionalLight, Light, PointLight, SpotLight
 from .materials import Material
 

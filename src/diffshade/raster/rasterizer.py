@@ -51,8 +51,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._validate import as_float_array, is_concrete
-from .geometry.mesh import Mesh
+from .._validate import as_float_array, is_concrete
+from ..geometry.mesh import Mesh
 
 __all__ = ["Fragments", "rasterize", "count_chunks", "SUBPIXEL_BITS"]
 

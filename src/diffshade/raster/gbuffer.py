@@ -14,7 +14,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ._validate import vector3
+from .._validate import vector3
 
 __all__ = ["GBuffer", "sphere_gbuffer"]
 

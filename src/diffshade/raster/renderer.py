@@ -51,13 +51,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._validate import as_float_array, check_choice
-from .geometry.mesh import Mesh
-from .geometry.normals import face_normals, safe_normalize, vertex_normals
-from .lighting import MODELS, _as_light_list, shade
-from .lights import DirectionalLight, Light, SpotLight
-from .materials import Material
-from .raster import Fragments, rasterize
+from .._validate import as_float_array, check_choice
+from ..geometry.mesh import Mesh
+from ..geometry.normals import face_normals, safe_normalize, vertex_normals
+from ..shading.lighting import MODELS, _as_light_list, shade
+from ..shading.lights import DirectionalLight, Light, SpotLight
+from ..shading.materials import Material
+from .rasterizer import Fragments, rasterize
 
 __all__ = ["render", "shade_fragments", "lights_to_eye", "SHADINGS"]
 

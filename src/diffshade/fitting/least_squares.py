@@ -46,7 +46,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, PyTree
 
-from ._validate import as_float_array, check_choice
+from .._validate import as_float_array, check_choice
 
 __all__ = ["FitResult", "fit", "solve", "free_leaf_domains"]
 

@@ -13,7 +13,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._validate import is_concrete, rgb, scalar
+from .._validate import is_concrete, rgb, scalar
 
 __all__ = ["Material"]
 

@@ -1,0 +1,6 @@
+"""Fitting: least-squares fits of scene parameters to images (optimistix solvers)."""
+
+from .least_squares import FitResult as FitResult
+from .least_squares import fit as fit
+from .least_squares import free_leaf_domains as free_leaf_domains
+from .least_squares import solve as solve

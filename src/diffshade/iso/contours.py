@@ -1,0 +1,489 @@
+"""Host-side contours: polylines as scikit-image's ``find_contours`` returns them.
+
+NumPy (float64) on the host: not traceable by ``jax.jit`` and not differentiable (use
+:func:`diffshade.marching_squares` for that).  The only dense work is one comparison pass (one
+level) or a tile min/max pre-pass shared by all levels (many); the rest only touches the tiles
+and cells a contour passes through.  The cases, saddle rules, orientation and conventions are
+those of :mod:`diffshade.iso.squares` (its module docstring explains them); the
+stitching into polylines is vectorized (graph traversal with scipy's csgraph).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from .squares import (
+    _FIRST,
+    _INTERPOLATIONS,
+    _SADDLES,
+    _SECOND,
+    _TABLE,
+    Interpolation,
+    SaddleRule,
+    _check_choice,
+    _check_field_shape,
+)
+
+__all__ = ["find_contours", "find_contours_multi"]
+
+# --------------------------------------------------------------------------------------------
+# NumPy: polylines
+# --------------------------------------------------------------------------------------------
+
+_TILE = 32
+
+
+def _reduce_blocks(a: np.ndarray, T: int, op) -> np.ndarray:
+    """``op`` (np.minimum / np.maximum) over blocks of T x T samples, last blocks partial.
+
+    Two 1-D stages over contiguous memory: several times faster than one 4-D reduction.
+    """
+    H, W = a.shape
+    Hf, Wf = (H // T) * T, (W // T) * T
+    rows = []
+    if Hf:
+        rows.append(op.reduce(a[:Hf].reshape(H // T, T, W), axis=1))
+    if Hf < H:
+        rows.append(op.reduce(a[Hf:], axis=0, keepdims=True))
+    r = rows[0] if len(rows) == 1 else np.concatenate(rows)
+    cols = []
+    if Wf:
+        cols.append(op.reduce(r[:, :Wf].reshape(r.shape[0], W // T, T), axis=2))
+    if Wf < W:
+        cols.append(op.reduce(r[:, Wf:], axis=1, keepdims=True))
+    return cols[0] if len(cols) == 1 else np.concatenate(cols, axis=1)
+
+
+def _tile_ranges(a: np.ndarray, T: int):
+    """Per tile of T x T cells: min / max over its (T+1) x (T+1) corners (or a superset).
+
+    NaN propagates (a tile with a NaN sample is always examined).
+    """
+    H, W = a.shape
+    nr, nc = -(-(H - 1) // T), -(-(W - 1) // T)
+    out = []
+    for op in (np.minimum, np.maximum):
+        m = np.pad(_reduce_blocks(a, T, op), ((0, 1), (0, 1)), mode="edge")
+        # a tile's corners spill one sample into the next blocks: 2 x 2 block neighbourhood
+        m = op(op(m[:-1, :-1], m[1:, :-1]), op(m[:-1, 1:], m[1:, 1:]))
+        out.append(m[:nr, :nc])
+    return out
+
+
+def _mixed_tiles(s8: np.ndarray, T: int) -> np.ndarray:
+    """Tiles whose corner classes (uint8 0/1 array) are not all equal."""
+    mn, mx = _tile_ranges(s8, T)
+    return mn != mx
+
+
+def _active_cells(f, level, tie_above, T, ranges=None):
+    """Sorted flat ids (r * (W-1) + c) of the cells with mixed corner classes.
+
+    Cells with a NaN corner may or may not be listed; they are dropped later.  With
+    ``ranges`` (tile min/max of ``f``, shared between levels) the classification is only
+    computed inside candidate tiles; without, one dense comparison pass is made.
+    """
+    H, W = f.shape
+    Hc, Wc = H - 1, W - 1
+    if ranges is None:
+        s8 = (f >= level if tie_above else f > level).view(np.uint8)
+        act = _mixed_tiles(s8, T)
+    else:
+        tmin, tmax = ranges
+        s8 = None
+        if tie_above:
+            act = ~(tmax < level) & ~(tmin >= level)
+        else:
+            act = ~(tmax <= level) & ~(tmin > level)
+    ti, tj = np.nonzero(act)
+    if ti.size == 0:
+        return np.zeros(0, np.int64)
+    if ti.size * (T + 1) ** 2 > 0.6 * H * W:  # most tiles active: one dense pass is cheaper
+        if s8 is None:
+            s8 = (f >= level if tie_above else f > level).view(np.uint8)
+        hx = s8[:, :-1] ^ s8[:, 1:]  # crossed horizontal edges
+        x = hx[:-1] | hx[1:]  # a cell is mixed iff its top, bottom or left edge is crossed
+        np.bitwise_or(x, s8[:-1, :-1] ^ s8[1:, :-1], out=x)
+        return np.flatnonzero(x.view(bool))
+    ar = np.arange(T + 1)
+    R = np.minimum(ti[:, None] * T + ar, H - 1)[:, :, None]
+    C = np.minimum(tj[:, None] * T + ar, W - 1)[:, None, :]
+    if s8 is None:
+        blk = f[R, C]  # (tiles, T+1, T+1)
+        b8 = (blk >= level if tie_above else blk > level).view(np.uint8)
+    else:
+        b8 = s8[R, C]
+    code = b8[:, :-1, :-1] | (b8[:, :-1, 1:] << 1) | (b8[:, 1:, :-1] << 2) | (b8[:, 1:, 1:] << 3)
+    k, lr, lc = np.nonzero((code - np.uint8(1)) < np.uint8(14))
+    r = ti[k] * T + lr
+    c = tj[k] * T + lc
+    inside = (r < Hc) & (c < Wc)  # clipped indices at the far border repeat samples
+    ids = r[inside].astype(np.int64) * Wc + c[inside]
+    ids.sort()
+    return ids
+
+
+def _cell_segments(f, flat, mask_flat, ids, level, interpolation, saddle, tie_above):
+    """Segments of the given cells, in scan order.
+
+    Returns (p_from (n, 2), p_to (n, 2), node_from (n,), node_to (n,)), float64 points in
+    (row, col) and int64 node ids that are equal iff the points are equal.
+    """
+    H, W = f.shape
+    Hc, Wc = H - 1, W - 1
+    r = ids // Wc
+    c = ids - r * Wc
+    i00 = r * W + c
+    a, b, cc, d = flat[i00], flat[i00 + 1], flat[i00 + W], flat[i00 + W + 1]
+    ok = np.isfinite(a) & np.isfinite(b) & np.isfinite(cc) & np.isfinite(d)
+    if mask_flat is not None:
+        ok &= mask_flat[i00] & mask_flat[i00 + 1] & mask_flat[i00 + W] & mask_flat[i00 + W + 1]
+    if not ok.all():
+        r, c, i00, a, b, cc, d = (x[ok] for x in (r, c, i00, a, b, cc, d))
+    if tie_above:
+        ua, ub, uc, ud = a >= level, b >= level, cc >= level, d >= level
+    else:
+        ua, ub, uc, ud = a > level, b > level, cc > level, d > level
+    case = (ua.astype(np.int8) | (ub.astype(np.int8) << 1) | (uc.astype(np.int8) << 2)
+            | (ud.astype(np.int8) << 3))
+    sad = (case == 6) | (case == 9)
+    high = np.zeros(case.shape, bool)
+    if saddle == "high":
+        high[:] = True
+    elif saddle == "mean":
+        m = (a + b + cc + d) / 4
+        high = m >= level if tie_above else m > level
+    elif saddle == "asymptotic" and sad.any():
+        da, db, dc, dd = a[sad] - level, b[sad] - level, cc[sad] - level, d[sad] - level
+        num = da * dd - db * dc
+        den = da + dd - db - dc
+        if tie_above:
+            high[sad] = np.where(den > 0, num >= 0, num <= 0)
+        else:
+            high[sad] = np.where(den > 0, num > 0, num < 0)
+    e = _TABLE[case, high.astype(np.int8)]  # (n, 2, 2)
+    # order: cell, then slot (scikit-image's emission order)
+    has = e[:, :, 0] >= 0
+    cell_of = np.nonzero(has)[0]
+    ef = e[:, :, 0][has]
+    et = e[:, :, 1][has]
+    corners = np.stack([a, b, cc, d], axis=1)  # (cells, 4): ul ur ll lr
+    rs = r[cell_of]
+    cs = c[cell_of]
+    NH = H * Wc  # horizontal edges, then vertical edges, then samples
+    NV = Hc * W
+
+    def endpoint(edge):
+        p = corners[cell_of, _FIRST[edge]]
+        q = corners[cell_of, _SECOND[edge]]
+        if interpolation == "linear":
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (level - p) / (q - p)  # q != p on a crossed edge
+        else:
+            t = np.full(p.shape, 0.5)
+        horiz = edge < 2
+        pr = np.where(horiz, rs + (edge == 1), rs + t)
+        pc = np.where(horiz, cs + t, cs + (edge == 3))
+        node = np.where(horiz, (rs + (edge == 1)) * Wc + cs, NH + rs * W + cs + (edge == 3))
+        # points that land exactly on a sample are shared by up to four edges
+        on_vertex = (pr == np.floor(pr)) & (pc == np.floor(pc))
+        if on_vertex.any():
+            node = np.where(on_vertex, NH + NV + pr.astype(np.int64) * W + pc.astype(np.int64),
+                            node)
+        return np.stack([pr, pc], axis=1), node
+
+    pf, nf = endpoint(ef)
+    pt, nt = endpoint(et)
+    return pf, pt, nf, nt
+
+
+def _stitch_sequential(pf, pt, nf, nt):
+    """Greedy joining in scan order (the semantics of scikit-image's assembly), for the
+    non-manifold parts where a point starts or ends more than one segment.
+
+    Returns (polylines, index of each polyline's first segment)."""
+    coord = {}
+    pieces = {}  # creation number -> list of nodes
+    first = {}  # creation number -> index of the segment that created it
+    by_start = {}
+    by_end = {}
+    nxt = 0
+    for i in range(len(nf)):
+        a, b = int(nf[i]), int(nt[i])
+        coord.setdefault(a, pf[i])
+        coord.setdefault(b, pt[i])
+        tail = by_start.pop(b, None)  # piece beginning where this segment ends
+        head = by_end.pop(a, None)  # piece ending where this segment begins
+        if tail is not None and head is not None:
+            if tail == head:  # closes a loop
+                pieces[head].append(b)
+            elif tail > head:  # keep the older piece (smaller number): append
+                pieces[head].extend(pieces.pop(tail))
+                by_start[pieces[head][0]] = head
+                by_end[pieces[head][-1]] = head
+            else:  # prepend
+                hp = pieces.pop(head)
+                by_start.pop(hp[0], None)
+                pieces[tail] = hp + pieces[tail]
+                by_start[pieces[tail][0]] = tail
+                by_end[pieces[tail][-1]] = tail
+        elif tail is None and head is None:
+            pieces[nxt] = [a, b]
+            first[nxt] = i
+            by_start[a] = nxt
+            by_end[b] = nxt
+            nxt += 1
+        elif head is None:
+            pieces[tail].insert(0, a)
+            by_start[a] = tail
+        else:
+            pieces[head].append(b)
+            by_end[b] = head
+    keys = sorted(pieces)
+    out = [np.array([coord[n] for n in pieces[k]], dtype=np.float64).reshape(-1, 2)
+           for k in keys]
+    return out, np.array([first[k] for k in keys], np.int64)
+
+
+def _stitch(pf, pt, nf, nt):
+    """Joins oriented segments (scan order) into polylines.
+
+    Returns (polylines, first): a list of (m, 2) arrays ordered by their first segment in
+    scan order, and the index (into the inputs) of that first segment.  A closed polyline
+    starts at the end point of its last segment in scan order and repeats its first point; an
+    open one starts at its free start (the same output as scikit-image's assembly).
+    Components where a point starts or ends several segments (samples equal to the level) are
+    joined greedily in scan order, as scikit-image does; the rest is vectorized.  Segments of
+    different levels can be joined in one call when their node ids are disjoint.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    empty = ([], np.zeros(0, np.int64))
+    keep = np.flatnonzero(nf != nt)  # drop zero-length segments (a sample at the level)
+    if keep.size < nf.size:
+        pf, pt, nf, nt = pf[keep], pt[keep], nf[keep], nt[keep]
+    n = nf.size
+    if n == 0:
+        return empty
+    of = np.argsort(nf)
+    sf = nf[of]
+    ot = np.argsort(nt)
+    st = nt[ot]
+    dup_f = sf[1:] == sf[:-1]
+    dup_t = st[1:] == st[:-1]
+    if not (dup_f.any() or dup_t.any()):
+        lines, first = _stitch_manifold(pf, pt, nf, nt, of, sf, ot, st)
+        return lines, keep[first]
+    # non-manifold nodes: separate the components (segments linked by shared points) that
+    # touch one, join those greedily, the rest vectorized; then merge by first segment
+    bad_nodes = np.union1d(sf[1:][dup_f], st[1:][dup_t])
+    nodes, inv = np.unique(np.concatenate([nf, nt]), return_inverse=True)
+    m = nodes.size
+    rows = np.concatenate([np.arange(n), np.arange(n)])
+    g = csr_matrix((np.ones(2 * n, np.int8), (rows, n + inv)), shape=(n + m, n + m))
+    _, lab = connected_components(g, directed=False)
+    bad_lab = np.unique(lab[n + np.searchsorted(nodes, bad_nodes)])
+    bad = np.isin(lab[:n], bad_lab)
+    ib = np.flatnonzero(bad)
+    ig = np.flatnonzero(~bad)
+    lines_b, first_b = _stitch_sequential(pf[ib], pt[ib], nf[ib], nt[ib])
+    first_b = ib[first_b]
+    if ig.size:
+        gf, gt = nf[ig], nt[ig]
+        of = np.argsort(gf)
+        ot = np.argsort(gt)
+        lines_g, first_g = _stitch_manifold(pf[ig], pt[ig], gf, gt, of, gf[of], ot, gt[ot])
+        first_g = ig[first_g]
+    else:
+        lines_g, first_g = [], np.zeros(0, np.int64)
+    lines = lines_g + lines_b
+    first = np.concatenate([first_g, first_b])
+    order = np.argsort(first, kind="stable")
+    return [lines[k] for k in order], keep[first[order]]
+
+
+def _stitch_manifold(pf, pt, nf, nt, of, sf, ot, st):
+    """Vectorized joining when every point starts and ends at most one segment.
+
+    ``of``/``ot`` sort ``nf``/``nt`` into ``sf``/``st``.  Returns (polylines ordered by their
+    first segment, index of each one's first segment).
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components, depth_first_order
+
+    n = nf.size
+    pos = np.minimum(np.searchsorted(sf, st), n - 1)  # sorted queries: cache friendly
+    succ = np.empty(n, np.int64)
+    succ[ot] = np.where(sf[pos] == st, of[pos], -1)
+    idx = np.arange(n)
+    has = succ >= 0
+    ones = np.ones(int(has.sum()), np.int8)
+    g = csr_matrix((ones, succ[has], np.concatenate([[0], np.cumsum(has)])), shape=(n, n))
+    ncomp, lab = connected_components(g, directed=True, connection="weak")
+    open_comp = np.zeros(ncomp, bool)
+    open_comp[lab[~has]] = True
+    last = np.full(ncomp, -1, np.int64)
+    np.maximum.at(last, lab, idx)
+    first = np.full(ncomp, n, np.int64)
+    np.minimum.at(first, lab, idx)
+    closed_last = last[~open_comp]
+    succ_b = succ.copy()
+    succ_b[closed_last] = -1  # break each cycle after its last segment in scan order
+    has_b = succ_b >= 0
+    is_head = np.ones(n, bool)
+    is_head[succ_b[has_b]] = False
+    heads = np.flatnonzero(is_head)
+    indices = np.concatenate([succ_b[has_b], heads])
+    indptr = np.concatenate([[0], np.cumsum(has_b), [has_b.sum() + heads.size]])
+    g2 = csr_matrix((np.ones(indices.size, np.int8), indices, indptr), shape=(n + 1, n + 1))
+    order = depth_first_order(g2, n, directed=True, return_predecessors=False)[1:]
+    starts = np.flatnonzero(is_head[order])
+    ends = np.concatenate([starts[1:], [n]]) - 1
+    pts = np.insert(pf[order], ends + 1, pt[order[ends]], axis=0)
+    sizes = ends - starts + 2
+    chains = np.split(pts, np.cumsum(sizes)[:-1])
+    firsts = first[lab[order[starts]]]
+    rank = np.argsort(firsts, kind="stable")
+    return [chains[k] for k in rank], firsts[rank]
+
+
+def _prepare(field, mask):
+    f = np.asarray(field)
+    _check_field_shape(f.shape)
+    if f.dtype.kind not in "fiub":
+        raise TypeError(f"`field` must be a real array, got dtype {f.dtype}")
+    f = np.ascontiguousarray(f, dtype=np.float64)
+    mflat = None
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.shape != f.shape:
+            raise ValueError(f"`mask` must have the shape of `field` {f.shape}, got {m.shape}")
+        if m.dtype != bool:
+            if not np.can_cast(m.dtype, bool, casting="safe") and m.dtype.kind not in "iu":
+                raise TypeError(f"`mask` must be a boolean array, got dtype {m.dtype}")
+            m = m.astype(bool)
+        mflat = np.ascontiguousarray(m).reshape(-1)
+    return f, mflat
+
+
+def find_contours_multi(
+    field,
+    levels,
+    *,
+    fully_connected: Literal["low", "high"] = "low",
+    positive_orientation: Literal["low", "high"] = "low",
+    mask=None,
+    saddle: SaddleRule | None = None,
+    interpolation: Interpolation = "linear",
+    ties: Literal["above", "below"] = "below",
+) -> list[list[np.ndarray]]:
+    """Polylines at many levels in one call: ``result[i]`` is ``find_contours(field, levels[i])``.
+
+    The tile min/max pre-pass over the field is done once for all levels, so many levels cost
+    little more than the cells their contours pass through.  Arguments as
+    :func:`find_contours`; ``levels`` is a 1-D sequence of finite floats.
+    """
+    _check_choice("fully_connected", fully_connected, ("low", "high"))
+    _check_choice("positive_orientation", positive_orientation, ("low", "high"))
+    _check_choice("interpolation", interpolation, _INTERPOLATIONS)
+    _check_choice("ties", ties, ("above", "below"))
+    if saddle is None:
+        saddle = fully_connected
+    _check_choice("saddle", saddle, _SADDLES)
+    lv = np.asarray(levels, dtype=np.float64)
+    if lv.ndim != 1:
+        raise ValueError(f"`levels` must be a 1-D sequence of levels, got shape {lv.shape}")
+    if not np.isfinite(lv).all():
+        raise ValueError(f"`levels` must be finite, got {lv}")
+    f, mflat = _prepare(field, mask)
+    H, W = f.shape
+    if H < 2 or W < 2 or lv.size == 0:
+        return [[] for _ in lv]
+    tie_above = ties == "above"
+    T = _TILE
+    # one level: a dense comparison; several: tile min/max once, then only candidate tiles
+    ranges = _tile_ranges(f, T) if lv.size > 1 else None
+    flat = f.reshape(-1)
+    n_nodes = H * (W - 1) + (H - 1) * W + H * W  # node ids per level (edges, then samples)
+    parts = []
+    for i, level in enumerate(lv):
+        ids = _active_cells(f, float(level), tie_above, T, ranges)
+        if ids.size == 0:
+            continue
+        pf, pt, nf, nt = _cell_segments(f, flat, mflat, ids, float(level), interpolation,
+                                        saddle, tie_above)
+        parts.append((i, pf, pt, nf + i * n_nodes, nt + i * n_nodes))
+    out = [[] for _ in lv]
+    if not parts:
+        return out
+    # all levels joined in one vectorized pass: node ids are disjoint between levels
+    seg_level = np.concatenate([np.full(p[1].shape[0], p[0]) for p in parts])
+    lines, first = _stitch(*(np.concatenate([p[k] for p in parts]) for k in range(1, 5)))
+    for ln, lev in zip(lines, seg_level[first], strict=True):
+        out[lev].append(ln[::-1] if positive_orientation == "high" else ln)
+    return out
+
+
+def find_contours(
+    field,
+    level: float,
+    *,
+    fully_connected: Literal["low", "high"] = "low",
+    positive_orientation: Literal["low", "high"] = "low",
+    mask=None,
+    saddle: SaddleRule | None = None,
+    interpolation: Interpolation = "linear",
+    ties: Literal["above", "below"] = "below",
+) -> list[np.ndarray]:
+    """Iso-contours of a 2-D field as polylines (a drop-in for scikit-image's).
+
+    Runs on the host in NumPy (float64): not traceable by ``jax.jit`` and not differentiable;
+    use :func:`marching_squares` for that.  Many levels: :func:`find_contours_multi`.
+
+    Args:
+        field: ``(H, W)`` real array (NumPy or JAX); computed in float64.  ``H < 2`` or
+            ``W < 2`` gives ``[]`` (scikit-image raises).
+        level: finite float.  Levels outside the data range give ``[]``.
+        fully_connected: ``"low"`` / ``"high"``: which saddle corners are joined (as
+            scikit-image); ignored when ``saddle`` is given.
+        positive_orientation: ``"low"``: contours wind counter-clockwise (on screen, row 0 at
+            the top) around islands of low values, i.e. low values on the left; ``"high"``
+            reverses every polyline.
+        mask: optional ``(H, W)`` bool, ``False`` where no contour may pass; cells with a
+            masked, NaN or infinite corner emit nothing (contours stay open there).
+        saddle: ``"asymptotic"``, ``"mean"``, ``"low"`` or ``"high"`` (see the module
+            docstring); default ``None`` means ``fully_connected``, i.e. scikit-image's rule.
+        interpolation: ``"linear"`` or ``"midpoint"``.
+        ties: ``"below"`` (default, as scikit-image and contourpy): a sample equal to the
+            level counts as below; ``"above"`` counts it as ABOVE, the convention of
+            :func:`marching_squares` (only matters when samples equal the level).
+
+    Returns:
+        List of ``(n, 2)`` float64 arrays of ``(row, col)`` vertices.  A closed contour
+        repeats its first point at the end.  With the default settings the list equals
+        ``skimage.measure.find_contours(field, level, fully_connected, positive_orientation,
+        mask=mask)``: same polylines, same vertices, same orientation, same order (by the
+        first cell, row-major, that each contour passes through).
+
+    Raises:
+        ValueError / TypeError naming the offending argument (``field`` not 2-D, bad option,
+        non-finite level, ``mask`` of another shape).
+    """
+    lv = np.asarray(level, dtype=np.float64)
+    if lv.ndim != 0:
+        raise ValueError(
+            f"`level` must be a scalar (use find_contours_multi for many), got shape {lv.shape}"
+        )
+    if not math.isfinite(float(lv)):
+        raise ValueError(f"`level` must be finite, got {float(lv)}")
+    return find_contours_multi(
+        field, [float(lv)], fully_connected=fully_connected,
+        positive_orientation=positive_orientation, mask=mask, saddle=saddle,
+        interpolation=interpolation, ties=ties,
+    )[0]
+
+

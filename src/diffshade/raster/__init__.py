@@ -1,0 +1,12 @@
+"""Raster: cameras and scenes, the rasterizer, render() and G-buffers.
+
+geometry (eye space via the camera) -> fragments (coverage, barycentrics, depth) -> shading.
+"""
+
+from .gbuffer import GBuffer as GBuffer
+from .gbuffer import sphere_gbuffer as sphere_gbuffer
+from .rasterizer import Fragments as Fragments
+from .rasterizer import rasterize as rasterize
+from .renderer import lights_to_eye as lights_to_eye
+from .renderer import render as render
+from .renderer import shade_fragments as shade_fragments
