@@ -54,10 +54,14 @@ from .iso import marching_squares as marching_squares
 from .iso import segment_table as segment_table
 from .iso import signed_volume as isosurface_volume  # noqa: F401
 from .iso import surface_area as isosurface_area  # noqa: F401
+from .raster import Camera as Camera
 from .raster import Fragments as Fragments
 from .raster import GBuffer as GBuffer
+from .raster import RenderOptions as RenderOptions
+from .raster import Scene as Scene
 from .raster import lights_to_eye as lights_to_eye
 from .raster import rasterize as rasterize
+from .raster import rasterize_scene as rasterize_scene
 from .raster import render as render
 from .raster import shade_fragments as shade_fragments
 from .raster import sphere_gbuffer as sphere_gbuffer

@@ -3,10 +3,15 @@
 geometry (eye space via the camera) -> fragments (coverage, barycentrics, depth) -> shading.
 """
 
+from .camera import Camera as Camera
 from .gbuffer import GBuffer as GBuffer
 from .gbuffer import sphere_gbuffer as sphere_gbuffer
 from .rasterizer import Fragments as Fragments
 from .rasterizer import rasterize as rasterize
+from .renderer import RenderOptions as RenderOptions
 from .renderer import lights_to_eye as lights_to_eye
 from .renderer import render as render
 from .renderer import shade_fragments as shade_fragments
+from .scene import Scene as Scene
+from .scene import changes_coverage as changes_coverage
+from .scene import rasterize_scene as rasterize_scene

@@ -42,6 +42,7 @@ fixed: it is piecewise constant, so silhouettes contribute no gradient. `render`
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Sequence
 
@@ -59,7 +60,7 @@ from ..shading.lights import DirectionalLight, Light, SpotLight
 from ..shading.materials import Material
 from .rasterizer import Fragments, rasterize
 
-__all__ = ["render", "shade_fragments", "lights_to_eye", "SHADINGS"]
+__all__ = ["render", "shade_fragments", "lights_to_eye", "RenderOptions", "SHADINGS"]
 
 SHADINGS = ("flat", "gouraud", "phong")
 _FLAT_RULES = ("centroid", "last_vertex")
@@ -195,49 +196,66 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
     return rgba.reshape(h, w, 4)
 
 
-def shade_fragments(
-    fragments: Fragments,
-    mesh: Mesh,
-    lights: Light | Sequence[Light],
-    material: Material,
-    *,
-    model_view: Float[ArrayLike, "4 4"],
-    shading: str = "flat",
-    model: str = "blinn",
-    lights_in: str = "eye",
-    background: Float[ArrayLike, "4"] = (0.0, 0.0, 0.0, 0.0),
-    global_ambient: Float[ArrayLike, "3"] | float = 0.2,
-    local_viewer: bool = False,
-    two_sided: bool = False,
-    clamp_vertex_colors: bool = False,
-    flat_rule: str = "centroid",
-    back_material: Material | None = None,
-    clamp: bool = False,
-) -> Float[Array, "H W 4"]:
-    """Colour the rasterized `fragments` of `mesh` (see the module docstring).
+@dataclasses.dataclass(frozen=True)
+class RenderOptions:
+    """The static options of `render`, `shade_fragments` and `Scene` (one object, hashable).
 
-    Args:
-        fragments: `rasterize(mesh, ...)` output for the same mesh and `model_view`.
-        mesh: the mesh (object space); `mesh.normals` used when present.
-        lights: a light or list of lights (eye space unless `lights_in="world"`).
-        material: front material (`back_material` for back faces when `two_sided`).
-        model_view: (4, 4) object -> eye matrix.
-        shading: "flat" | "gouraud" | "phong"; model: "blinn" | "phong" (specular term).
-        lights_in: "eye" | "world".
-        background: RGBA (4,) of empty pixels.
-        global_ambient: RGB or scalar ambient light.
-        local_viewer, two_sided: as `diffshade.shade`.
-        clamp_vertex_colors: clamp lit vertex (or face) colours to [0, 1] before interpolation.
-        flat_rule: "centroid" | "last_vertex" (OpenGL's GL_FLAT), for shading="flat".
-        clamp: clip the output to [0, 1].
-
-    Returns:
-        (H, W, 4) float RGBA, row 0 at the top.
+    Attributes:
+        shading: "gouraud" (default: OpenGL's default shade model GL_SMOOTH, lighting at the
+            vertices), "flat" (one colour per triangle) or "phong" (lighting per pixel with
+            interpolated, renormalized normals).
+        model: "blinn" (OpenGL's half-vector specular, the default) or "phong" (reflection).
+        lights_in: "eye" (lights fixed to the camera) or "world" (moved by `model_view`).
+        local_viewer: view vector towards the eye per point (GL_LIGHT_MODEL_LOCAL_VIEWER);
+            False (OpenGL's default) uses v = (0, 0, 1).
+        two_sided: light back faces with the flipped normal and `back_material`.
+        clamp_vertex_colors: clamp lit vertex (or face) colours to [0, 1] before interpolation,
+            as the fixed-function pipeline does.
+        flat_rule: "centroid" | "last_vertex" (OpenGL's GL_FLAT provoking vertex), for flat.
+        cull_backfaces: drop clockwise (back-facing) triangles in the rasterizer.
+        clamp: clip the output image to [0, 1].
     """
-    check_choice(shading, "shading", SHADINGS)
-    check_choice(model, "model", MODELS)
-    check_choice(lights_in, "lights_in", ("eye", "world"))
-    check_choice(flat_rule, "flat_rule", _FLAT_RULES)
+
+    shading: str = "gouraud"
+    model: str = "blinn"
+    lights_in: str = "eye"
+    local_viewer: bool = False
+    two_sided: bool = False
+    clamp_vertex_colors: bool = False
+    flat_rule: str = "centroid"
+    cull_backfaces: bool = False
+    clamp: bool = False
+
+    def __post_init__(self):
+        check_choice(self.shading, "shading", SHADINGS)
+        check_choice(self.model, "model", MODELS)
+        check_choice(self.lights_in, "lights_in", ("eye", "world"))
+        check_choice(self.flat_rule, "flat_rule", _FLAT_RULES)
+        for name in ("local_viewer", "two_sided", "clamp_vertex_colors", "cull_backfaces",
+                     "clamp"):
+            value = getattr(self, name)
+            if not isinstance(value, bool | np.bool_):
+                raise TypeError(f"`{name}` must be True or False, got {value!r}")
+            object.__setattr__(self, name, bool(value))
+
+    @classmethod
+    def build(cls, options: RenderOptions | None, overrides: dict) -> RenderOptions:
+        """`options` (or the defaults) with the keyword `overrides`; unknown names raise."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise TypeError(f"unknown render option(s) {unknown}; the options are {sorted(names)}")
+        if options is None:
+            return cls(**overrides)
+        if not isinstance(options, RenderOptions):
+            raise TypeError(f"`options` must be a RenderOptions, got {type(options).__name__}")
+        return dataclasses.replace(options, **overrides) if overrides else options
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _check_scene_inputs(fragments, mesh, material, back_material):
     if not isinstance(fragments, Fragments):
         raise TypeError(f"`fragments` must be diffshade Fragments, got {type(fragments).__name__}")
     if not isinstance(mesh, Mesh):
@@ -247,66 +265,128 @@ def shade_fragments(
     if back_material is not None and not isinstance(back_material, Material):
         raise TypeError(f"`back_material` must be a Material or None, got "
                         f"{type(back_material).__name__}")
-    lights = _as_light_list(lights)
-    mv = _host_or_traced(model_view, "model_view")
-    if mv.shape != (4, 4):
-        raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
+
+
+def check_background(background):
+    """RGBA (4,) background, NumPy when given as Python/NumPy values."""
     bg = _host_or_traced(background, "background")
     if bg.shape != (4,):
         raise ValueError(f"`background` must be RGBA of shape (4,), got shape {tuple(bg.shape)}")
+    return bg
+
+
+def check_global_ambient(global_ambient):
+    """RGB (3,) global ambient light (a scalar broadcasts to grey), >= 0."""
     ga = _host_or_traced(global_ambient, "global_ambient")
     if ga.ndim == 0 or ga.shape == (1,):
-        ga = (np.broadcast_to(ga, (3,)) if isinstance(ga, np.ndarray)
-              else jnp.broadcast_to(ga, (3,)))
+        ga = (np.broadcast_to(ga.reshape(()), (3,)) if isinstance(ga, np.ndarray)
+              else jnp.broadcast_to(ga.reshape(()), (3,)))
     if ga.shape != (3,):
         raise ValueError(f"`global_ambient` must be a scalar or RGB (3,), got shape {ga.shape}")
     if isinstance(ga, np.ndarray) and np.any(ga < 0):
         raise ValueError(f"`global_ambient` must be >= 0, got {ga!r}")
-    return _shade_core(fragments, mesh.vertices, mesh.faces, mesh.normals, lights, material,
-                       back_material, mv, bg, ga, shading=shading, model=model,
-                       lights_in=lights_in, local_viewer=bool(local_viewer),
-                       two_sided=bool(two_sided), clamp_vertex_colors=bool(clamp_vertex_colors),
-                       flat_rule=flat_rule, clamp=bool(clamp))
+    return ga
 
 
-def render(
+def shade_fragments(
+    fragments: Fragments,
     mesh: Mesh,
     lights: Light | Sequence[Light],
     material: Material,
     *,
     model_view: Float[ArrayLike, "4 4"],
-    projection: Float[ArrayLike, "4 4"],
-    width: int,
-    height: int,
-    shading: str = "flat",
-    model: str = "blinn",
-    lights_in: str = "eye",
     background: Float[ArrayLike, "4"] = (0.0, 0.0, 0.0, 0.0),
     global_ambient: Float[ArrayLike, "3"] | float = 0.2,
-    local_viewer: bool = False,
-    two_sided: bool = False,
-    clamp_vertex_colors: bool = False,
-    flat_rule: str = "centroid",
     back_material: Material | None = None,
-    cull_backfaces: bool = False,
-    clamp: bool = False,
-    capacity: int | None = None,
+    options: RenderOptions | None = None,
+    **option_kwargs,
 ) -> Float[Array, "H W 4"]:
-    """Render `mesh` lit by `lights` with `material`: (height, width, 4) RGBA, row 0 at the top.
+    """Colour the rasterized `fragments` of `mesh` (see the module docstring).
 
-    `rasterize` (coverage; `cull_backfaces`, `capacity` as there) followed by `shade_fragments`
-    (all other arguments, see there and the module docstring). Linear, unclamped colours unless
-    `clamp=True`. Differentiable w.r.t. light and material leaves at fixed coverage.
+    Args:
+        fragments: `rasterize(mesh, ...)` output for the same mesh and `model_view`.
+        mesh: the mesh (object space); `mesh.normals` used when present.
+        lights: a light or list of lights (eye space unless `lights_in="world"`).
+        material: front material (`back_material` for back faces when `two_sided`).
+        model_view: (4, 4) object -> eye matrix.
+        background: RGBA (4,) of empty pixels.
+        global_ambient: RGB or scalar ambient light.
+        back_material: material of back faces when two-sided (default: `material`).
+        options: a `RenderOptions`; keyword arguments named like its fields (`shading=`,
+            `model=`, `lights_in=`, `local_viewer=`, `two_sided=`, `clamp_vertex_colors=`,
+            `flat_rule=`, `clamp=`) override it.
+
+    Returns:
+        (H, W, 4) float RGBA, row 0 at the top.
     """
-    check_choice(shading, "shading", SHADINGS)
-    check_choice(model, "model", MODELS)
-    check_choice(lights_in, "lights_in", ("eye", "world"))
-    check_choice(flat_rule, "flat_rule", _FLAT_RULES)
-    frags = rasterize(mesh, model_view=model_view, projection=projection, width=width,
-                      height=height, cull_backfaces=cull_backfaces, capacity=capacity)
-    return shade_fragments(frags, mesh, lights, material, model_view=model_view,
-                           shading=shading, model=model, lights_in=lights_in,
+    opts = RenderOptions.build(options, option_kwargs)
+    _check_scene_inputs(fragments, mesh, material, back_material)
+    lights = _as_light_list(lights)
+    mv = _host_or_traced(model_view, "model_view")
+    if mv.shape != (4, 4):
+        raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
+    bg = check_background(background)
+    ga = check_global_ambient(global_ambient)
+    return _shade_core(fragments, mesh.vertices, mesh.faces, mesh.normals, lights, material,
+                       back_material, mv, bg, ga, shading=opts.shading, model=opts.model,
+                       lights_in=opts.lights_in, local_viewer=opts.local_viewer,
+                       two_sided=opts.two_sided, clamp_vertex_colors=opts.clamp_vertex_colors,
+                       flat_rule=opts.flat_rule, clamp=opts.clamp)
+
+
+def render(
+    mesh,
+    lights: Light | Sequence[Light] | None = None,
+    material: Material | None = None,
+    *,
+    model_view: Float[ArrayLike, "4 4"] | None = None,
+    projection: Float[ArrayLike, "4 4"] | None = None,
+    width: int | None = None,
+    height: int | None = None,
+    background: Float[ArrayLike, "4"] = (0.0, 0.0, 0.0, 0.0),
+    global_ambient: Float[ArrayLike, "3"] | float = 0.2,
+    back_material: Material | None = None,
+    capacity: int | None = None,
+    fragments: Fragments | None = None,
+    options: RenderOptions | None = None,
+    **option_kwargs,
+) -> Float[Array, "H W 4"]:
+    """Render a scene: (height, width, 4) linear RGBA, row 0 at the top.
+
+    Two forms:
+
+    * `render(scene)`: a `diffshade.Scene` (mesh or G-buffer, lights, material, camera and
+      options in one pytree). `fragments=` reuses a rasterization (`rasterize_scene(scene)`),
+      so that only shading runs, e.g. inside a fit.
+    * `render(mesh, lights, material, *, model_view, projection, width, height, ...)`: the
+      keyword form. `rasterize` (coverage; `cull_backfaces`, `capacity` as there) followed by
+      `shade_fragments` (colours; `background`, `global_ambient`, `back_material`).
+
+    The static options (`shading`, `model`, `lights_in`, `local_viewer`, `two_sided`,
+    `clamp_vertex_colors`, `flat_rule`, `cull_backfaces`, `clamp`) are the fields of
+    `RenderOptions`, given as keywords or as `options=`; the default shading is Gouraud, as
+    OpenGL's default GL_SMOOTH. Differentiable w.r.t. light and material leaves at fixed
+    coverage.
+    """
+    from .scene import Scene, render_scene  # the scene module builds on this one
+
+    if isinstance(mesh, Scene):
+        if lights is not None or material is not None:
+            raise TypeError("`render(scene)` takes no `lights` or `material`: they are in the scene")
+        return render_scene(mesh, fragments=fragments, **option_kwargs)
+    if lights is None or material is None:
+        raise TypeError("`render(mesh, lights, material, ...)` needs `lights` and `material` "
+                        "(or pass a Scene)")
+    missing = [n for n, v in (("model_view", model_view), ("projection", projection),
+                              ("width", width), ("height", height)) if v is None]
+    if missing:
+        raise TypeError(f"`render` of a mesh needs the keyword arguments {missing} "
+                        "(or pass a Scene with a Camera)")
+    opts = RenderOptions.build(options, option_kwargs)
+    if fragments is None:
+        fragments = rasterize(mesh, model_view=model_view, projection=projection, width=width,
+                              height=height, cull_backfaces=opts.cull_backfaces,
+                              capacity=capacity)
+    return shade_fragments(fragments, mesh, lights, material, model_view=model_view,
                            background=background, global_ambient=global_ambient,
-                           local_viewer=local_viewer, two_sided=two_sided,
-                           clamp_vertex_colors=clamp_vertex_colors, flat_rule=flat_rule,
-                           back_material=back_material, clamp=clamp)
+                           back_material=back_material, options=opts)
