@@ -276,12 +276,14 @@ def test_edge_cases():
     f = rng.normal(size=(9, 11))
     assert find_contours(f, 100.0) == [] and find_contours(f, -100.0) == []
     assert int(marching_squares(jnp.asarray(f), 100.0).count()) == 0
-    # 1 x N and N x 1 fields: no cells
+    # 1 x N and N x 1 fields: no cells (find_contours raises, as scikit-image)
     for shape in ((1, 7), (7, 1), (1, 1)):
-        assert find_contours(np.zeros(shape), 0.0) == []
+        with pytest.raises(ValueError, match="at least 2x2"):
+            find_contours(np.zeros(shape), 0.0)
         s = marching_squares(jnp.zeros(shape), 0.0)
         assert s.start.shape == (max(shape[0] - 1, 0), max(shape[1] - 1, 0), 2, 2)
-    # NaN and inf: the cell emits nothing, its neighbours are unaffected
+    # NaN and inf: the cell emits nothing, its neighbours are unaffected (marching_squares;
+    # find_contours drops NaN cells only, see tests/test_skimage_contract.py for inf)
     g = rng.normal(size=(12, 13))
     for bad in (np.nan, np.inf, -np.inf):
         h = g.copy()
@@ -296,7 +298,9 @@ def test_edge_cases():
         assert (np.asarray(segs.case)[4:6, 5:7] == -1).all()
         mask = np.ones(h.shape, bool)
         mask[5, 6] = False
-        assert segment_set(find_contours(h, 0.0)) == segment_set(find_contours(g, 0.0, mask=mask))
+        if np.isnan(bad):
+            assert segment_set(find_contours(h, 0.0)) == segment_set(
+                find_contours(g, 0.0, mask=mask))
     # float32 in, float32 out (JAX); float32 polylines equal scikit-image's of the same array
     f32 = smooth_field(rng, (20, 30), 2.0).astype(np.float32)
     assert marching_squares(jnp.asarray(f32), 0.0).start.dtype == jnp.float32
@@ -305,11 +309,11 @@ def test_edge_cases():
 
 
 def test_bad_input_raises_clear_errors():
-    with pytest.raises(ValueError, match="`field`"):
+    with pytest.raises(ValueError, match="`image`"):
         find_contours(np.zeros((3, 3, 3)), 0.0)
     with pytest.raises(ValueError, match="`field`"):
         marching_squares(jnp.zeros(5), 0.0)
-    with pytest.raises(TypeError, match="`field`"):
+    with pytest.raises(TypeError, match="`image`"):
         find_contours(np.array([["a", "b"], ["c", "d"]]), 0.0)
     with pytest.raises(ValueError, match="`mask`"):
         find_contours(np.zeros((3, 3)), 0.0, mask=np.ones((2, 3), bool))
@@ -322,7 +326,7 @@ def test_bad_input_raises_clear_errors():
     with pytest.raises(ValueError, match="`fully_connected`"):
         find_contours(np.zeros((3, 3)), 0.0, fully_connected="both")
     with pytest.raises(ValueError, match="`level`"):
-        find_contours(np.zeros((3, 3)), np.nan)
+        find_contours(np.zeros((3, 3)), [0.0, 1.0])
     with pytest.raises(ValueError, match="`level`"):
         marching_squares(jnp.zeros((3, 3)), jnp.zeros((2, 2)))
     with pytest.raises(ValueError, match="`levels`"):

@@ -24,7 +24,6 @@ from .squares import (
     Interpolation,
     SaddleRule,
     _check_choice,
-    _check_field_shape,
 )
 
 __all__ = ["find_contours", "find_contours_multi"]
@@ -130,7 +129,8 @@ def _cell_segments(f, flat, mask_flat, ids, level, interpolation, saddle, tie_ab
     """Segments of the given cells, in scan order.
 
     Returns (p_from (n, 2), p_to (n, 2), node_from (n,), node_to (n,)), float64 points in
-    (row, col) and int64 node ids that are equal iff the points are equal.
+    (row, col) and int64 node ids that are equal iff the points are equal; a NaN point (an
+    edge from an infinite sample) gets a negative id of its own, in ``[-2n, -1]``.
     """
     H, W = f.shape
     Hc, Wc = H - 1, W - 1
@@ -138,7 +138,8 @@ def _cell_segments(f, flat, mask_flat, ids, level, interpolation, saddle, tie_ab
     c = ids - r * Wc
     i00 = r * W + c
     a, b, cc, d = flat[i00], flat[i00 + 1], flat[i00 + W], flat[i00 + W + 1]
-    ok = np.isfinite(a) & np.isfinite(b) & np.isfinite(cc) & np.isfinite(d)
+    # NaN corners drop the cell; +-inf corners are classified and interpolated like any value
+    ok = ~(np.isnan(a) | np.isnan(b) | np.isnan(cc) | np.isnan(d))
     if mask_flat is not None:
         ok &= mask_flat[i00] & mask_flat[i00 + 1] & mask_flat[i00 + W] & mask_flat[i00 + W + 1]
     if not ok.all():
@@ -176,12 +177,14 @@ def _cell_segments(f, flat, mask_flat, ids, level, interpolation, saddle, tie_ab
     NH = H * Wc  # horizontal edges, then vertical edges, then samples
     NV = Hc * W
 
-    def endpoint(edge):
+    def endpoint(edge, side):
         p = corners[cell_of, _FIRST[edge]]
         q = corners[cell_of, _SECOND[edge]]
         if interpolation == "linear":
+            # q != p on a crossed edge; an infinite corner gives t = 0 (finite first corner)
+            # or NaN (infinite first corner), as scikit-image's (level - p) / (q - p)
             with np.errstate(divide="ignore", invalid="ignore"):
-                t = (level - p) / (q - p)  # q != p on a crossed edge
+                t = (level - p) / (q - p)
         else:
             t = np.full(p.shape, 0.5)
         horiz = edge < 2
@@ -191,12 +194,16 @@ def _cell_segments(f, flat, mask_flat, ids, level, interpolation, saddle, tie_ab
         # points that land exactly on a sample are shared by up to four edges
         on_vertex = (pr == np.floor(pr)) & (pc == np.floor(pc))
         if on_vertex.any():
-            node = np.where(on_vertex, NH + NV + pr.astype(np.int64) * W + pc.astype(np.int64),
-                            node)
+            vr = np.where(on_vertex, pr, 0).astype(np.int64)
+            vc = np.where(on_vertex, pc, 0).astype(np.int64)
+            node = np.where(on_vertex, NH + NV + vr * W + vc, node)
+        nan_pt = np.isnan(t)
+        if nan_pt.any():  # a NaN point equals no other point: it joins nothing
+            node = np.where(nan_pt, -1 - side - 2 * np.arange(node.size), node)
         return np.stack([pr, pc], axis=1), node
 
-    pf, nf = endpoint(ef)
-    pt, nt = endpoint(et)
+    pf, nf = endpoint(ef, 0)
+    pt, nt = endpoint(et, 1)
     return pf, pt, nf, nt
 
 
@@ -351,42 +358,54 @@ def _stitch_manifold(pf, pt, nf, nt, of, sf, ot, st):
     return [chains[k] for k in rank], firsts[rank]
 
 
-def _prepare(field, mask):
-    f = np.asarray(field)
-    _check_field_shape(f.shape)
+class ShapeError(ValueError, IndexError):
+    """Bad image shape: a ``ValueError`` (and an ``IndexError``, which scikit-image raises for a
+    1-D image)."""
+
+
+def _prepare(image, mask):
+    """``image`` as C-contiguous float64 (H, W), ``mask`` as a flat bool array or None.
+
+    Errors follow scikit-image's ``find_contours``: ValueError for a non-2-D image, an image
+    with fewer than 2 rows or columns, or a mask of another shape; TypeError for a mask whose
+    dtype does not cast safely to bool (only bool does).
+    """
+    f = np.asarray(image)
+    if f.ndim != 2:
+        raise ShapeError(f"`image` must be a 2-D array (only 2D arrays are supported), got an "
+                         f"array of shape {f.shape}")
+    if f.shape[0] < 2 or f.shape[1] < 2:
+        raise ShapeError(f"`image` must be at least 2x2, got shape {f.shape}")
     if f.dtype.kind not in "fiub":
-        raise TypeError(f"`field` must be a real array, got dtype {f.dtype}")
+        raise TypeError(f"`image` must be a real array, got dtype {f.dtype}")
     f = np.ascontiguousarray(f, dtype=np.float64)
     mflat = None
     if mask is not None:
         m = np.asarray(mask)
         if m.shape != f.shape:
-            raise ValueError(f"`mask` must have the shape of `field` {f.shape}, got {m.shape}")
-        if m.dtype != bool:
-            if not np.can_cast(m.dtype, bool, casting="safe") and m.dtype.kind not in "iu":
-                raise TypeError(f"`mask` must be a boolean array, got dtype {m.dtype}")
-            m = m.astype(bool)
-        mflat = np.ascontiguousarray(m).reshape(-1)
+            raise ValueError(f"`mask` and `image` must have the same shape: `image` {f.shape}, "
+                             f"`mask` {m.shape}")
+        if not np.can_cast(m.dtype, bool, casting="safe"):
+            raise TypeError(f"`mask` must be a binary (bool) array, got dtype {m.dtype}")
+        mflat = np.ascontiguousarray(m, dtype=bool).reshape(-1)
     return f, mflat
 
 
-def find_contours_multi(
-    field,
-    levels,
-    *,
-    fully_connected: Literal["low", "high"] = "low",
-    positive_orientation: Literal["low", "high"] = "low",
-    mask=None,
-    saddle: SaddleRule | None = None,
-    interpolation: Interpolation = "linear",
-    ties: Literal["above", "below"] = "below",
-) -> list[list[np.ndarray]]:
-    """Polylines at many levels in one call: ``result[i]`` is ``find_contours(field, levels[i])``.
+def _default_level(image) -> float:
+    """scikit-image's default level ``(nanmin + nanmax) / 2``, in the image's float dtype
+    (float64 for integer images); NaN for an all-NaN image (which has no contour)."""
+    a = np.asarray(image)
+    if a.dtype.kind != "f":
+        a = a.astype(np.float64)
+    fin = ~np.isnan(a)
+    if not fin.any():
+        return math.nan
+    v = a[fin]
+    with np.errstate(invalid="ignore"):  # -inf and inf: NaN, as scikit-image
+        return float((v.min() + v.max()) / 2.0)
 
-    The tile min/max pre-pass over the field is done once for all levels, so many levels cost
-    little more than the cells their contours pass through.  Arguments as
-    :func:`find_contours`; ``levels`` is a 1-D sequence of finite floats.
-    """
+
+def _check_options(fully_connected, positive_orientation, interpolation, ties, saddle):
     _check_choice("fully_connected", fully_connected, ("low", "high"))
     _check_choice("positive_orientation", positive_orientation, ("low", "high"))
     _check_choice("interpolation", interpolation, _INTERPOLATIONS)
@@ -394,15 +413,35 @@ def find_contours_multi(
     if saddle is None:
         saddle = fully_connected
     _check_choice("saddle", saddle, _SADDLES)
+    return saddle
+
+
+def find_contours_multi(
+    image,
+    levels,
+    fully_connected: Literal["low", "high"] = "low",
+    positive_orientation: Literal["low", "high"] = "low",
+    *,
+    mask=None,
+    saddle: SaddleRule | None = None,
+    interpolation: Interpolation = "linear",
+    ties: Literal["above", "below"] = "below",
+) -> list[list[np.ndarray]]:
+    """Polylines at many levels in one call: ``result[i]`` is ``find_contours(image, levels[i])``.
+
+    The tile min/max pre-pass over the image is done once for all levels, so many levels cost
+    little more than the cells their contours pass through.  Arguments and errors as
+    :func:`find_contours`; ``levels`` is a 1-D sequence of floats (a NaN or infinite level
+    gives ``[]``).
+    """
+    saddle = _check_options(fully_connected, positive_orientation, interpolation, ties, saddle)
+    f, mflat = _prepare(image, mask)
     lv = np.asarray(levels, dtype=np.float64)
     if lv.ndim != 1:
         raise ValueError(f"`levels` must be a 1-D sequence of levels, got shape {lv.shape}")
-    if not np.isfinite(lv).all():
-        raise ValueError(f"`levels` must be finite, got {lv}")
-    f, mflat = _prepare(field, mask)
     H, W = f.shape
-    if H < 2 or W < 2 or lv.size == 0:
-        return [[] for _ in lv]
+    if lv.size == 0:
+        return []
     tie_above = ties == "above"
     T = _TILE
     # one level: a dense comparison; several: tile min/max once, then only candidate tiles
@@ -410,13 +449,17 @@ def find_contours_multi(
     flat = f.reshape(-1)
     n_nodes = H * (W - 1) + (H - 1) * W + H * W  # node ids per level (edges, then samples)
     parts = []
+    neg = 0  # NaN points: negative ids, unique over all levels
     for i, level in enumerate(lv):
         ids = _active_cells(f, float(level), tie_above, T, ranges)
         if ids.size == 0:
             continue
         pf, pt, nf, nt = _cell_segments(f, flat, mflat, ids, float(level), interpolation,
                                         saddle, tie_above)
-        parts.append((i, pf, pt, nf + i * n_nodes, nt + i * n_nodes))
+        nf = np.where(nf >= 0, nf + i * n_nodes, nf + neg)
+        nt = np.where(nt >= 0, nt + i * n_nodes, nt + neg)
+        neg -= 2 * nf.size
+        parts.append((i, pf, pt, nf, nt))
     out = [[] for _ in lv]
     if not parts:
         return out
@@ -429,34 +472,44 @@ def find_contours_multi(
 
 
 def find_contours(
-    field,
-    level: float,
-    *,
+    image,
+    level: float | None = None,
     fully_connected: Literal["low", "high"] = "low",
     positive_orientation: Literal["low", "high"] = "low",
+    *,
     mask=None,
     saddle: SaddleRule | None = None,
     interpolation: Interpolation = "linear",
     ties: Literal["above", "below"] = "below",
 ) -> list[np.ndarray]:
-    """Iso-contours of a 2-D field as polylines (a drop-in for scikit-image's).
+    """Iso-contours of a 2-D image as polylines: a drop-in for ``skimage.measure.find_contours``.
 
     Runs on the host in NumPy (float64): not traceable by ``jax.jit`` and not differentiable;
     use :func:`marching_squares` for that.  Many levels: :func:`find_contours_multi`.
 
+    The first four parameters, their order, defaults and meaning are scikit-image's (0.26);
+    ``mask`` is keyword-only as there.  The diffshade extras ``saddle``, ``interpolation`` and
+    ``ties`` are keyword-only and default to scikit-image's behaviour.
+
     Args:
-        field: ``(H, W)`` real array (NumPy or JAX); computed in float64.  ``H < 2`` or
-            ``W < 2`` gives ``[]`` (scikit-image raises).
-        level: finite float.  Levels outside the data range give ``[]``.
-        fully_connected: ``"low"`` / ``"high"``: which saddle corners are joined (as
-            scikit-image); ignored when ``saddle`` is given.
+        image: ``(H, W)`` real array (NumPy, JAX or nested lists), ``H, W >= 2``; computed in
+            float64.  NaN samples act as masked out; ``+-inf`` samples are classified
+            (``inf`` above every level) and interpolated as scikit-image does:
+            ``t = (level - a) / (b - a)`` from the top/left corner ``a`` of an edge to ``b``
+            gives ``t = 0`` when only ``b`` is infinite (the point sits on ``a``) and NaN when
+            ``a`` is infinite (the point has a NaN coordinate and joins no other point).
+        level: the iso value.  Default ``None``: ``(nanmin(image) + nanmax(image)) / 2``
+            (computed in the image's float dtype, float64 for integer images).  A NaN or
+            infinite level, or one outside the data range, gives ``[]``.
+        fully_connected: ``"low"`` / ``"high"``: which saddle corners are joined (the
+            ``"low"`` default joins the low ones); ignored when ``saddle`` is given.
         positive_orientation: ``"low"``: contours wind counter-clockwise (on screen, row 0 at
             the top) around islands of low values, i.e. low values on the left; ``"high"``
             reverses every polyline.
-        mask: optional ``(H, W)`` bool, ``False`` where no contour may pass; cells with a
-            masked, NaN or infinite corner emit nothing (contours stay open there).
-        saddle: ``"asymptotic"``, ``"mean"``, ``"low"`` or ``"high"`` (see the module
-            docstring); default ``None`` means ``fully_connected``, i.e. scikit-image's rule.
+        mask: optional ``(H, W)`` bool array, ``False`` where no contour may pass; cells with a
+            masked or NaN corner emit nothing (contours stay open there).
+        saddle: ``"asymptotic"``, ``"mean"``, ``"low"`` or ``"high"`` (see
+            :mod:`diffshade.iso.squares`); default ``None`` means ``fully_connected``.
         interpolation: ``"linear"`` or ``"midpoint"``.
         ties: ``"below"`` (default, as scikit-image and contourpy): a sample equal to the
             level counts as below; ``"above"`` counts it as ABOVE, the convention of
@@ -464,26 +517,28 @@ def find_contours(
 
     Returns:
         List of ``(n, 2)`` float64 arrays of ``(row, col)`` vertices.  A closed contour
-        repeats its first point at the end.  With the default settings the list equals
-        ``skimage.measure.find_contours(field, level, fully_connected, positive_orientation,
+        repeats its first point at the end.  With the default extras the list equals
+        ``skimage.measure.find_contours(image, level, fully_connected, positive_orientation,
         mask=mask)``: same polylines, same vertices, same orientation, same order (by the
         first cell, row-major, that each contour passes through).
 
     Raises:
-        ValueError / TypeError naming the offending argument (``field`` not 2-D, bad option,
-        non-finite level, ``mask`` of another shape).
+        ValueError: ``image`` not 2-D or smaller than 2x2 (a :class:`ShapeError`, also an
+            ``IndexError``), ``fully_connected``/``positive_orientation`` (or an extra) not one
+            of its options, ``level`` not a scalar, ``mask`` of another shape.
+        TypeError: ``mask`` not boolean, ``image`` not real (scikit-image casts complex
+            images to float with a warning; diffshade refuses them).
     """
+    saddle = _check_options(fully_connected, positive_orientation, interpolation, ties, saddle)
+    f, _ = _prepare(image, mask)  # errors before the level, as scikit-image
+    if level is None:
+        level = _default_level(image)
     lv = np.asarray(level, dtype=np.float64)
     if lv.ndim != 0:
         raise ValueError(
             f"`level` must be a scalar (use find_contours_multi for many), got shape {lv.shape}"
         )
-    if not math.isfinite(float(lv)):
-        raise ValueError(f"`level` must be finite, got {float(lv)}")
     return find_contours_multi(
-        field, [float(lv)], fully_connected=fully_connected,
-        positive_orientation=positive_orientation, mask=mask, saddle=saddle,
+        f, [float(lv)], fully_connected, positive_orientation, mask=mask, saddle=saddle,
         interpolation=interpolation, ties=ties,
     )[0]
-
-
