@@ -6,19 +6,12 @@ keyword form of `render`, whose conformance with Mesa is tested in test_conforma
 """
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import diffshade as ds
 from diffshade.raster.scene import changes_coverage
-
-
-@pytest.fixture(autouse=True)
-def _x64():
-    with jax.enable_x64(True):
-        yield
 
 
 def _scene(**kw):
