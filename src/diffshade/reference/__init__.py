@@ -1,7 +1,9 @@
 """Independent reference implementations that diffshade is tested against.
 
-`diffshade.reference.opengl`: real OpenGL (Mesa's llvmpipe software rasterizer, headless EGL), both
-the fixed-function pipeline (`glLight`/`glMaterial`) and GLSL Blinn-Phong shaders written here. It
-needs the optional `gl` extra (moderngl, glcontext, PyOpenGL) and the system GL libraries
-(`scripts/install-gl.sh`); importing it does not create any GL context.
+Real OpenGL (Mesa's llvmpipe software rasterizer, headless EGL), one module per pipeline:
+`diffshade.reference.glsl` (the core profile with GLSL shaders written here) and
+`diffshade.reference.fixed_function` (the compatibility profile: `glLight`/`glMaterial`);
+`diffshade.reference.opengl` re-exports both. They need the optional `gl` extra (moderngl,
+glcontext, PyOpenGL) and the system GL libraries (`scripts/install-gl.sh`); importing them does
+not create any GL context.
 """
