@@ -48,7 +48,7 @@ from ._egl import (
 
 __all__ = ["render_glsl", "shade_glsl", "time_glsl_render", "GLSL_SHADINGS"]
 
-GLSL_SHADINGS = ("flat", "gouraud", "phong")
+GLSL_SHADINGS = ("flat", "gouraud", "phong", "phong_varyings")
 
 _GLSL_LIGHTING = """
 #define MAX_LIGHTS 8
@@ -188,6 +188,88 @@ void main() {
 """
 
 
+# The classic course's per-fragment lighting (Angel & Shreiner), extended to this module's lights:
+# the vertex shader computes the unit vectors N, E and one L per light in eye space and passes
+# them as smooth varyings; the fragment shader uses them as interpolated, or renormalizes them
+# first when NORMALIZE_VARYINGS is defined. The light's distance (attenuation) and the spot cone
+# are evaluated from the interpolated eye-space position.
+_GLSL_VARYINGS_VERTEX = """
+in vec3 in_position;
+in vec3 in_normal;
+uniform mat4 model_view;
+uniform mat4 projection;
+uniform mat3 normal_matrix;
+out vec3 v_position;
+out vec3 v_n;
+out vec3 v_e;
+out vec3 v_l[MAX_LIGHTS];
+
+void main() {
+    vec4 eye = model_view * vec4(in_position, 1.0);
+    vec3 P = eye.xyz / eye.w;
+    v_position = P;
+    v_n = safe_normalize(normal_matrix * in_normal);
+    v_e = local_viewer != 0 ? safe_normalize(-P) : vec3(0.0, 0.0, 1.0);
+    for (int i = 0; i < MAX_LIGHTS; ++i) {
+        vec4 lp = l_position[i];
+        v_l[i] = lp.w == 0.0 ? safe_normalize(lp.xyz) : safe_normalize(lp.xyz - P);
+    }
+    gl_Position = projection * eye;
+}
+"""
+
+_GLSL_VARYINGS_FRAGMENT = """
+uniform int two_sided;
+in vec3 v_position;
+in vec3 v_n;
+in vec3 v_e;
+in vec3 v_l[MAX_LIGHTS];
+layout(location = 0) out vec4 frag_colour;
+
+vec3 varying_vector(vec3 v) {
+#if defined(NORMALIZE_VARYINGS)
+    return safe_normalize(v);
+#else
+    return v;
+#endif
+}
+
+void main() {
+    vec3 P = v_position;
+    vec3 N = varying_vector(v_n);
+    vec3 E = varying_vector(v_e);
+    if (two_sided != 0 && !gl_FrontFacing) N = -N;
+    vec3 c = m_emission + m_ambient * global_ambient;
+    for (int i = 0; i < MAX_LIGHTS; ++i) {
+        if (i >= n_lights) break;
+        vec3 L = varying_vector(v_l[i]);
+        float scale = 1.0;
+        if (l_position[i].w != 0.0) {
+            vec3 d = l_position[i].xyz - P;
+            float dist = length(d);
+            vec3 k = l_attenuation[i];
+            scale = 1.0 / (k.x + k.y * dist + k.z * dist * dist);
+            if (l_is_spot[i] != 0) {
+                float ca = dist > 0.0 ? dot(-d / dist, l_spot_direction[i]) : 0.0;
+                scale *= ca >= l_spot_cos_cutoff[i] ? spow(max(ca, 0.0), l_spot_exponent[i]) : 0.0;
+            }
+        }
+        float ndl = dot(N, L);
+        float base;
+        if (phong_model != 0) {
+            base = max(dot(E, 2.0 * ndl * N - L), 0.0);
+        } else {
+            base = max(dot(N, safe_normalize(L + E)), 0.0);
+        }
+        float spec = ndl > 0.0 ? spow(base, m_shininess) : 0.0;
+        c += scale * (m_ambient * l_ambient[i] + max(ndl, 0.0) * m_diffuse * l_diffuse[i]
+                      + spec * m_specular * l_specular[i]);
+    }
+    frag_colour = vec4(c, m_alpha);
+}
+"""
+
+
 def _core():
     """The process's moderngl core-profile context (created on first use)."""
     if "core" not in _STATE:
@@ -200,7 +282,8 @@ def _core():
 
 
 def _program(variant: str):
-    """Compiled program for "gouraud", "flat", "phong" or "points" (cached)."""
+    """Compiled program for "gouraud", "flat", "phong", "points", "phong_varyings" (renormalized)
+    or "phong_varyings_raw" (as interpolated) (cached)."""
     ctx = _core()
     programs = _STATE["programs"]
     if variant not in programs:
@@ -209,11 +292,16 @@ def _program(variant: str):
             "flat": "#define INTERP flat\n",
             "phong": "#define PER_FRAGMENT 1\n#define INTERP smooth\n",
             "points": "#define POINTS 1\n#define INTERP smooth\n",
+            "phong_varyings": "#define NORMALIZE_VARYINGS 1\n",
+            "phong_varyings_raw": "",
         }[variant]
         head = "#version 330 core\n" + defines + _GLSL_LIGHTING
-        programs[variant] = ctx.program(
-            vertex_shader=head + _GLSL_VERTEX, fragment_shader=head + _GLSL_FRAGMENT
-        )
+        if variant.startswith("phong_varyings"):
+            vertex, fragment = _GLSL_VARYINGS_VERTEX, _GLSL_VARYINGS_FRAGMENT
+        else:
+            vertex, fragment = _GLSL_VERTEX, _GLSL_FRAGMENT
+        programs[variant] = ctx.program(vertex_shader=head + vertex,
+                                        fragment_shader=head + fragment)
     return programs[variant]
 
 
@@ -275,8 +363,13 @@ class _GLSLScene:
 
     def __init__(self, vertices, normals, faces, lights, material, model_view, projection,
                  width, height, *, shading, model, background, global_ambient, local_viewer,
-                 two_sided, clamp_vertex_colors, lights_in):
+                 two_sided, clamp_vertex_colors, lights_in, normalize_varyings=True):
         _check_choice(shading, "shading", GLSL_SHADINGS)
+        if not isinstance(normalize_varyings, bool):
+            raise TypeError(f"`normalize_varyings` must be True or False, got "
+                            f"{normalize_varyings!r}")
+        if not normalize_varyings and shading != "phong_varyings":
+            raise ValueError("`normalize_varyings=False` applies to shading='phong_varyings' only")
         _check_choice(model, "model", ("blinn", "phong"))
         _check_choice(lights_in, "lights_in", ("eye", "world"))
         v, n, f = _mesh_arrays(vertices, normals, faces)
@@ -290,7 +383,10 @@ class _GLSLScene:
         ctx = _core()
         self.ctx = ctx
         with ctx:
-            prog = _program(shading)
+            variant = shading
+            if shading == "phong_varyings" and not normalize_varyings:
+                variant = "phong_varyings_raw"
+            prog = _program(variant)
             _set_lighting_uniforms(prog, recs, mat, global_ambient=ga, local_viewer=local_viewer,
                                    model=model)
             _set_uniform(prog, "model_view", tuple(mv.T.ravel()))
@@ -330,7 +426,8 @@ class _GLSLScene:
 def render_glsl(vertices, normals, faces, lights, material, model_view, projection, width, height,
                 *, shading="gouraud", model="blinn", background=(0.0, 0.0, 0.0, 0.0),
                 global_ambient=0.2, local_viewer=False, two_sided=False,
-                clamp_vertex_colors=False, lights_in="eye", return_coverage=False):
+                clamp_vertex_colors=False, lights_in="eye", return_coverage=False,
+                normalize_varyings=True):
     """Render a triangle mesh with this module's GLSL 3.3 Blinn-Phong shaders on llvmpipe.
 
     Args:
@@ -342,8 +439,10 @@ def render_glsl(vertices, normals, faces, lights, material, model_view, projecti
         model_view, projection: (4, 4) OpenGL matrices (column-vector convention).
         width, height: image size in pixels.
         shading: "gouraud" (per-vertex lighting, colour interpolated perspective-correctly),
-            "flat" (per-vertex lighting, colour of each triangle's last vertex, as GL_FLAT) or
-            "phong" (per-fragment lighting from the interpolated eye-space position and normal).
+            "flat" (per-vertex lighting, colour of each triangle's last vertex, as GL_FLAT),
+            "phong" (per-fragment lighting from the interpolated eye-space position and normal)
+            or "phong_varyings" (the course's per-fragment shader: unit N, E and L per light
+            computed per vertex and interpolated; see the module docstring).
         model: "blinn" ((n.h)^s) or "phong" ((v.r)^s).
         background: RGBA of uncovered pixels. global_ambient: scalar or RGB.
         local_viewer: v = normalize(-p) instead of (0, 0, 1). two_sided: back faces (by window
@@ -351,6 +450,8 @@ def render_glsl(vertices, normals, faces, lights, material, model_view, projecti
         clamp_vertex_colors: clamp per-vertex colours to [0, 1] before interpolation (no effect
             with "phong"). lights_in: "eye", or "world" (transformed by `model_view`).
         return_coverage: also return the (H, W) bool mask of covered pixels (depth < 1).
+        normalize_varyings: with "phong_varyings", renormalize the interpolated N, E, L per
+            fragment (True) or use them as interpolated (False, the course's WebGL form).
 
     Returns:
         float32 (H, W, 4) RGBA, row 0 at the top, unclamped; with `return_coverage`,
@@ -360,7 +461,7 @@ def render_glsl(vertices, normals, faces, lights, material, model_view, projecti
                        width, height, shading=shading, model=model, background=background,
                        global_ambient=global_ambient, local_viewer=local_viewer,
                        two_sided=two_sided, clamp_vertex_colors=clamp_vertex_colors,
-                       lights_in=lights_in)
+                       lights_in=lights_in, normalize_varyings=normalize_varyings)
     try:
         rgba, depth = scene.draw(with_depth=return_coverage)
     finally:
@@ -384,7 +485,8 @@ def time_glsl_render(vertices, normals, faces, lights, material, model_view, pro
     options.setdefault("shading", "phong")
     kwargs = {k: options.pop(k) for k in list(options)
               if k in ("shading", "model", "background", "global_ambient", "local_viewer",
-                       "two_sided", "clamp_vertex_colors", "lights_in")}
+                       "two_sided", "clamp_vertex_colors", "lights_in",
+                       "normalize_varyings")}
     if options:
         raise TypeError(f"unexpected keyword arguments {sorted(options)!r}")
     kwargs = {"model": "blinn", "background": (0.0, 0.0, 0.0, 0.0), "global_ambient": 0.2,
