@@ -11,6 +11,7 @@ The public API is re-exported here. The subpackages follow the pipeline, and not
     reference/ real OpenGL (Mesa llvmpipe) for conformance tests
 """
 
+from . import _compilation_cache as compilation_cache  # noqa: F401 - persistent JAX cache, on by default
 from . import geometry as geometry
 from .fitting import FitResult as FitResult
 from .fitting import fit as fit
