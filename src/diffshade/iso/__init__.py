@@ -15,6 +15,7 @@ from .cubes import surface_area as surface_area
 from .squares import CASE_NAMES as CASE_NAMES
 from .squares import CompactSegments as CompactSegments
 from .squares import Segments as Segments
+from .squares import SparseSegments as SparseSegments
 from .squares import compact_segments as compact_segments
 from .squares import marching_squares as marching_squares
 from .squares import segment_table as segment_table

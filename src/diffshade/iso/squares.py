@@ -100,6 +100,7 @@ Two entry points
 
 from __future__ import annotations
 
+import warnings
 from typing import Literal, NamedTuple
 
 import equinox as eqx
@@ -110,6 +111,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 __all__ = [
     "Segments",
+    "SparseSegments",
+    "CapacityWarning",
     "CompactSegments",
     "marching_squares",
     "compact_segments",
@@ -297,6 +300,61 @@ def _fraction_jvp(primals, tangents):
     return t, (dnum - t * dden) / den
 
 
+def _above(x, level, tie_above):
+    """Corner classification: ABOVE is ``x >= level`` (ties above) or ``x > level``."""
+    return x >= level if tie_above else x > level
+
+
+def _case_index(ua, ub, uc, ud):
+    """Case 0..15 from the ABOVE flags of the corners ul, ur, ll, lr (bits 1, 2, 4, 8)."""
+    return (ua.astype(jnp.int32) + 2 * ub.astype(jnp.int32) + 4 * uc.astype(jnp.int32)
+            + 8 * ud.astype(jnp.int32))
+
+
+def _edge_fraction(p, q, up, uq, level, interpolation, dt):
+    """Crossing fraction t on the edge from corner value p to q (ABOVE flags up, uq)."""
+    if interpolation == "midpoint":
+        return jnp.full(jnp.shape(p), 0.5, dt)
+    den = q - p
+    # q != p on a crossed edge, but q - p may flush to 0 (denormals): then t is moot
+    use = (up != uq) & (den != 0)
+    t = _fraction(jnp.where(use, level - p, 0.5), jnp.where(use, den, 1.0))
+    # no clip needed: |level - p| <= |q - p| on a crossed edge, and IEEE rounding is
+    # monotonic, so t is in [0, 1] (a clip would halve the gradient at t = 0 or 1)
+    return jnp.where(use, t, 0.5).astype(dt)
+
+
+def _joined_high(a, b, c, d, level, saddle, tie_above):
+    """For the saddle cases: True where the ABOVE corners are joined (by ``saddle``)."""
+    if saddle == "low":
+        return jnp.zeros(jnp.shape(a), bool)
+    if saddle == "high":
+        return jnp.ones(jnp.shape(a), bool)
+    if saddle == "mean":
+        m = (a + b + c + d) / 4
+        return m >= level if tie_above else m > level
+    # asymptotic decider: sign of the bilinear saddle value, no division needed
+    da, db, dc, dd = a - level, b - level, c - level, d - level
+    num = da * dd - db * dc
+    den = da + dd - db - dc
+    if tie_above:
+        return jnp.where(den > 0, num >= 0, num <= 0)
+    return jnp.where(den > 0, num > 0, num < 0)
+
+
+def _edge_of(case, joined_high, slot, k):
+    """Edge (0..3 = T B L R, -1 empty) where segment ``slot`` starts (k=0) or ends (k=1).
+
+    Table lookup by shifts of packed int32 constants (elementwise; XLA's CPU gather is slow).
+    """
+    low_half = case < 10
+    shift = 3 * jnp.where(low_half, case, case - 10)
+    w = [[int(_PACKED[h, j, slot, k]) for j in range(2)] for h in range(2)]
+    word = jnp.where(low_half, jnp.where(joined_high, w[0][1], w[0][0]),
+                     jnp.where(joined_high, w[1][1], w[1][0])).astype(jnp.int32)
+    return ((word >> shift) & 7) - 1  # -1: empty slot
+
+
 def _ms_single(f, level, mask, interpolation, saddle, tie_above):
     """Marching squares of one (H, W) field at one scalar level (traced)."""
     H, W = f.shape
@@ -308,23 +366,11 @@ def _ms_single(f, level, mask, interpolation, saddle, tie_above):
     a, b, c, d = fz[:-1, :-1], fz[:-1, 1:], fz[1:, :-1], fz[1:, 1:]  # ul ur ll lr
     cell_ok = ok[:-1, :-1] & ok[:-1, 1:] & ok[1:, :-1] & ok[1:, 1:]
 
-    def above(x):
-        return x >= level if tie_above else x > level
-
-    ua, ub, uc, ud = above(a), above(b), above(c), above(d)
-    case = (ua.astype(jnp.int32) + 2 * ub.astype(jnp.int32) + 4 * uc.astype(jnp.int32)
-            + 8 * ud.astype(jnp.int32))
+    ua, ub, uc, ud = (_above(x, level, tie_above) for x in (a, b, c, d))
+    case = _case_index(ua, ub, uc, ud)
 
     def frac(p, q, up, uq):
-        if interpolation == "midpoint":
-            return jnp.full(p.shape, 0.5, dt)
-        den = q - p
-        # q != p on a crossed edge, but q - p may flush to 0 (denormals): then t is moot
-        use = (up != uq) & (den != 0)
-        t = _fraction(jnp.where(use, level - p, 0.5), jnp.where(use, den, 1.0))
-        # no clip needed: |level - p| <= |q - p| on a crossed edge, and IEEE rounding is
-        # monotonic, so t is in [0, 1] (a clip would halve the gradient at t = 0 or 1)
-        return jnp.where(use, t, 0.5).astype(dt)
+        return _edge_fraction(p, q, up, uq, level, interpolation, dt)
 
     rr = jnp.arange(H - 1, dtype=dt)[:, None] * jnp.ones((1, W - 1), dt)
     cc = jnp.arange(W - 1, dtype=dt)[None, :] * jnp.ones((H - 1, 1), dt)
@@ -337,31 +383,10 @@ def _ms_single(f, level, mask, interpolation, saddle, tie_above):
         (rr + t_r, cc + 1),
     )
 
-    if saddle == "low":
-        joined_high = jnp.zeros(case.shape, bool)
-    elif saddle == "high":
-        joined_high = jnp.ones(case.shape, bool)
-    elif saddle == "mean":
-        m = (a + b + c + d) / 4
-        joined_high = m >= level if tie_above else m > level
-    else:  # asymptotic decider: sign of the bilinear saddle value, no division needed
-        da, db, dc, dd = a - level, b - level, c - level, d - level
-        num = da * dd - db * dc
-        den = da + dd - db - dc
-        if tie_above:
-            joined_high = jnp.where(den > 0, num >= 0, num <= 0)
-        else:
-            joined_high = jnp.where(den > 0, num > 0, num < 0)
-
-    # table lookup by shifts of packed int32 constants (elementwise; XLA's CPU gather is slow)
-    low_half = case < 10
-    shift = 3 * jnp.where(low_half, case, case - 10)
+    joined_high = _joined_high(a, b, c, d, level, saddle, tie_above)
 
     def edge_of(slot, k):
-        w = [[int(_PACKED[h, j, slot, k]) for j in range(2)] for h in range(2)]
-        word = jnp.where(low_half, jnp.where(joined_high, w[0][1], w[0][0]),
-                         jnp.where(joined_high, w[1][1], w[1][0])).astype(jnp.int32)
-        return ((word >> shift) & 7) - 1  # -1: empty slot
+        return _edge_of(case, joined_high, slot, k)
 
     centre_r, centre_c = rr + 0.5, cc + 0.5
 
@@ -396,16 +421,39 @@ def marching_squares(
     interpolation: Interpolation = "linear",
     saddle: SaddleRule = "asymptotic",
     mask: Bool[Array, "H W"] | None = None,
-) -> Segments:
-    """Marching squares with static output shapes (jit-, vmap- and grad-able).
+    capacity: int | Literal["auto"] | None = None,
+) -> Segments | SparseSegments:
+    """Marching squares with static output shapes (jit-, grad- and, dense, vmap-able).
+
+    Two forms:
+
+    * dense (``capacity=None``, the default): two segment slots for every cell,
+      :class:`Segments` of shape ``(..., H-1, W-1, 2)``.  Simple and ``vmap``-able; its cost
+      and memory grow with the number of cells (about 1 GB of output for a 4096^2 field).
+    * sparse (``capacity=K``): a list of ``K`` slots, :class:`SparseSegments`.  A screening
+      pass takes the min and max of every tile of 16 x 16 cells; only tiles whose range
+      contains the level are classified (in chunks of 256 tiles), and their segments are
+      written to consecutive slots.  Its cost is one pass over the field plus work in
+      proportion to the tiles a contour passes through.  ``overflow`` (and ``total >
+      capacity``) says that the field has more than ``K`` segments and the ones after the
+      first ``K`` are missing; a call outside ``jax.jit`` that overflows also warns
+      (:class:`CapacityWarning`), and ``to_numpy()`` of an overflowed result raises.
+      ``capacity="auto"`` counts the segments first (a second pass; not under ``jax.jit``)
+      and takes the next power of two at or above the count (at least 16) as ``K``, so that
+      repeated calls compile a few sizes only.
+
+    Both forms give the same segments (as sets: the dense form orders them by cell, the
+    sparse one by tile) with the same vertices and the same gradients; the options below
+    mean the same in both.
 
     Args:
         field: ``(H, W)`` real samples; ``field[r, c]`` sits at ``(row, col) = (r, c)``, row
             0 at the top.  float32 or float64 (the output has the field's float dtype; integer
             fields are promoted).  Fields with ``H < 2`` or ``W < 2`` have no cells and give
-            empty (size-0) outputs.
+            empty outputs.
         level: a scalar, or a 1-D array of ``L`` levels (vectorized: every output gains a
-            leading ``L`` axis).  Differentiable.
+            leading ``L`` axis; the sparse form shares its screening pass between levels).
+            Differentiable.
         interpolation: ``"linear"`` (crossing at ``t = (level - a) / (b - a)``) or
             ``"midpoint"`` (edge midpoints; zero gradient w.r.t. values and level).
         saddle: how cases 6 and 9 are resolved: ``"asymptotic"`` (bilinear saddle value,
@@ -413,20 +461,29 @@ def marching_squares(
             (below / above corners always joined, as scikit-image's ``fully_connected``).
         mask: optional ``(H, W)`` bool; cells with a ``False`` corner emit nothing (as do cells
             with a NaN or infinite corner).
+        capacity: ``None`` (dense), a positive Python int ``K`` (static under ``jax.jit``), or
+            ``"auto"``.
 
     Returns:
-        :class:`Segments` with ``start``/``end`` ``(..., H-1, W-1, 2, 2)``, ``valid``
-        ``(..., H-1, W-1, 2)`` and ``case`` ``(..., H-1, W-1)``.  A corner equal to the level
-        counts as ABOVE.  Gradients with respect to the field and the level are finite
-        everywhere (degenerate edges, ties, invalid cells included); with respect to the
-        segment topology they are, of course, zero.
+        Dense: :class:`Segments` with ``start``/``end`` ``(..., H-1, W-1, 2, 2)``, ``valid``
+        ``(..., H-1, W-1, 2)`` and ``case`` ``(..., H-1, W-1)``.  Sparse:
+        :class:`SparseSegments` with ``start``/``end`` ``(..., K, 2)``, ``valid``,
+        ``cell_row``, ``cell_col`` ``(..., K)``, ``total`` and ``overflow`` ``(...)``.  A corner
+        equal to the level counts as ABOVE.  Gradients with respect to the field and the level
+        are finite everywhere (degenerate edges, ties, invalid cells included); with respect
+        to the segment topology they are, of course, zero.
 
     Raises:
         ValueError: ``field`` not 2-D, ``level`` not scalar or 1-D, ``mask`` of another shape,
-            unknown ``interpolation`` or ``saddle``.
+            unknown ``interpolation`` or ``saddle``, ``capacity`` not a positive int, ``None``
+            or ``"auto"``, or ``capacity="auto"`` on traced values (inside ``jax.jit``).
     """
     _check_choice("interpolation", interpolation, _INTERPOLATIONS)
     _check_choice("saddle", saddle, _SADDLES)
+    if capacity is not None and capacity != "auto" and (
+        isinstance(capacity, bool) or not isinstance(capacity, int | np.integer) or capacity < 1
+    ):
+        raise ValueError(f"`capacity` must be None, a positive int or 'auto', got {capacity!r}")
     field = jnp.asarray(field)
     _check_field_shape(field.shape)
     if not jnp.issubdtype(field.dtype, jnp.floating):
@@ -446,6 +503,8 @@ def marching_squares(
                 f"`mask` must have the shape of `field` {field.shape}, got {mask.shape}"
             )
         mask = mask.astype(bool)
+    if capacity is not None:
+        return _marching_squares_sparse(field, level, mask, capacity, interpolation, saddle)
     H, W = field.shape
     if H < 2 or W < 2:
         lead = level.shape
@@ -505,3 +564,352 @@ def compact_segments(segments: Segments, capacity: int) -> CompactSegments:
     e = jnp.stack([take(segments.end_row), take(segments.end_col)], axis=-1)
     return CompactSegments(start=s, end=e, count=jnp.minimum(n, capacity),
                            overflow=n > capacity)
+
+
+# --------------------------------------------------------------------------------------------
+# JAX: sparse marching squares (fixed capacity, only the tiles a contour passes through)
+# --------------------------------------------------------------------------------------------
+
+_TILE = 16  # cells per tile side for the screening pass
+_CHUNK = 256  # active tiles classified per loop step
+
+
+class CapacityWarning(RuntimeWarning):
+    """A sparse :func:`marching_squares` call found more segments than its ``capacity``."""
+
+
+class SparseSegments(eqx.Module):
+    """Fixed-capacity output of ``marching_squares(..., capacity=K)``: a list of segments.
+
+    Shapes, for a scalar level (a 1-D ``level`` of length ``L`` prepends an ``L`` axis to
+    every field):
+
+    * ``start_row``, ``start_col``, ``end_row``, ``end_col``: ``Float[Array, "*batch K"]`` -
+      slot ``k``'s segment end points in ``(row, col)`` coordinates (row 0 at the top),
+      oriented as in :class:`Segments` (values below the level on the left on screen).
+      Slots ``[0, count())`` hold segments, the rest hold ``0`` (zero length, zero gradient).
+      The order is deterministic: tiles of 16 x 16 cells in row-major order, cells row-major
+      within a tile, then the cell's slot (0, then 1 for the second segment of a saddle).
+    * ``cell_row``, ``cell_col``: ``Int[Array, "*batch K"]`` - the cell ``(r, c)`` each
+      segment comes from; ``-1`` in empty slots.
+    * ``valid``: ``Bool[Array, "*batch K"]`` - which slots hold a segment (a prefix).
+    * ``total``: ``Int[Array, "*batch"]`` - how many segments the field has at that level,
+      also those beyond the capacity.
+    * ``overflow``: ``Bool[Array, "*batch"]`` - ``total > K``: slots ran out and the
+      segments after the first ``K`` (in the order above) are missing.  It is never False
+      when a segment is missing.
+    """
+
+    start_row: Float[Array, "*batch K"]
+    start_col: Float[Array, "*batch K"]
+    end_row: Float[Array, "*batch K"]
+    end_col: Float[Array, "*batch K"]
+    cell_row: Int[Array, "*batch K"]
+    cell_col: Int[Array, "*batch K"]
+    valid: Bool[Array, "*batch K"]
+    total: Int[Array, "*batch"]
+    overflow: Bool[Array, "*batch"]
+
+    @property
+    def capacity(self) -> int:
+        """``K``, the number of slots."""
+        return self.valid.shape[-1]
+
+    @property
+    def start(self) -> Float[Array, "*batch K 2"]:
+        """Segment start points, ``(..., K, 2)`` as (row, col)."""
+        return jnp.stack([self.start_row, self.start_col], axis=-1)
+
+    @property
+    def end(self) -> Float[Array, "*batch K 2"]:
+        """Segment end points, ``(..., K, 2)`` as (row, col)."""
+        return jnp.stack([self.end_row, self.end_col], axis=-1)
+
+    def lengths(self) -> Float[Array, "*batch K"]:
+        """Euclidean length of every slot's segment, 0 for empty slots; finite gradients."""
+        dr = self.end_row - self.start_row
+        dc = self.end_col - self.start_col
+        sq = dr * dr + dc * dc
+        pos = self.valid & (sq > 0)
+        return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+    def total_length(self) -> Float[Array, "*batch"]:
+        """Total length of the segments held (all of them unless ``overflow``)."""
+        return jnp.sum(self.lengths(), axis=-1)
+
+    def count(self) -> Int[Array, "*batch"]:
+        """Number of segments held, ``min(total, K)``."""
+        return jnp.sum(self.valid, axis=-1)
+
+    def to_numpy(self, *, allow_overflow: bool = False) -> np.ndarray:
+        """Segments of a single level as a host array ``(n, 2, 2)``: [segment, (start, end),
+        (row, col)], in slot order.  Not jit-able.
+
+        Raises:
+            ValueError: several levels, or ``overflow`` is set (the list is incomplete) and
+                ``allow_overflow`` is False.
+        """
+        if self.valid.ndim != 1:
+            raise ValueError(
+                f"`to_numpy` needs the segments of one level (valid of shape (K,)), got valid "
+                f"of shape {self.valid.shape}; index the level axis first"
+            )
+        if bool(self.overflow) and not allow_overflow:
+            raise ValueError(
+                f"the field has {int(self.total)} segments but the capacity is {self.capacity}: "
+                "the list is incomplete; call marching_squares with a larger `capacity` (or "
+                "capacity='auto'), or pass allow_overflow=True to take the first ones"
+            )
+        v = np.asarray(self.valid)
+        comps = [np.asarray(x)[v] for x in (self.start_row, self.start_col, self.end_row,
+                                             self.end_col)]
+        return np.stack(comps, axis=1).reshape(-1, 2, 2)
+
+
+def _block_reduce(x, T: int, op):
+    """``op`` over rows ``[i T, i T + T]`` (clipped to the array) of ``x`` ``(N, ...)`` for
+    ``i < ceil((N - 1) / T)``: the samples of the ``i``-th row of tiles, boundary row included."""
+    N = x.shape[0]
+    nt = -(-(N - 1) // T)
+    nb = N // T
+    parts = []
+    if nb:
+        parts.append(op(x[: nb * T].reshape(nb, T, *x.shape[1:]), axis=1))
+    if nb * T < N:
+        parts.append(op(x[nb * T:], axis=0, keepdims=True))
+    red = jnp.concatenate(parts, axis=0)[:nt] if len(parts) > 1 else parts[0][:nt]
+    nbnd = (N - 1) // T  # tiles whose boundary row (i + 1) T is in the next block
+    if nbnd:
+        both = op(jnp.stack([red[:nbnd], x[T::T][:nbnd]]), axis=0)
+        red = jnp.concatenate([both, red[nbnd:]], axis=0)
+    return red
+
+
+def _tile_bounds(f, T: int):
+    """Min and max of the ``(T+1) x (T+1)`` samples of every tile of ``T x T`` cells,
+    ``(ceil((H-1)/T), ceil((W-1)/T))`` each.  NaN propagates (a tile with a NaN sample is
+    kept by the screening); one pass over the field per bound, rows first (vectorized)."""
+    lo = _block_reduce(_block_reduce(f, T, jnp.min).T, T, jnp.min).T
+    hi = _block_reduce(_block_reduce(f, T, jnp.max).T, T, jnp.max).T
+    return lo, hi
+
+
+def _active_tiles(lo, hi, level, tie_above, C):
+    """Flat indices of the tiles whose sample range contains the level (or that hold a NaN),
+    in row-major order, padded with ``n_tiles`` to a multiple of ``C``; and how many
+    ``C``-chunks hold active tiles."""
+    n_tiles = lo.size
+    if tie_above:
+        active = (hi >= level) & (lo < level)
+    else:
+        active = (hi > level) & (lo <= level)
+    active = (active | jnp.isnan(lo) | jnp.isnan(hi)).reshape(-1)
+    n_chunks = -(-n_tiles // C)
+    (ids,) = jnp.nonzero(active, size=n_chunks * C, fill_value=n_tiles)
+    n_active = jnp.sum(active, dtype=jnp.int32)
+    return ids.astype(jnp.int32), (n_active + C - 1) // C
+
+
+def _chunk_cells(ff, mf, shape, n_tile_cols, tid, level, *, saddle, tie_above, T):
+    """Classify the cells of the tiles ``tid`` ``(C,)`` (``>= n_tiles``: none).
+
+    Returns, flat over ``C * T * T`` cells: the flat cell index, the number of segments
+    (0, 1, 2) and a code with slot 0's (from-edge * 4 + to-edge) in bits 0-3 and slot 1's in
+    bits 4-7.
+    """
+    H, W = shape
+    Hc, Wc = H - 1, W - 1
+    i1 = jnp.arange(T + 1, dtype=jnp.int32)
+    n_tiles = -(-Hc // T) * n_tile_cols
+    live = tid < n_tiles
+    r0 = (tid // n_tile_cols) * T
+    c0 = (tid % n_tile_cols) * T
+    rows = r0[:, None] + i1  # (C, T+1)
+    cols = c0[:, None] + i1
+    flat = (jnp.minimum(rows, H - 1)[:, :, None] * W
+            + jnp.minimum(cols, W - 1)[:, None, :])  # (C, T+1, T+1)
+    w = ff[flat]
+    ok = jnp.isfinite(w)
+    if mf is not None:
+        ok = ok & mf[flat]
+    wz = jnp.where(ok, w, level)
+    a, b, c, d = wz[:, :-1, :-1], wz[:, :-1, 1:], wz[:, 1:, :-1], wz[:, 1:, 1:]
+    cell_ok = (ok[:, :-1, :-1] & ok[:, :-1, 1:] & ok[:, 1:, :-1] & ok[:, 1:, 1:]
+               & live[:, None, None] & (rows[:, :-1] < Hc)[:, :, None]
+               & (cols[:, :-1] < Wc)[:, None, :])
+    case = _case_index(*(_above(x, level, tie_above) for x in (a, b, c, d)))
+    jh = _joined_high(a, b, c, d, level, saddle, tie_above)
+    e0 = [_edge_of(case, jh, 0, j) for j in range(2)]
+    e1 = [_edge_of(case, jh, 1, j) for j in range(2)]
+    v0 = (e0[0] >= 0) & cell_ok
+    v1 = (e1[0] >= 0) & cell_ok
+    nseg = (v0.astype(jnp.int32) + v1.astype(jnp.int32)).reshape(-1)
+    cell = (jnp.minimum(rows[:, :-1], Hc - 1)[:, :, None] * Wc
+            + jnp.minimum(cols[:, :-1], Wc - 1)[:, None, :]).reshape(-1)
+    code = (e0[0] * 4 + e0[1] + jnp.where(v1, (e1[0] * 4 + e1[1]) * 16, 0)).reshape(-1)
+    return cell, nseg, code
+
+
+def _sparse_topology(f, lo, hi, level, mask, *, capacity, saddle, tie_above, T, C):
+    """Which cells and edges carry the first ``capacity`` segments (integers, no gradient).
+
+    Returns ``cell`` (flat cell index, ``-1`` in empty slots), ``code`` (from-edge * 4 +
+    to-edge) of shape ``(capacity,)`` and the total number of segments.
+    """
+    K = capacity
+    ids, n_steps = _active_tiles(lo, hi, level, tie_above, C)
+    ff = f.reshape(-1)
+    mf = None if mask is None else mask.reshape(-1)
+
+    def body(state):
+        k, cursor, out_cell, out_code = state
+        tid = jax.lax.dynamic_slice(ids, (k * C,), (C,))
+        cell, nseg, code = _chunk_cells(ff, mf, f.shape, lo.shape[1], tid, level,
+                                        saddle=saddle, tie_above=tie_above, T=T)
+        excl = jnp.cumsum(nseg, dtype=jnp.int32) - nseg
+        # slot 0 goes to cursor + excl; empty cells get distinct indices past the end
+        # (dropped), and so do segments past the capacity
+        dest = jnp.where(nseg > 0, cursor + excl, K + jnp.arange(nseg.size, dtype=jnp.int32))
+        out_cell = out_cell.at[dest].set(cell, mode="drop", unique_indices=True)
+        out_code = out_code.at[dest].set(code, mode="drop", unique_indices=True)
+        return k + 1, cursor + jnp.sum(nseg, dtype=jnp.int32), out_cell, out_code
+
+    state = (jnp.int32(0), jnp.int32(0), jnp.full((K,), -1, jnp.int32),
+             jnp.zeros((K,), jnp.int32))
+    _, total, out_cell, out_code = jax.lax.while_loop(lambda s: s[0] < n_steps, body, state)
+    # a saddle cell's second segment sits in the slot after its first, which was not written:
+    # take the cell and the upper code bits from the slot before
+    hole = (out_cell < 0) & (jnp.arange(K) < total)
+    prev_cell = jnp.concatenate([jnp.full((1,), -1, jnp.int32), out_cell[:-1]])
+    prev_code = jnp.concatenate([jnp.zeros((1,), jnp.int32), out_code[:-1]])
+    cell = jnp.where(hole, prev_cell, out_cell)
+    code = jnp.where(hole, (prev_code >> 4) & 15, out_code & 15)
+    return cell, code, total
+
+
+def _count_segments(f, level, mask, *, saddle, tie_above, T=_TILE, C=_CHUNK):
+    """Number of segments per level (the sparse screening and classification, no output)."""
+    lo, hi = _tile_bounds(f, T)
+    C = min(C, lo.size)
+    ff = f.reshape(-1)
+    mf = None if mask is None else mask.reshape(-1)
+
+    def one(lv):
+        ids, n_steps = _active_tiles(lo, hi, lv, tie_above, C)
+
+        def body(state):
+            k, total = state
+            tid = jax.lax.dynamic_slice(ids, (k * C,), (C,))
+            _, nseg, _ = _chunk_cells(ff, mf, f.shape, lo.shape[1], tid, lv, saddle=saddle,
+                                      tie_above=tie_above, T=T)
+            return k + 1, total + jnp.sum(nseg, dtype=jnp.int32)
+
+        return jax.lax.while_loop(lambda s: s[0] < n_steps, body,
+                                  (jnp.int32(0), jnp.int32(0)))[1]
+
+    return jax.vmap(one)(level) if level.ndim == 1 else one(level)
+
+
+_count_jit = jax.jit(_count_segments, static_argnames=("saddle", "tie_above", "T", "C"))
+
+
+def _sparse_geometry(f, level, cell, code, total, *, interpolation, tie_above):
+    """End points of the listed segments (differentiable w.r.t. ``f`` and ``level``)."""
+    H, W = f.shape
+    Wc = W - 1
+    dt = f.dtype
+    K = cell.shape[0]
+    valid = jnp.arange(K) < total
+    cz = jnp.where(valid, cell, 0)
+    r, c = cz // Wc, cz % Wc
+    base = r * W + c
+    ff = f.reshape(-1)
+    corner = jnp.array([0, 1, W, W + 1], jnp.int32)  # ul ur ll lr offsets of flat samples
+    first = jnp.asarray(corner[_FIRST])
+    second = jnp.asarray(corner[_SECOND])
+    rf, cf = r.astype(dt), c.astype(dt)
+    out = []
+    for edge in (code >> 2, code & 3):
+        p = ff[base + first[edge]]
+        q = ff[base + second[edge]]
+        t = _edge_fraction(p, q, _above(p, level, tie_above), _above(q, level, tie_above),
+                           level, interpolation, dt)
+        # T: (r, c + t), B: (r + 1, c + t), L: (r + t, c), R: (r + t, c + 1)
+        row = jnp.where(edge == _T, rf, jnp.where(edge == _B, rf + 1, rf + t))
+        col = jnp.where(edge == _L, cf, jnp.where(edge == _R, cf + 1, cf + t))
+        out.append((jnp.where(valid, row, 0).astype(dt), jnp.where(valid, col, 0).astype(dt)))
+    (sr, sc), (er, ec) = out
+    return SparseSegments(
+        start_row=sr, start_col=sc, end_row=er, end_col=ec,
+        cell_row=jnp.where(valid, r, -1), cell_col=jnp.where(valid, c, -1), valid=valid,
+        total=total, overflow=total > K,
+    )
+
+
+def _ms_sparse(f, level, mask, *, capacity, interpolation, saddle, tie_above, T=_TILE,
+               C=_CHUNK):
+    """Sparse marching squares of one (H, W) field at a scalar or 1-D level (traced)."""
+    fs = jax.lax.stop_gradient(f)
+    lo, hi = _tile_bounds(fs, T)  # level-independent: shared by all levels
+    nC = min(C, lo.size)
+
+    def one(lv):
+        cell, code, total = _sparse_topology(
+            fs, lo, hi, jax.lax.stop_gradient(lv), mask, capacity=capacity, saddle=saddle,
+            tie_above=tie_above, T=T, C=nC)
+        return _sparse_geometry(f, lv, cell, code, total, interpolation=interpolation,
+                                tie_above=tie_above)
+
+    if level.ndim == 1:
+        return jax.vmap(one)(level)
+    return one(level)
+
+
+_ms_sparse_jit = jax.jit(
+    _ms_sparse,
+    static_argnames=("capacity", "interpolation", "saddle", "tie_above", "T", "C"),
+)
+
+
+def _is_traced(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _auto_capacity(total) -> int:
+    """Next power of two >= max(total, 16)."""
+    return 1 << max(4, int(np.max(np.asarray(total))) - 1).bit_length()
+
+
+def _marching_squares_sparse(field, level, mask, capacity, interpolation, saddle):
+    H, W = field.shape
+    if capacity == "auto":
+        if _is_traced(field, level, mask):
+            raise ValueError(
+                "capacity='auto' counts the segments on the host and cannot run on traced "
+                "values (inside jax.jit, grad or vmap); pass an int capacity there"
+            )
+        if H < 2 or W < 2:
+            capacity = 16
+        else:
+            capacity = _auto_capacity(
+                _count_jit(field, level, mask, saddle=saddle, tie_above=True))
+    capacity = int(capacity)
+    if H < 2 or W < 2:
+        z = jnp.zeros((*level.shape, capacity), field.dtype)
+        zi = jnp.full(z.shape, -1, jnp.int32)
+        return SparseSegments(
+            start_row=z, start_col=z, end_row=z, end_col=z, cell_row=zi, cell_col=zi,
+            valid=jnp.zeros(z.shape, bool), total=jnp.zeros(level.shape, jnp.int32),
+            overflow=jnp.zeros(level.shape, bool),
+        )
+    out = _ms_sparse_jit(field, level, mask, capacity=capacity, interpolation=interpolation,
+                         saddle=saddle, tie_above=True)
+    if not _is_traced(out.overflow) and bool(jnp.any(out.overflow)):
+        warnings.warn(
+            f"marching_squares: {int(jnp.max(out.total))} segments but capacity={capacity}; "
+            f"only the first {capacity} are kept (overflow=True). Pass a larger capacity or "
+            "capacity='auto'.",
+            CapacityWarning,
+            stacklevel=3,
+        )
+    return out
