@@ -162,6 +162,104 @@ def test_phong_on_a_triangle_interpolates_positions_and_normals():
     np.testing.assert_allclose(img[inside][:, :3], ref, atol=1e-9)
 
 
+def _course_fragment_reference(p, n, e, ls, lights, mat, *, normalize, model):
+    """The course's fragment shader in float64 NumPy, one pixel at a time: interpolated varyings
+    `n`, `e`, `ls[i]` (renormalized when `normalize`), attenuation and spot from the position."""
+    unit = lambda v: v / np.linalg.norm(v) if np.linalg.norm(v) > 0 else v
+    if normalize:
+        n, e, ls = unit(n), unit(e), [unit(x) for x in ls]
+    c = np.asarray(mat.emission) + np.asarray(mat.ambient) * 0.2
+    for light, l in zip(lights, ls, strict=True):
+        scale = 1.0
+        if not isinstance(light, ds.DirectionalLight):
+            d = np.asarray(light.position) - p
+            dist = np.linalg.norm(d)
+            kc, kl, kq = np.asarray(light.attenuation)
+            scale = 1.0 / (kc + kl * dist + kq * dist**2)
+            if isinstance(light, ds.SpotLight):
+                s = unit(np.asarray(light.direction))
+                cos = float(-(d / dist) @ s)
+                inside = cos >= math.cos(math.radians(float(light.cutoff)))
+                scale *= max(cos, 0.0) ** float(light.exponent) if inside else 0.0
+        ndl = float(n @ l)
+        if model == "blinn":
+            base = max(float(n @ unit(l + e)), 0.0)
+        else:
+            base = max(float(e @ (2 * ndl * n - l)), 0.0)
+        spec = base ** float(mat.shininess) if ndl > 0 else 0.0
+        c = c + scale * (np.asarray(mat.ambient) * np.asarray(light.ambient)
+                         + max(ndl, 0.0) * np.asarray(mat.diffuse) * np.asarray(light.diffuse)
+                         + spec * np.asarray(mat.specular) * np.asarray(light.specular))
+    return c
+
+
+@pytest.mark.parametrize("normalize, model, local_viewer", [
+    (True, "blinn", True), (False, "phong", True)])
+def test_phong_varyings_interpolates_per_vertex_unit_vectors(normalize, model, local_viewer):
+    # Reference: N, L, E made unit at the three vertices, blended with the exact barycentrics of
+    # each pixel's ray-plane hit (perspective-correct, as GL's smooth varyings), then the
+    # course's fragment equation above.
+    tri = _tilted_triangle()
+    normals = np.array([[-0.3, -0.2, 1.0], [0.4, -0.1, 1.0], [0.0, 0.5, 1.0]])
+    lights = [LIGHTS[0], LIGHTS[1],
+              ds.SpotLight(position=(0.5, 0.4, -1.0), direction=(-0.1, -0.1, -1.0), cutoff=40.0,
+                           exponent=3.0, diffuse=0.8, specular=0.6, attenuation=(1.0, 0.1, 0.0))]
+    mesh = Mesh(tri, [[0, 1, 2]], normals)
+    img = np.asarray(render(mesh, lights, MAT, model_view=np.eye(4), projection=PROJ, width=W,
+                            height=H, shading="phong_varyings", normalize_varyings=normalize,
+                            model=model, local_viewer=local_viewer))
+    lam, p = _bary_on_rays(tri)
+    inside = np.all(lam > 1e-6, -1)
+    unit = lambda v: v / np.linalg.norm(v, axis=-1, keepdims=True)
+    nv = unit(normals)
+    ev = unit(-tri) if local_viewer else np.tile([0.0, 0.0, 1.0], (3, 1))
+    lv = [np.tile(unit(np.asarray(x.direction)), (3, 1)) if isinstance(x, ds.DirectionalLight)
+          else unit(np.asarray(x.position) - tri) for x in lights]
+    ref = np.array([_course_fragment_reference(pi, li @ nv, li @ ev, [li @ x for x in lv], lights,
+                                               MAT, normalize=normalize, model=model)
+                    for pi, li in zip(p[inside], lam[inside], strict=True)])
+    assert inside.sum() > 200
+    np.testing.assert_allclose(img[inside][:, :3], ref, atol=1e-9)
+    exact = np.asarray(render(mesh, lights, MAT, model_view=np.eye(4), projection=PROJ, width=W,
+                              height=H, shading="phong", model=model, local_viewer=local_viewer))
+    assert np.abs(exact[inside] - img[inside]).max() > 1e-4      # not the exact per-pixel L, E
+
+
+def test_phong_varyings_equals_phong_for_constant_light_and_view_vectors():
+    # A directional light and the infinite viewer: L and E are constant, so only N is
+    # interpolated, as in "phong" (unit vertex normals, renormalized).
+    mesh = icosphere(2)
+    kw = dict(model_view=MV, projection=PROJ, width=W, height=H, model="phong")
+    a = render(mesh, LIGHTS[1], MAT, shading="phong", **kw)
+    b = render(mesh, LIGHTS[1], MAT, shading="phong_varyings", **kw)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_phong_varyings_two_sided_batched_lights_and_scene():
+    mesh = plane(2.0, 2.0)
+    mv = T.translate((0, 0, -3)) @ T.rotate(180.0, (0, 1, 0))   # seen from behind
+    back = ds.Material(ambient=0.1, diffuse=(0.1, 0.8, 0.2), specular=0.4, shininess=5.0)
+    pair = ds.PointLight(position=[[0.5, 0.5, 0.0], [-1.0, 0.2, -1.0]],
+                         diffuse=[[0.6] * 3, [0.3] * 3], specular=0.5)
+    split = [ds.PointLight(position=(0.5, 0.5, 0.0), diffuse=0.6, specular=0.5),
+             ds.PointLight(position=(-1.0, 0.2, -1.0), diffuse=0.3, specular=0.5)]
+    kw = dict(model_view=mv, projection=PROJ, width=W, height=H, shading="phong_varyings",
+              two_sided=True, back_material=back)
+    a = np.asarray(render(mesh, [pair], MAT, **kw))
+    b = np.asarray(render(mesh, split, MAT, **kw))
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    one_sided = np.asarray(render(mesh, split, MAT, **{**kw, "two_sided": False}))
+    cov = a[..., 3] > 0
+    assert cov.sum() > 100 and np.abs(a[cov] - one_sided[cov]).max() > 0.05
+    cam = ds.Camera(model_view=mv, projection=PROJ, width=W, height=H)
+    scene = ds.Scene(mesh, split, MAT, cam, back_material=back, shading="phong_varyings",
+                     two_sided=True)
+    np.testing.assert_allclose(ds.render(scene), b, atol=1e-12)
+    raw = ds.render(scene.replace(normalize_varyings=False))
+    assert scene.replace(normalize_varyings=False).options.normalize_varyings is False
+    assert np.abs(np.asarray(raw) - b).max() > 1e-3
+
+
 def test_world_space_lights_are_transformed_by_the_model_view():
     mv = T.look_at((1.0, 2.0, 3.5), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0))
     world = [ds.PointLight(position=(2.0, 1.0, 2.0), diffuse=0.8),
@@ -239,7 +337,7 @@ GRAD_LIGHTS = [ds.PointLight(position=(1.5, 1.0, 1.0), ambient=0.1, diffuse=(0.9
                             exponent=4.0, diffuse=0.7, specular=0.5, softness=10.0)]
 
 
-def _loss_fn(shading, model):
+def _loss_fn(shading, model, **options):
     mesh = icosphere(2)
     frags = rasterize(mesh, **SMALL)
     target = np.random.default_rng(0).uniform(0, 1, (20, 20, 3))
@@ -247,19 +345,25 @@ def _loss_fn(shading, model):
     def loss(params):
         lights, mat = params
         img = shade_fragments(frags, mesh, lights, mat, model_view=SMALL["model_view"],
-                              shading=shading, model=model)
+                              shading=shading, model=model, **options)
         return jnp.mean((img[..., :3] - target) ** 2)
 
     return loss
 
 
-@pytest.mark.parametrize("shading, model", [("phong", "blinn"), ("gouraud", "phong")])
-def test_gradients_match_float64_finite_differences(shading, model):
-    loss = _loss_fn(shading, model)
+@pytest.mark.parametrize("shading, model, options", [
+    ("phong", "blinn", {}), ("gouraud", "phong", {}),
+    ("phong_varyings", "blinn", {"local_viewer": True}),
+    ("phong_varyings", "phong", {"normalize_varyings": False, "local_viewer": True})])
+def test_gradients_match_float64_finite_differences(shading, model, options):
+    # Coverage fixed (one rasterization), every light and material leaf free.
+    loss = _loss_fn(shading, model, **options)
     params = (GRAD_LIGHTS, MAT)
     flat, unravel = ravel_pytree(params)
-    g = np.asarray(ravel_pytree(jax.grad(loss)(params))[0])
+    value, grads = jax.value_and_grad(loss)(params)
+    g = np.asarray(ravel_pytree(grads)[0])
     f = lambda x: loss(unravel(x))       # shade_fragments itself is jit-compiled
+    np.testing.assert_allclose(value, f(flat), rtol=1e-12)
     assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
     rng = np.random.default_rng(1)
     h = 1e-6
@@ -300,7 +404,7 @@ def test_gradients_are_finite_in_degenerate_cases(shininess, on_vertex, cutoff):
               ds.SpotLight(position=pos, direction=(0.0, 0.0, -1.0), cutoff=cutoff,
                            exponent=shininess, softness=0.0 if cutoff == 180.0 else 5.0)]
     mat = ds.Material(specular=0.5, shininess=shininess)
-    for shading in ("flat", "phong"):
+    for shading in ("flat", "phong", "phong_varyings"):
         g = jax.grad(lambda p, shading=shading: jnp.sum(
             render(mesh, p[0], p[1], shading=shading, **SMALL)))((lights, mat))
         assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(g))
@@ -334,6 +438,8 @@ def test_vmap_over_lights_and_materials_equals_a_loop():
     (dict(model="cook"), ValueError, "model"),
     (dict(lights_in="object"), ValueError, "lights_in"),
     (dict(flat_rule="first"), ValueError, "flat_rule"),
+    (dict(shading="phong", normalize_varyings=False), ValueError, "normalize_varyings"),
+    (dict(shading="phong_varyings", normalize_varyings=1), TypeError, "normalize_varyings"),
     (dict(background=(0, 0, 0)), ValueError, "background"),
 ])
 def test_bad_arguments(kwargs, err, match):
