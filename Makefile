@@ -4,23 +4,27 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean system-deps
+.PHONY: demo test bench lint docs clean system-deps
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev,notebooks,gl,mesh]"
+	$(PY) -m pip install --progress-bar on -e ".[dev,notebooks,gl,mesh,docs]"
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) experiments/demo.py --out out
+	$(VENV)/bin/diffshade demo --out out
 
 # The headless Mesa (llvmpipe) OpenGL stack that the conformance tests compare against.
 system-deps:
 	bash scripts/install-gl.sh
 
 test: $(STAMP) system-deps
-	$(PY) -m pytest -n 2 --nbmake tests notebooks
+	MPLBACKEND=Agg $(PY) -m pytest -n 2 --nbmake tests notebooks
+
+# The API reference and the notebooks as a static site in site/.
+docs: $(STAMP)
+	$(VENV)/bin/mkdocs build --strict
 
 # Each benchmark times diffshade and its peers in the same run and prints ratios.
 bench: $(STAMP)
@@ -34,4 +38,4 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests experiments benchmarks
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out site .pytest_cache

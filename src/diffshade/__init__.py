@@ -67,6 +67,9 @@ from .raster import rasterize_scene as rasterize_scene
 from .raster import render as render
 from .raster import shade_fragments as shade_fragments
 from .raster import sphere_gbuffer as sphere_gbuffer
+from .scene_file import SceneFileError as SceneFileError
+from .scene_file import load_scene as load_scene
+from .scene_file import save_scene as save_scene
 from .shading import DirectionalLight as DirectionalLight
 from .shading import Light as Light
 from .shading import Material as Material

@@ -17,7 +17,8 @@ import tempfile
 import numpy as np
 from jaxtyping import ArrayLike
 
-__all__ = ["to_uint8", "save_png", "load_png", "save_json", "save_figure"]
+__all__ = ["to_uint8", "save_png", "load_png", "save_json", "save_figure", "save_text",
+           "save_npy", "save_mesh", "load_field"]
 
 
 def _atomic(path: str | os.PathLike, write, suffix: str) -> str:
@@ -53,6 +54,97 @@ def save_json(path: str | os.PathLike, obj, *, indent: int = 2) -> str:
             fh.write("\n")
 
     return _atomic(path, write, ".json")
+
+
+def save_text(path: str | os.PathLike, text: str) -> str:
+    """Write a text file (UTF-8) atomically; returns the path."""
+
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+
+    return _atomic(path, write, os.path.splitext(os.fspath(path))[1] or ".txt")
+
+
+def save_npy(path: str | os.PathLike, array: ArrayLike) -> str:
+    """Write a NumPy array as .npy atomically; returns the path."""
+
+    def write(tmp):
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.asarray(array))
+
+    return _atomic(path, write, ".npy")
+
+
+def save_mesh(path: str | os.PathLike, vertices: ArrayLike, faces: ArrayLike,
+              normals: ArrayLike | None = None) -> str:
+    """Write a triangle mesh (n, 3) vertices, (m, 3) faces [, (n, 3) vertex normals] through
+    trimesh, atomically; the format follows the extension (.ply, .obj, .stl, .off, ...)."""
+    try:
+        import trimesh
+    except ImportError as err:
+        raise ImportError('save_mesh needs the optional package `trimesh`: install it with '
+                          '`pip install "diffshade[mesh]"`') from err
+    ext = os.path.splitext(os.fspath(path))[1].lower()
+    if not ext:
+        raise ValueError(f"`path` {os.fspath(path)!r} needs an extension naming the mesh format "
+                         f"(.ply, .obj, .stl, ...)")
+    mesh = trimesh.Trimesh(vertices=np.asarray(vertices, np.float64),
+                           faces=np.asarray(faces, np.int64),
+                           vertex_normals=None if normals is None else np.asarray(normals,
+                                                                                  np.float64),
+                           process=False)
+
+    def write(tmp):
+        mesh.export(tmp, file_type=ext[1:])
+
+    return _atomic(path, write, ext)
+
+
+def load_field(path: str | os.PathLike, *, key: str | None = None) -> np.ndarray:
+    """Read a scalar field: .npy, .npz (the array `key`, or the only / first array) or an image
+    (PNG, JPEG, ...: converted to grey by averaging RGB, in [0, 1]). Returns float64 (H, W) or
+    (D, H, W).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: the file cannot be read, or `key` is not in the .npz file.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no such file: {path!r}")
+    ext = os.path.splitext(path)[1].lower()
+    try:
+        if ext == ".npy":
+            a = np.load(path, allow_pickle=False)
+        elif ext == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                names = list(z.files)
+                if key is not None:
+                    if key not in names:
+                        raise ValueError(f"{path!r} has no array {key!r} (arrays: "
+                                         f"{', '.join(names)})")
+                    a = z[key]
+                elif not names:
+                    raise ValueError(f"{path!r} holds no arrays")
+                else:
+                    a = z[names[0]]
+        else:
+            import imageio.v3 as iio
+
+            a = np.asarray(iio.imread(path))
+            scale = 255.0 if a.dtype == np.uint8 else (65535.0 if a.dtype == np.uint16 else 1.0)
+            a = a.astype(np.float64) / scale
+            if a.ndim == 3:
+                a = a[..., :3].mean(-1)
+    except ValueError:
+        raise
+    except Exception as err:
+        raise ValueError(f"cannot read {path!r} as an array or image: {err}") from None
+    a = np.asarray(a)
+    if not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+        raise ValueError(f"{path!r} does not hold numbers (dtype {a.dtype})")
+    return a.astype(np.float64)
 
 
 def save_figure(fig, path: str | os.PathLike, *, dpi: int = 100, **savefig_kwargs) -> str:

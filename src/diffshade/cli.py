@@ -1,0 +1,417 @@
+"""The `diffshade` command: demo, render, fit, contour and isosurface.
+
+    diffshade demo --out out
+    diffshade render scene.toml -o image.png
+    diffshade fit target.png scene.toml --free material.diffuse --free 'lights[0].position' -o fitted.toml
+    diffshade contour field.npy --level 0.5 -o lines.json
+    diffshade isosurface volume.npy --level 0.0 -o mesh.ply
+
+Every subcommand has `--help`. Bad input (a missing or unreadable file, an unknown parameter
+path, a value out of range) ends with one line `diffshade <command>: error: ...` naming the
+culprit and exit status 2; outputs are written atomically.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import click
+
+__all__ = ["main", "cli", "fit_scene"]
+
+_CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+_MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".glb")
+
+
+class InputError(click.ClickException):
+    """Bad input from the command line: one line on stderr, exit status 2."""
+
+    exit_code = 2
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.ctx = click.get_current_context(silent=True)
+
+
+def _fail(message: str):
+    raise InputError(message)
+
+
+def _echo(message: str) -> None:
+    click.echo(message, err=False)
+
+
+def _x64(enable: bool) -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", bool(enable))
+
+
+def _existing(path: str, what: str) -> Path:
+    p = Path(path)
+    if not p.exists():
+        _fail(f"{what} {path!r} does not exist")
+    if not p.is_file():
+        _fail(f"{what} {path!r} is not a file")
+    return p
+
+
+def _writable(path: str, what: str, suffixes: tuple[str, ...] | None = None) -> Path:
+    p = Path(path)
+    if suffixes is not None and p.suffix.lower() not in suffixes:
+        _fail(f"{what} {path!r} must end in {' or '.join(suffixes)}")
+    if p.exists() and p.is_dir():
+        _fail(f"{what} {path!r} is a folder, not a file")
+    parent = p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        _fail(f"{what} {path!r}: {str(parent)!r} is not a folder")
+    return p
+
+
+def _load_scene(path: str):
+    from .scene_file import SceneFileError, load_scene
+
+    p = _existing(path, "scene file")
+    try:
+        return load_scene(p)
+    except SceneFileError as err:
+        _fail(str(err))
+    except (ValueError, TypeError, OSError) as err:
+        _fail(f"scene file {path!r}: {err}")
+
+
+def _load_field(path: str, what: str, key: str | None):
+    from .io import load_field
+
+    p = _existing(path, what)
+    try:
+        return load_field(p, key=key)
+    except (ValueError, OSError) as err:
+        _fail(f"{what} {path!r}: {err}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Fitting a scene (shared with the demo)
+
+
+def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100):
+    """Fit the leaves `free(scene)` selects so that `render(scene)[..., :3]` matches `target`
+    (H, W, 3); returns the `FitResult` (`.params` is the fitted Scene).
+
+    Coverage (which triangle covers which pixel) is rasterized once from the start scene, as
+    `render` holds it fixed for gradients anyway.
+    """
+    import jax.numpy as jnp
+
+    import diffshade as ds
+
+    target = jnp.asarray(target)
+    if isinstance(scene.geometry, ds.Mesh):
+        frags = ds.rasterize_scene(scene)
+        render_fn = lambda s: ds.render(s, fragments=frags)[..., :3]
+    else:
+        render_fn = lambda s: ds.render(s)[..., :3]
+    return ds.fit(render_fn, scene, target.astype(scene.material.diffuse.dtype), free=free,
+                  progress=progress, max_steps=max_steps)
+
+
+# ----------------------------------------------------------------------------------------------
+# The command group
+
+
+@click.group(context_settings=_CONTEXT)
+@click.version_option(package_name="diffshade", prog_name="diffshade")
+def cli():
+    """diffshade: differentiable classic shading, contours and isosurfaces on JAX.
+
+    Run `diffshade COMMAND --help` for the options of each command.
+    """
+
+
+@cli.command(context_settings=_CONTEXT)
+@click.option("--out", "out", default="out", show_default=True, metavar="DIR",
+              help="Folder for the PNGs, summary.json and index.html.")
+@click.option("--only", multiple=True, metavar="SECTION",
+              help="Run only this section (repeatable): lighting, render, contours, "
+                   "isosurface, fit.")
+def demo(out, only):
+    """Render the course figures, fit a scene, write PNGs, summary.json and an index.html.
+
+    About one to two minutes on two CPU cores.
+    """
+    from . import demo as demo_module
+
+    names = [n for n, _ in demo_module.SECTIONS]
+    for name in only:
+        if name not in names:
+            _fail(f"--only {name!r} is not a section (sections: {', '.join(names)})")
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        _fail(f"--out {out!r} is a file, not a folder")
+    _x64(True)
+    demo_module.run(out_dir, log=_echo, only=list(only) or None)
+
+
+@cli.command(context_settings=_CONTEXT)
+@click.argument("scene", metavar="SCENE")
+@click.option("-o", "--output", default=None, metavar="PNG",
+              help="Image to write (default: SCENE with .png).")
+@click.option("--shading", type=click.Choice(["flat", "gouraud", "phong"]), default=None,
+              help="Override the scene's shading.")
+@click.option("--x64/--no-x64", default=False, show_default=True,
+              help="Render in float64.")
+def render(scene, output, shading, x64):
+    """Render a scene file (TOML; see diffshade.scene_file) to a PNG (RGBA)."""
+    _x64(x64)
+    sc = _load_scene(scene)
+    out = _writable(output or str(Path(scene).with_suffix(".png")), "-o/--output", (".png",))
+    import diffshade as ds
+
+    from .io import save_png
+
+    t = time.perf_counter()
+    img = ds.render(sc) if shading is None else ds.render(sc, shading=shading)
+    save_png(out, img)
+    h, w = img.shape[:2]
+    _echo(f"wrote {out} ({w}x{h}) in {time.perf_counter() - t:.2f} s")
+
+
+def _load_target(path: str):
+    import numpy as np
+
+    from .io import load_png
+
+    p = _existing(path, "target")
+    try:
+        if p.suffix.lower() == ".npy":
+            a = np.load(p, allow_pickle=False).astype(np.float64)
+        else:
+            a = load_png(p)
+    except Exception as err:
+        _fail(f"target {path!r} cannot be read as an image or .npy: {err}")
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, -1)
+    if a.ndim != 3 or a.shape[-1] not in (3, 4):
+        _fail(f"target {path!r} must be an (H, W, 3) or (H, W, 4) image, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        _fail(f"target {path!r} contains NaN or infinite values")
+    return a[..., :3]
+
+
+@cli.command(context_settings=_CONTEXT)
+@click.argument("target", metavar="TARGET")
+@click.argument("scene", metavar="SCENE")
+@click.option("--free", "free_paths", multiple=True, required=True, metavar="PATH",
+              help="A parameter to fit, e.g. material.diffuse, 'lights[0].position', "
+                   "global_ambient (repeatable).")
+@click.option("-o", "--output", default="fitted.toml", show_default=True, metavar="TOML",
+              help="The fitted scene file; also writes <name>_comparison.png and "
+                   "<name>_loss.png beside it.")
+@click.option("--max-steps", default=100, show_default=True, type=click.IntRange(min=1),
+              help="Levenberg-Marquardt step limit.")
+def fit(target, scene, free_paths, output, max_steps):
+    """Fit the --free parameters of SCENE so that its image matches TARGET (PNG or .npy).
+
+    Prints the loss per step, writes the fitted scene file, a start / target / fit comparison
+    figure and the loss curve.
+    """
+    _x64(True)
+    sc = _load_scene(scene)
+    tgt = _load_target(target)
+    out = _writable(output, "-o/--output", (".toml",))
+    from .scene_file import leaf_selector
+
+    selectors = []
+    for path in free_paths:
+        try:
+            selectors.append(leaf_selector(sc, path))
+        except ValueError as err:
+            _fail(f"--free {path!r}: {err}")
+    h, w = sc.size
+    if tgt.shape[:2] != (h, w):
+        _fail(f"target {target!r} is {tgt.shape[1]}x{tgt.shape[0]} pixels but the scene "
+              f"renders {w}x{h}")
+    free = lambda s: tuple(sel(s) for sel in selectors)
+    from .raster.scene import changes_coverage
+
+    if changes_coverage(sc, free):
+        _echo("note: a free parameter moves geometry or camera; coverage is held fixed at the "
+              "start's (silhouettes give no gradient)")
+
+    import diffshade as ds
+
+    from .io import save_figure
+    from .plot import comparison_figure, loss_curve
+    from .scene_file import save_scene
+
+    _echo(f"fitting {', '.join(free_paths)} to {target} ({w}x{h})")
+
+    def step(row):
+        _echo(f"  step {row['step']:4d}  loss {row['loss']:.6e}  best {row['best_loss']:.6e}")
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        result = fit_scene(sc, tgt, free, progress=step, max_steps=max_steps)
+    for w_ in caught:
+        _echo(f"warning: {w_.message}")
+    fitted = result.params
+    save_scene(fitted, out)
+    stem = out.with_suffix("")
+    fig = comparison_figure([ds.render(sc), tgt, ds.render(fitted)],
+                            ["start", "target", "fit"], suptitle=f"fit of {', '.join(free_paths)}")
+    cmp_path = save_figure(fig, f"{stem}_comparison.png", dpi=90, bbox_inches="tight")
+    loss_path = save_figure(loss_curve(result.history, xlabel="Levenberg-Marquardt step"),
+                            f"{stem}_loss.png", dpi=90, bbox_inches="tight")
+    import numpy as np
+
+    for path, sel in zip(free_paths, selectors, strict=True):
+        _echo(f"  {path} = {np.array2string(np.asarray(sel(fitted)), precision=6)}")
+    _echo(f"{result.message}; wrote {out}, {cmp_path}, {loss_path}")
+
+
+def _check_levels(level, levels, field, what="--level"):
+    import numpy as np
+
+    for lv in level:
+        if not math.isfinite(lv):
+            _fail(f"{what} {lv!r} is not a finite number")
+    lo, hi = float(np.nanmin(field)), float(np.nanmax(field))
+    if levels is not None:
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo == hi:
+            _fail(f"--levels {levels}: the field has no range to divide ({lo} to {hi})")
+        return list(level) + list(np.linspace(lo, hi, levels + 2)[1:-1])
+    return list(level)
+
+
+@cli.command(context_settings=_CONTEXT)
+@click.argument("field", metavar="FIELD")
+@click.option("--level", type=float, multiple=True, metavar="VALUE",
+              help="A contour level (repeatable); default (min + max) / 2.")
+@click.option("--levels", type=click.IntRange(min=1), default=None, metavar="N",
+              help="N evenly spaced levels strictly between the field's min and max.")
+@click.option("--key", default=None, metavar="NAME", help="The array to read from a .npz file.")
+@click.option("-o", "--output", default=None, metavar="JSON|CSV",
+              help="Polylines as .json or .csv (default: FIELD_contours.json).")
+@click.option("--overlay", default=None, metavar="PNG",
+              help="The overlay figure (default: the output's name with .png).")
+def contour(field, level, levels, key, output, overlay):
+    """Contour lines of a 2-D FIELD (.npy, .npz or an image, grey = mean of RGB).
+
+    Polylines are (row, column) coordinates of the array, as find_contours returns them;
+    JSON holds {"levels": [...], "contours": [{"level": l, "lines": [[[r, c], ...], ...]}]},
+    CSV one vertex per row: level, line, vertex, row, col.
+    """
+    import numpy as np
+
+    f = _load_field(field, "field", key)
+    if f.ndim != 2:
+        _fail(f"field {field!r} must be a 2-D array or image, got shape {f.shape}")
+    lvls = _check_levels(level, levels, f)
+    out = _writable(output or f"{Path(field).stem}_contours.json", "-o/--output",
+                    (".json", ".csv"))
+    ov = _writable(overlay or str(out.with_suffix(".png")), "--overlay", (".png",))
+
+    import diffshade as ds
+
+    from .io import save_figure, save_json, save_text
+    from .plot import contour_overlay
+
+    if not lvls:
+        lvls = [0.5 * (float(np.nanmin(f)) + float(np.nanmax(f)))]
+    t = time.perf_counter()
+    try:
+        lines = [ds.find_contours(f, lv) for lv in lvls]
+    except ValueError as err:
+        _fail(f"field {field!r}: {err}")
+    n = sum(map(len, lines))
+    if out.suffix.lower() == ".json":
+        save_json(out, {"field": str(field), "shape": list(f.shape), "levels": lvls,
+                        "contours": [{"level": lv, "lines": [np.asarray(c).tolist() for c in ls]}
+                                     for lv, ls in zip(lvls, lines, strict=True)]})
+    else:
+        rows = ["level,line,vertex,row,col"]
+        for lv, ls in zip(lvls, lines, strict=True):
+            for i, c in enumerate(ls):
+                rows += [f"{lv!r},{i},{j},{r!r},{cc!r}"
+                         for j, (r, cc) in enumerate(np.asarray(c).tolist())]
+        save_text(out, "\n".join(rows) + "\n")
+    save_figure(contour_overlay(f, lines, lvls, title=f"{Path(field).name}: {n} contours at "
+                                                      f"{len(lvls)} level(s)"),
+                ov, dpi=100, bbox_inches="tight")
+    _echo(f"{n} contours at {len(lvls)} level(s) in {time.perf_counter() - t:.2f} s; "
+          f"wrote {out} and {ov}")
+
+
+@cli.command(context_settings=_CONTEXT)
+@click.argument("volume", metavar="VOLUME")
+@click.option("--level", type=float, default=None, metavar="VALUE",
+              help="The isovalue; default (min + max) / 2.")
+@click.option("--spacing", type=float, nargs=3, default=(1.0, 1.0, 1.0), show_default=True,
+              metavar="DZ DY DX", help="Voxel size along the three axes.")
+@click.option("--key", default=None, metavar="NAME", help="The array to read from a .npz file.")
+@click.option("-o", "--output", default=None, metavar="MESH",
+              help="Mesh file, .ply / .obj / .stl / .off (default: VOLUME with .ply).")
+def isosurface(volume, level, spacing, key, output):
+    """Triangle mesh of the isosurface VOLUME == level by marching cubes (.npy or .npz, 3-D)."""
+    import numpy as np
+
+    v = _load_field(volume, "volume", key)
+    if v.ndim != 3 or min(v.shape) < 2:
+        _fail(f"volume {volume!r} must be a 3-D array with at least 2 samples per axis, got "
+              f"shape {v.shape}")
+    if level is not None and not math.isfinite(level):
+        _fail(f"--level {level!r} is not a finite number")
+    for s in spacing:
+        if not (math.isfinite(s) and s > 0):
+            _fail(f"--spacing {spacing}: every spacing must be a positive number")
+    out = _writable(output or str(Path(volume).with_suffix(".ply")), "-o/--output",
+                    _MESH_FORMATS)
+    if level is not None:
+        lo, hi = float(np.nanmin(v)), float(np.nanmax(v))
+        if not lo < level < hi:
+            _fail(f"--level {level} lies outside the volume's range ({lo:g} to {hi:g})")
+    _x64(True)
+    import diffshade as ds
+
+    from .io import save_mesh
+
+    t = time.perf_counter()
+    try:
+        verts, faces, normals, _ = ds.marching_cubes(v, level, spacing=tuple(spacing))
+    except ValueError as err:
+        _fail(f"volume {volume!r}: {err}")
+    try:
+        save_mesh(out, verts, faces, normals)
+    except ImportError as err:
+        _fail(str(err))
+    _echo(f"{len(verts)} vertices, {len(faces)} triangles in {time.perf_counter() - t:.2f} s; "
+          f"wrote {out}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `diffshade` console command; returns the exit status."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    try:
+        rv = cli.main(args=args, prog_name="diffshade", standalone_mode=False)
+    except click.exceptions.Exit as err:
+        return err.exit_code
+    except click.exceptions.Abort:
+        click.echo("diffshade: aborted", err=True)
+        return 1
+    except click.ClickException as err:
+        ctx = getattr(err, "ctx", None)
+        name = ctx.command_path if ctx is not None else "diffshade"
+        message = " ".join(err.format_message().split())
+        click.echo(f"{name}: error: {message}", err=True)
+        return 2 if isinstance(err, click.UsageError | InputError) else err.exit_code
+    return rv if isinstance(rv, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

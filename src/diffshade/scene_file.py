@@ -1,0 +1,634 @@
+"""Scene files: a `Scene` as readable TOML (`load_scene`, `save_scene`).
+
+A scene file has one table per part of the scene; every key is optional except the geometry,
+the material and (for a mesh) the camera:
+
+```toml
+global_ambient = [0.2, 0.2, 0.2]          # or a scalar
+background = [0.0, 0.0, 0.0, 1.0]
+
+[geometry]                                # one of the forms below
+type = "teapot"                           # a primitive with its arguments:
+n = 8                                     #   teapot, tetra_sphere, icosphere, uv_sphere,
+                                          #   cube, torus, plane
+# type = "file", path = "bunny.obj"       # OBJ / PLY / STL, relative to the scene file
+# type = "mesh", vertices = [[...]], faces = [[...]], normals = [[...]]   (normals optional)
+# type = "sphere_gbuffer", width = 128, height = 128, center = [0, 0, -3], radius = 1.0, fovy = 45
+# type = "gbuffer", points = [[[...]]], normals = [[[...]]], mask = [[...]]
+
+[[lights]]                                # any number; type = "point" | "directional" | "spot"
+type = "point"
+position = [1.5, 2.0, 3.0]
+ambient = 0.2                             # colours: a scalar (grey) or [r, g, b]
+diffuse = [1.0, 0.9, 0.8]
+specular = 1.0
+attenuation = [1.0, 0.0, 0.0]
+
+[material]                                # ambient, diffuse, specular, emission, shininess, alpha
+diffuse = [0.8, 0.2, 0.2]
+specular = 0.5
+shininess = 20.0
+
+[back_material]                           # optional (two-sided lighting)
+
+[camera]                                  # type = "look_at" | "orthographic" | "matrices"
+type = "look_at"
+eye = [0.0, 0.0, 3.0]
+target = [0.0, 0.0, 0.0]
+up = [0.0, 1.0, 0.0]
+fov_y = 45.0
+width = 256
+height = 256
+near = 0.1
+far = 100.0
+
+[options]                                 # the fields of RenderOptions
+shading = "phong"
+lights_in = "world"
+```
+
+Loading checks every key: an unknown key or a value of the wrong type raises `SceneFileError`
+(a `ValueError`) naming the key and the file. `save_scene` writes every field (floats with all
+their digits), so that `load_scene(save_scene(scene, p))` gives back an equal scene, leaf by leaf.
+A mesh that came from a primitive or a mesh file through `load_scene` is written back in that
+form (when its arrays are unchanged); any other mesh is written inline. A camera is written in
+its `look_at` / `orthographic` form when its `recipe` still reproduces its matrices, else as
+matrices.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+import re
+import tomllib
+import weakref
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import primitives as _prim
+from .geometry.bezier import teapot as _teapot
+from .geometry.io import load_mesh
+from .geometry.mesh import Mesh
+from .io import _atomic
+from .raster.camera import Camera
+from .raster.gbuffer import GBuffer, sphere_gbuffer
+from .raster.renderer import RenderOptions
+from .raster.scene import Scene
+from .shading.lights import DirectionalLight, Light, PointLight, SpotLight
+from .shading.materials import Material
+
+__all__ = ["load_scene", "save_scene", "scene_to_dict", "scene_from_dict", "SceneFileError",
+           "leaf_selector", "PRIMITIVES"]
+
+#: Primitives a scene file may name, with the functions that build them.
+PRIMITIVES = {
+    "teapot": _teapot,
+    "tetra_sphere": _prim.tetra_sphere,
+    "icosphere": _prim.icosphere,
+    "uv_sphere": _prim.uv_sphere,
+    "cube": _prim.cube,
+    "torus": _prim.torus,
+    "plane": _prim.plane,
+}
+
+_LIGHTS = {"point": PointLight, "directional": DirectionalLight, "spot": SpotLight}
+_LIGHT_NAMES = {cls: name for name, cls in _LIGHTS.items()}
+_LIGHT_FIELDS = {
+    "point": ("position", "ambient", "diffuse", "specular", "attenuation"),
+    "directional": ("direction", "ambient", "diffuse", "specular"),
+    "spot": ("position", "direction", "cutoff", "exponent", "ambient", "diffuse", "specular",
+             "attenuation", "softness"),
+}
+_MATERIAL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess", "alpha")
+_TOP_KEYS = ("version", "geometry", "lights", "material", "back_material", "camera",
+             "global_ambient", "background", "options")
+_LOOK_AT = ("eye", "target", "up", "fov_y", "width", "height", "near", "far")
+_ORTHO = ("width", "height", "left", "right", "bottom", "top", "near", "far", "model_view")
+FORMAT_VERSION = 1
+
+
+class SceneFileError(ValueError):
+    """A scene file that cannot be read: the message names the file and the key."""
+
+
+# Meshes and G-buffers built by `load_scene`, with the form they were read in, so that
+# `save_scene` can write a primitive or a file path back instead of every vertex.
+_SOURCES: list[tuple[weakref.ref, dict, tuple]] = []
+
+
+def _remember(obj, spec: dict, arrays: tuple) -> None:
+    _SOURCES[:] = [s for s in _SOURCES if s[0]() is not None][-31:]
+    try:
+        ref = weakref.ref(obj)
+    except TypeError:
+        return
+    _SOURCES.append((ref, spec, tuple(np.asarray(a) for a in arrays)))
+
+
+def _geometry_arrays(g) -> tuple:
+    if isinstance(g, Mesh):
+        return (g.vertices, g.faces) + (() if g.normals is None else (g.normals,))
+    return (g.points, g.normals, g.mask)
+
+
+def _source_of(g) -> dict | None:
+    arrays = None
+    for ref, spec, saved in reversed(_SOURCES):
+        obj = ref()
+        if obj is g:
+            return spec
+        if obj is None or type(obj) is not type(g):
+            continue
+        if arrays is None:
+            arrays = tuple(np.asarray(a) for a in _geometry_arrays(g))
+        if len(arrays) == len(saved) and all(a.shape == b.shape and a.dtype == b.dtype
+                                             and np.array_equal(a, b)
+                                             for a, b in zip(arrays, saved, strict=True)):
+            return spec
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+
+
+class _Reader:
+    def __init__(self, where: str):
+        self.where = where
+
+    def fail(self, key: str, message: str):
+        raise SceneFileError(f"{self.where}: `{key}` {message}")
+
+    def table(self, value, key: str) -> dict:
+        if not isinstance(value, dict):
+            self.fail(key, f"must be a table, got {_kind(value)}")
+        return value
+
+    def keys(self, table: dict, key: str, allowed) -> None:
+        for k in table:
+            if k not in allowed:
+                name = f"{key}.{k}" if key else k
+                self.fail(name, f"is not a known key (expected one of: {', '.join(allowed)})")
+
+    def numbers(self, value, key: str) -> np.ndarray:
+        def ok(v):
+            if isinstance(v, bool):
+                return False
+            if isinstance(v, int | float):
+                return True
+            return isinstance(v, list) and len(v) > 0 and all(ok(x) for x in v)
+
+        if not ok(value):
+            self.fail(key, f"must be a number or a list of numbers, got {_kind(value)}")
+        try:
+            return np.asarray(value, dtype=np.float64)
+        except ValueError:
+            self.fail(key, "must be a rectangular (non-ragged) list of numbers")
+
+    def integer(self, value, key: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(key, f"must be an integer, got {_kind(value)}")
+        return value
+
+    def string(self, value, key: str, choices=None) -> str:
+        if not isinstance(value, str):
+            self.fail(key, f"must be a string, got {_kind(value)}")
+        if choices is not None and value not in choices:
+            self.fail(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
+        return value
+
+    def build(self, key: str, fn, *args, **kwargs):
+        """Call a constructor; its ValueError/TypeError becomes a SceneFileError naming `key`."""
+        try:
+            return fn(*args, **kwargs)
+        except (ValueError, TypeError) as err:
+            self.fail(key, f"is invalid: {err}")
+
+
+def _kind(value) -> str:
+    if isinstance(value, bool):
+        return f"a boolean ({value!r})"
+    if isinstance(value, str):
+        return f"a string ({value!r})"
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return "a list" + (" containing non-numbers" if value else " (empty)")
+    return f"{type(value).__name__} ({value!r})"
+
+
+def _read_geometry(r: _Reader, g: dict, base: Path | None):
+    g = dict(r.table(g, "geometry"))
+    if "type" not in g:
+        r.fail("geometry.type", "is missing (a primitive name, 'file', 'mesh', "
+                                "'sphere_gbuffer' or 'gbuffer')")
+    kind = r.string(g.pop("type"), "geometry.type",
+                    tuple(PRIMITIVES) + ("file", "mesh", "sphere_gbuffer", "gbuffer"))
+    spec = {"type": kind}
+    if kind in PRIMITIVES:
+        fn = PRIMITIVES[kind]
+        params = inspect.signature(fn).parameters
+        r.keys(g, "geometry", ("type",) + tuple(params))
+        kwargs = {}
+        for k, v in g.items():
+            default = params[k].default
+            if isinstance(default, bool):
+                kwargs[k] = v
+            elif isinstance(default, int):
+                kwargs[k] = r.integer(v, f"geometry.{k}")
+            else:
+                arr = r.numbers(v, f"geometry.{k}")
+                kwargs[k] = float(arr) if arr.ndim == 0 else tuple(arr.tolist())
+            spec[k] = v
+        obj = r.build("geometry", fn, **kwargs)
+    elif kind == "file":
+        r.keys(g, "geometry", ("type", "path", "keep_normals"))
+        if "path" not in g:
+            r.fail("geometry.path", "is missing")
+        rel = r.string(g["path"], "geometry.path")
+        keep = g.get("keep_normals", True)
+        if not isinstance(keep, bool):
+            r.fail("geometry.keep_normals", f"must be true or false, got {_kind(keep)}")
+        path = Path(rel)
+        if not path.is_absolute() and base is not None:
+            path = base / path
+        if not path.exists():
+            r.fail("geometry.path", f"names a file that does not exist: {str(path)!r}")
+        try:
+            obj = load_mesh(path, keep_normals=keep)
+        except (ImportError, ValueError, OSError) as err:
+            r.fail("geometry.path", f"could not be read as a mesh ({str(path)!r}): {err}")
+        except Exception as err:  # trimesh raises assorted errors on malformed files
+            r.fail("geometry.path", f"could not be read as a mesh ({str(path)!r}): "
+                                    f"{type(err).__name__}: {err}")
+        spec = {"type": "file", "path": str(path.resolve())}
+        if not keep:
+            spec["keep_normals"] = False
+    elif kind == "mesh":
+        r.keys(g, "geometry", ("type", "vertices", "faces", "normals"))
+        for k in ("vertices", "faces"):
+            if k not in g:
+                r.fail(f"geometry.{k}", "is missing")
+        v = r.numbers(g["vertices"], "geometry.vertices")
+        f = r.numbers(g["faces"], "geometry.faces")
+        if not np.all(f == np.round(f)):
+            r.fail("geometry.faces", "must hold integer vertex indices")
+        n = r.numbers(g["normals"], "geometry.normals") if "normals" in g else None
+        return r.build("geometry", Mesh, v, f.astype(np.int64), n)
+    elif kind == "sphere_gbuffer":
+        r.keys(g, "geometry", ("type", "width", "height", "center", "radius", "fovy"))
+        kwargs = {}
+        for k in ("width", "height"):
+            if k not in g:
+                r.fail(f"geometry.{k}", "is missing")
+            kwargs[k] = r.integer(g[k], f"geometry.{k}")
+        for k in ("center", "radius", "fovy"):
+            if k in g:
+                arr = r.numbers(g[k], f"geometry.{k}")
+                kwargs[k] = float(arr) if arr.ndim == 0 else tuple(arr.tolist())
+        spec.update(g)
+        obj = r.build("geometry", sphere_gbuffer, **kwargs)
+    else:  # inline G-buffer
+        import jax.numpy as jnp
+
+        r.keys(g, "geometry", ("type", "points", "normals", "mask"))
+        for k in ("points", "normals", "mask"):
+            if k not in g:
+                r.fail(f"geometry.{k}", "is missing")
+        p = r.numbers(g["points"], "geometry.points")
+        n = r.numbers(g["normals"], "geometry.normals")
+        m = g["mask"]
+        if not (isinstance(m, list) and all(isinstance(row, list) and all(
+                isinstance(x, bool) for x in row) for row in m)):
+            r.fail("geometry.mask", "must be a list of lists of booleans")
+        m = np.asarray(m, dtype=bool)
+        if p.ndim != 3 or p.shape[-1] != 3 or n.shape != p.shape or m.shape != p.shape[:2]:
+            r.fail("geometry", f"needs points and normals of shape (H, W, 3) and a mask (H, W), "
+                               f"got {p.shape}, {n.shape}, {m.shape}")
+        dt = jnp.result_type(float)
+        return GBuffer(points=jnp.asarray(p, dt), normals=jnp.asarray(n, dt),
+                       mask=jnp.asarray(m))
+    _remember(obj, spec, _geometry_arrays(obj))
+    return obj
+
+
+def _read_light(r: _Reader, d, i: int) -> Light:
+    key = f"lights[{i}]"
+    d = dict(r.table(d, key))
+    kind = r.string(d.pop("type", "point"), f"{key}.type", tuple(_LIGHTS))
+    fields = _LIGHT_FIELDS[kind]
+    r.keys(d, key, ("type",) + fields)
+    kwargs = {k: r.numbers(v, f"{key}.{k}") for k, v in d.items()}
+    return r.build(key, _LIGHTS[kind], **kwargs)
+
+
+def _read_material(r: _Reader, d, key: str) -> Material:
+    d = r.table(d, key)
+    r.keys(d, key, _MATERIAL_FIELDS)
+    return r.build(key, Material, **{k: r.numbers(v, f"{key}.{k}") for k, v in d.items()})
+
+
+def _read_camera(r: _Reader, d) -> Camera:
+    d = dict(r.table(d, "camera"))
+    kind = r.string(d.pop("type", "look_at"), "camera.type", ("look_at", "orthographic",
+                                                              "matrices"))
+    if kind == "matrices":
+        r.keys(d, "camera", ("type", "model_view", "projection", "width", "height"))
+        for k in ("model_view", "projection", "width", "height"):
+            if k not in d:
+                r.fail(f"camera.{k}", "is missing")
+        return r.build("camera", Camera, r.numbers(d["model_view"], "camera.model_view"),
+                       r.numbers(d["projection"], "camera.projection"),
+                       r.integer(d["width"], "camera.width"),
+                       r.integer(d["height"], "camera.height"))
+    allowed = _LOOK_AT if kind == "look_at" else _ORTHO
+    r.keys(d, "camera", ("type",) + allowed)
+    if kind == "look_at" and "eye" not in d:
+        r.fail("camera.eye", "is missing")
+    kwargs = {}
+    for k, v in d.items():
+        if k in ("width", "height"):
+            kwargs[k] = r.integer(v, f"camera.{k}")
+        else:
+            arr = r.numbers(v, f"camera.{k}")
+            kwargs[k] = float(arr) if arr.ndim == 0 else arr
+    if kind == "look_at":
+        return r.build("camera", Camera.look_at, **kwargs)
+    return r.build("camera", Camera.orthographic, **kwargs)
+
+
+def _read_options(r: _Reader, d) -> RenderOptions:
+    import dataclasses
+
+    d = r.table(d, "options")
+    fields = {f.name: f.default for f in dataclasses.fields(RenderOptions)}
+    r.keys(d, "options", tuple(fields))
+    for k, v in d.items():
+        if isinstance(fields[k], bool):
+            if not isinstance(v, bool):
+                r.fail(f"options.{k}", f"must be true or false, got {_kind(v)}")
+        else:
+            r.string(v, f"options.{k}")
+    return r.build("options", RenderOptions, **d)
+
+
+def scene_from_dict(data: dict, *, base: str | os.PathLike | None = None,
+                    where: str = "scene") -> Scene:
+    """Build a `Scene` from the parsed TOML of a scene file.
+
+    Args:
+        data: the tables of the file (as `tomllib.load` returns them).
+        base: folder that relative mesh paths are relative to (default: the working folder).
+        where: how error messages name the source (usually the file's path).
+
+    Raises:
+        SceneFileError: an unknown key, a missing key or a value of the wrong type, named.
+    """
+    r = _Reader(where)
+    r.table(data, "")
+    r.keys(data, "", _TOP_KEYS)
+    if "version" in data and r.integer(data["version"], "version") > FORMAT_VERSION:
+        r.fail("version", f"is {data['version']}; this diffshade reads scene files up to "
+                          f"version {FORMAT_VERSION}")
+    for k in ("geometry", "material"):
+        if k not in data:
+            r.fail(k, "is missing")
+    geometry = _read_geometry(r, data["geometry"], None if base is None else Path(base))
+    lights = data.get("lights", [])
+    if not isinstance(lights, list):
+        r.fail("lights", f"must be an array of tables ([[lights]]), got {_kind(lights)}")
+    lights = [_read_light(r, d, i) for i, d in enumerate(lights)]
+    material = _read_material(r, data["material"], "material")
+    back = (_read_material(r, data["back_material"], "back_material")
+            if "back_material" in data else None)
+    camera = _read_camera(r, data["camera"]) if "camera" in data else None
+    options = _read_options(r, data.get("options", {}))
+    kwargs = {}
+    for k in ("global_ambient", "background"):
+        if k in data:
+            arr = r.numbers(data[k], k)
+            kwargs[k] = float(arr) if arr.ndim == 0 else arr
+    return r.build("scene", Scene, geometry, lights, material, camera, back_material=back,
+                   options=options, **kwargs)
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Read a scene file (TOML, see the module docstring) into a `Scene`.
+
+    Mesh paths in the file are relative to the file's folder.
+
+    Raises:
+        FileNotFoundError: `path` does not exist.
+        SceneFileError: the file is not valid TOML, or a key is unknown, missing or of the
+            wrong type (the message names the file and the key).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"scene file not found: {str(path)!r}")
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as err:
+        raise SceneFileError(f"{path}: not a valid TOML file: {err}") from None
+    except UnicodeDecodeError as err:
+        raise SceneFileError(f"{path}: not a text (TOML) file: {err}") from None
+    return scene_from_dict(data, base=path.parent, where=str(path))
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing
+
+
+def _plain(x):
+    """An array as TOML-ready Python floats (scalars stay scalars, arrays nested lists)."""
+    a = np.asarray(x)
+    if a.dtype == bool:
+        return a.tolist()
+    if np.issubdtype(a.dtype, np.integer):
+        return a.astype(np.int64).tolist()
+    if a.dtype == np.float32:   # shortest digits that read back as the same float32
+        a = a.astype(str).astype(np.float64)
+    a = a.astype(np.float64)
+    return float(a) if a.ndim == 0 else a.tolist()
+
+
+def _light_dict(light: Light) -> dict:
+    kind = _LIGHT_NAMES.get(type(light))
+    if kind is None:
+        raise TypeError(f"save_scene: cannot write a light of type {type(light).__name__}")
+    return {"type": kind, **{k: _plain(getattr(light, k)) for k in _LIGHT_FIELDS[kind]}}
+
+
+def _material_dict(m: Material) -> dict:
+    return {k: _plain(getattr(m, k)) for k in _MATERIAL_FIELDS}
+
+
+def _camera_dict(cam: Camera) -> dict:
+    recipe = cam.recipe_dict()
+    if recipe is not None:
+        kind = recipe.pop("kind", None)
+        try:
+            if kind == "look_at":
+                again = Camera.look_at(width=cam.width, height=cam.height, **recipe)
+            elif kind == "orthographic":
+                mv = recipe.pop("model_view", None)
+                if mv is not None:
+                    recipe["model_view"] = np.asarray(mv).reshape(4, 4)
+                again = Camera.orthographic(width=cam.width, height=cam.height, **recipe)
+            else:
+                again = None
+        except (TypeError, ValueError):
+            again = None
+        if again is not None and all(
+                np.array_equal(np.asarray(a), np.asarray(b))
+                for a, b in ((again.model_view, cam.model_view),
+                             (again.projection, cam.projection))):
+            out = {"type": kind, "width": cam.width, "height": cam.height}
+            for k, v in recipe.items():
+                out[k] = _plain(v)
+            return out
+    return {"type": "matrices", "width": cam.width, "height": cam.height,
+            "model_view": _plain(cam.model_view), "projection": _plain(cam.projection)}
+
+
+def _geometry_dict(g, folder: Path | None) -> dict:
+    spec = _source_of(g)
+    if spec is not None:
+        spec = dict(spec)
+        if spec["type"] == "file" and folder is not None:
+            spec["path"] = os.path.relpath(spec["path"], folder.resolve())
+        return spec
+    if isinstance(g, Mesh):
+        out = {"type": "mesh", "vertices": _plain(g.vertices), "faces": _plain(g.faces)}
+        if g.normals is not None:
+            out["normals"] = _plain(g.normals)
+        return out
+    return {"type": "gbuffer", "points": _plain(g.points), "normals": _plain(g.normals),
+            "mask": _plain(g.mask)}
+
+
+def scene_to_dict(scene: Scene, *, folder: str | os.PathLike | None = None) -> dict:
+    """The tables of a scene file for `scene` (see `save_scene`); `folder` is where the file
+    will live (mesh file paths are written relative to it)."""
+    if not isinstance(scene, Scene):
+        raise TypeError(f"`scene` must be a diffshade Scene, got {type(scene).__name__}")
+    data = {"version": FORMAT_VERSION,
+            "global_ambient": _plain(scene.global_ambient),
+            "background": _plain(scene.background),
+            "options": scene.options.to_dict(),
+            "geometry": _geometry_dict(scene.geometry, None if folder is None else Path(folder)),
+            "lights": [_light_dict(light) for light in scene.lights],
+            "material": _material_dict(scene.material)}
+    if scene.back_material is not None:
+        data["back_material"] = _material_dict(scene.back_material)
+    if scene.camera is not None:
+        data["camera"] = _camera_dict(scene.camera)
+    if not data["lights"]:
+        del data["lights"]
+    return data
+
+
+def save_scene(scene: Scene, path: str | os.PathLike) -> str:
+    """Write `scene` as a TOML scene file at `path`, atomically; returns the path.
+
+    Every light, material, camera and option field is written, so `load_scene(path)` returns an
+    equal scene (floats are written with all their digits).
+    """
+    import tomli_w
+
+    path = Path(path)
+    text = _compact(tomli_w.dumps(scene_to_dict(scene, folder=path.parent.absolute())))
+
+    def write(tmp):
+        with open(tmp, "w") as fh:
+            fh.write(text)
+
+    return _atomic(path, write, ".toml")
+
+
+_INNER_ARRAY = re.compile(r"\[\n((?:[ \t]+[^\[\]\n]+,\n)+)[ \t]*\]")
+
+
+def _compact(text: str) -> str:
+    """Put each innermost array (one without nested arrays) on one line: `[1.0, 2.0, 3.0]`;
+    arrays of arrays keep one row per line."""
+
+    def one_line(m):
+        return "[" + ", ".join(x.strip().rstrip(",") for x in m.group(1).splitlines()) + "]"
+
+    return _INNER_ARRAY.sub(one_line, text)
+
+
+# ----------------------------------------------------------------------------------------------
+# Naming leaves: "material.diffuse", "lights[0].position"
+
+_STEP = re.compile(r"\.?([A-Za-z_][A-Za-z0-9_]*)|\[(-?[0-9]+)\]")
+
+
+def leaf_selector(scene: Scene, path: str):
+    """A function `scene -> leaf` for a dotted path such as `"material.diffuse"`,
+    `"lights[0].position"` or `"global_ambient"` (what `fit`'s `free=` takes).
+
+    Raises:
+        ValueError: the path does not parse, or names no array field of `scene` (the message
+            names the path and says what exists there).
+    """
+    if not isinstance(path, str) or not path:
+        raise ValueError(f"invalid parameter path {path!r}")
+    steps, pos = [], 0
+    while pos < len(path):
+        m = _STEP.match(path, pos)
+        if m is None or (pos == 0 and path[0] == ".") or m.end() == pos:
+            raise ValueError(f"invalid parameter path {path!r} (expected e.g. 'material.diffuse' "
+                             f"or 'lights[0].position')")
+        steps.append(m.group(1) if m.group(1) is not None else int(m.group(2)))
+        pos = m.end()
+    obj, done = scene, ""
+    for step in steps:
+        if isinstance(step, int):
+            if not isinstance(obj, tuple | list):
+                raise ValueError(f"parameter path {path!r}: `{done}` is not a list")
+            if not -len(obj) <= step < len(obj):
+                raise ValueError(f"parameter path {path!r}: `{done}` has {len(obj)} entries, "
+                                 f"no index {step}")
+            obj, done = obj[step], f"{done}[{step}]"
+        else:
+            names = _field_names(obj)
+            if step not in names:
+                raise ValueError(f"parameter path {path!r}: `{done or 'scene'}` has no field "
+                                 f"{step!r} (fields: {', '.join(names) or 'none'})")
+            obj, done = getattr(obj, step), f"{done}.{step}" if done else step
+    if not _is_float_array(obj):
+        raise ValueError(f"parameter path {path!r} does not name an array of floats "
+                         f"(it is {type(obj).__name__})")
+
+    def select(s):
+        o = s
+        for step in steps:
+            o = o[step] if isinstance(step, int) else getattr(o, step)
+        return o
+
+    return select
+
+
+def _field_names(obj) -> tuple[str, ...]:
+    import dataclasses
+
+    if not dataclasses.is_dataclass(obj):
+        return ()
+    return tuple(f.name for f in dataclasses.fields(obj)
+                 if not f.metadata.get("static", False) and _has_arrays(getattr(obj, f.name)))
+
+
+def _has_arrays(x) -> bool:
+    import jax
+
+    return any(_is_float_array(leaf) for leaf in jax.tree_util.tree_leaves(x))
+
+
+def _is_float_array(x) -> bool:
+    import jax.numpy as jnp
+
+    return hasattr(x, "dtype") and hasattr(x, "shape") and jnp.issubdtype(x.dtype, jnp.floating)
