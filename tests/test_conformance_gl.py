@@ -2,7 +2,9 @@
 
 References: Mesa's fixed-function pipeline (glLight/glMaterial/glLightModel, GL_SMOOTH/GL_FLAT,
 two-sided lighting), and per-vertex / per-fragment Blinn-Phong GLSL shaders run by llvmpipe
-(`diffshade.reference.opengl`), rendering the same meshes with the same matrices.
+(`diffshade.reference.glsl`), among them the classic course's per-fragment shader (N, L, E per
+vertex as smooth varyings, renormalized per fragment or not), rendering the same meshes with the
+same matrices.
 
 Criteria: where both cover a pixel the RGBA colours agree to 1e-4; coverage differs on at most
 0.1% of the pixels. llvmpipe snaps window positions to 1/256 pixel before rasterizing, diffshade
@@ -187,3 +189,41 @@ def test_world_space_lights_match_fixed_function():
         glr.render_fixed_function, [WORLD_SPOT, WORLD_POINT], _material(24.0),
         shading="gouraud", clamp_vertex_colors=True, lights_in="world")
     _assert_conformant(ours, gl_img, gl_cov, "world-space lights")
+
+
+# ----------------------------------------------------------------------------------------------
+# The course's per-fragment shader: N, L, E per vertex, interpolated as GLSL smooth varyings
+
+
+VARYINGS_CASES = {
+    # name: (lights, material, options)
+    "point+sun, blinn": ([POINT, SUN], _material(32.0), {}),
+    "spot+point, shininess 100": ([SPOT, POINT], _material(100.0, 0.03), {}),
+    "local viewer, (v.r)^s": ([POINT, SUN, SPOT], _material(4.0, 0.03),
+                              dict(model="phong", local_viewer=True,
+                                   global_ambient=(0.1, 0.12, 0.15))),
+    "two-sided bowl": ([POINT, SUN], _material(12.0), dict(two_sided=True, scene="hemisphere")),
+    "world-space lights": ([WORLD_SPOT, WORLD_POINT], _material(24.0), dict(lights_in="world")),
+}
+
+
+@pytest.mark.parametrize("normalize", [True, False], ids=["renormalized", "as_interpolated"])
+@pytest.mark.parametrize("case", list(VARYINGS_CASES))
+def test_phong_varyings_matches_the_course_shader(case, normalize):
+    lights, material, options = VARYINGS_CASES[case]
+    ours, gl_img, gl_cov = _render_both(glr.render_glsl, lights, material,
+                                        shading="phong_varyings", normalize_varyings=normalize,
+                                        **options)
+    _assert_conformant(ours, gl_img, gl_cov, f"phong_varyings ({case}, normalize={normalize})")
+
+
+def test_exact_phong_differs_from_the_course_shader():
+    # What "phong_varyings" is for: exact per-pixel L and E ("phong") are off by more than the
+    # conformance tolerance from GL running the course's shader, even with renormalization.
+    lights, material, _ = VARYINGS_CASES["spot+point, shininess 100"]
+    ours, gl_img, gl_cov = _render_both(glr.render_glsl, lights, material, shading="phong")
+    v, n, f, mv, proj = _scene()
+    course = glr.render_glsl(v, n, f, lights, material, mv, proj, W, H, shading="phong_varyings")
+    both = (np.asarray(ours)[..., 3] > 0.5) & gl_cov
+    assert np.abs(np.asarray(ours)[both] - gl_img[both]).max() <= COLOUR_ATOL  # exact = GL phong
+    assert np.abs(np.asarray(ours)[both] - course[both]).max() > 5 * COLOUR_ATOL

@@ -21,6 +21,7 @@ import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry import Mesh, icosphere, plane
 from diffshade.raster import lights_to_eye, rasterize, render, shade_fragments
+from diffshade.raster.gbuffer import sphere_gbuffer
 from opengl21_numpy import shade_point
 
 W, H = 48, 40
@@ -258,6 +259,8 @@ def test_phong_varyings_two_sided_batched_lights_and_scene():
     raw = ds.render(scene.replace(normalize_varyings=False))
     assert scene.replace(normalize_varyings=False).options.normalize_varyings is False
     assert np.abs(np.asarray(raw) - b).max() > 1e-3
+    with pytest.raises(ValueError, match="phong_varyings.*Mesh"):   # no vertices to interpolate
+        ds.Scene(sphere_gbuffer(8, 8), split, MAT, shading="phong_varyings")
 
 
 def test_world_space_lights_are_transformed_by_the_model_view():

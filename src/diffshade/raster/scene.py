@@ -63,7 +63,8 @@ class Scene(eqx.Module):
         global_ambient: RGB (3,) or scalar ambient light (OpenGL's default 0.2).
         background: RGBA (4,) of empty pixels (OpenGL's default clear colour 0).
         options: a `RenderOptions`; or give its fields as keywords: `shading` ("gouraud",
-            OpenGL's default GL_SMOOTH; "flat"; "phong"), `model` ("blinn" | "phong"),
+            OpenGL's default GL_SMOOTH; "flat"; "phong"; "phong_varyings" with
+            `normalize_varyings`), `model` ("blinn" | "phong"),
             `lights_in` ("eye" | "world"), `local_viewer`, `two_sided`, `clamp_vertex_colors`,
             `flat_rule`, `cull_backfaces`, `clamp`.
 
@@ -106,6 +107,9 @@ class Scene(eqx.Module):
             raise ValueError("`camera` is required when `geometry` is a Mesh "
                              "(e.g. Camera.look_at(eye=(0, 0, 3)))")
         opts = RenderOptions.build(options, option_kwargs)
+        if isinstance(geometry, GBuffer) and opts.shading == "phong_varyings":
+            raise ValueError("shading='phong_varyings' interpolates per-vertex vectors and needs a "
+                             "Mesh; a GBuffer is lit exactly per pixel (use the default shading)")
         if isinstance(geometry, GBuffer) and opts.lights_in == "world" and camera is None:
             raise ValueError("`lights_in='world'` with a GBuffer needs a `camera` whose "
                              "model_view maps the lights to eye space")
