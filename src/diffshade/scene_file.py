@@ -159,6 +159,9 @@ class _Reader:
         self.where = where
 
     def fail(self, key: str, message: str):
+        message = " ".join(message.split())
+        if len(message) > 300:
+            message = message[:297] + "..."
         raise SceneFileError(f"{self.where}: `{key}` {message}")
 
     def table(self, value, key: str) -> dict:
@@ -396,7 +399,9 @@ def scene_from_dict(data: dict, *, base: str | os.PathLike | None = None,
         if k not in data:
             r.fail(k, "is missing")
     geometry = _read_geometry(r, data["geometry"], None if base is None else Path(base))
-    lights = data.get("lights", [])
+    if "lights" not in data:
+        r.fail("lights", "is missing (add at least one [[lights]] table)")
+    lights = data["lights"]
     if not isinstance(lights, list):
         r.fail("lights", f"must be an array of tables ([[lights]]), got {_kind(lights)}")
     lights = [_read_light(r, d, i) for i, d in enumerate(lights)]

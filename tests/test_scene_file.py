@@ -1,0 +1,231 @@
+"""Scene files: `save_scene` then `load_scene` gives back an equal scene, leaf by leaf (and the
+same static configuration); bad files raise errors that name the file and the key."""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffshade as ds
+from diffshade.io import save_mesh
+from diffshade.scene_file import SceneFileError, leaf_selector, load_scene, save_scene
+
+
+def assert_same_scene(a, b):
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    assert ta == tb                     # structure, options, camera size and recipe
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb, strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_array_equal(x, y)
+
+
+def _lights():
+    return [ds.PointLight(position=(1.5, 2.0, 3.0), ambient=0.2, diffuse=(1.0, 0.9, 0.8),
+                          specular=0.7, attenuation=(1.0, 0.1, 0.01)),
+            ds.DirectionalLight(direction=(1.0, 1.0, 1.0), diffuse=0.3, specular=0.0),
+            ds.SpotLight(position=(0.0, 0.0, 2.0), direction=(0.1, 0.0, -1.0), cutoff=30.0,
+                         exponent=8.0, ambient=0.05, diffuse=(1.0, 0.9, 0.7), specular=0.8,
+                         attenuation=(1.0, 0.2, 0.05), softness=2.5)]
+
+
+def _material(**kw):
+    base = dict(ambient=(0.2, 0.1, 0.1), diffuse=(0.7, 0.3, 0.2), specular=(0.5, 0.6, 0.7),
+                emission=(0.01, 0.0, 0.02), shininess=25.0 + 1 / 3, alpha=0.9)
+    base.update(kw)
+    return ds.Material(**base)
+
+
+def _write(tmp_path, text, name="scene.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+PRIMITIVE = """
+[geometry]
+type = "tetra_sphere"
+subdivisions = 2
+radius = 1.25
+
+[[lights]]
+position = [1.0, 2.0, 3.0]
+
+[material]
+diffuse = [0.8, 0.2, 0.2]
+
+[camera]
+eye = [0.0, 0.0, 3.0]
+width = 24
+height = 20
+"""
+
+
+@pytest.mark.parametrize("dtype_x64", [True, False])
+def test_round_trip_primitive_all_lights_back_material_look_at(tmp_path, dtype_x64):
+    with jax.enable_x64(dtype_x64):
+        p = _write(tmp_path, PRIMITIVE)
+        base = load_scene(p)
+        scene = ds.Scene(base.geometry, _lights(), _material(), ds.Camera.look_at(
+            (0.3, -4.0, 2.5), (0.0, 0.1, 0.2), (0.0, 0.0, 1.0), fov_y=38.5, width=24, height=20,
+            near=0.25, far=30.0), back_material=_material(diffuse=(0.1, 0.2, 0.9)),
+            global_ambient=(0.1, 0.2, 0.3), background=(0.0, 0.1, 0.2, 1.0), shading="phong",
+            lights_in="world", two_sided=True, local_viewer=True, flat_rule="last_vertex",
+            cull_backfaces=True, clamp=True, model="phong", clamp_vertex_colors=True)
+        out = tmp_path / "sub" / "saved.toml"
+        save_scene(scene, out)
+        text = out.read_text()
+        assert 'type = "tetra_sphere"' in text and "vertices" not in text   # kept readable
+        assert 'type = "look_at"' in text
+        again = load_scene(out)
+        assert_same_scene(scene, again)
+        assert again.options == scene.options
+        np.testing.assert_array_equal(np.asarray(ds.render(scene)), np.asarray(ds.render(again)))
+
+
+def test_round_trip_inline_mesh_orthographic_camera_and_batched_light(tmp_path):
+    mesh = ds.Mesh(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.1], [1.0, 1.0, 0.3]]),
+                   np.array([[0, 1, 2], [1, 3, 2]]),
+                   np.array([[0.0, 0.0, 1.0]] * 4) + 0.1)
+    lights = [ds.PointLight(position=np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, 2.0]]),
+                            diffuse=np.array([[1.0, 0.5, 0.2], [0.1, 0.2, 0.3]]))]
+    cam = ds.Camera.orthographic(width=16, height=12, left=-2.0, right=2.5, bottom=-1.5, top=1.0,
+                                 near=-3.0, far=4.0, model_view=ds.translate((0.1, 0.2, -0.5)))
+    scene = ds.Scene(mesh, lights, _material(), cam)
+    out = save_scene(scene, tmp_path / "inline.toml")
+    assert 'type = "mesh"' in Path(out).read_text()
+    assert_same_scene(scene, load_scene(out))
+
+
+def test_camera_changed_after_construction_is_written_as_matrices(tmp_path):
+    import equinox as eqx
+
+    scene = load_scene(_write(tmp_path, PRIMITIVE))
+    moved = eqx.tree_at(lambda s: s.camera.model_view, scene,
+                        scene.camera.model_view @ ds.translate((0.0, 0.1, 0.0)))
+    out = save_scene(moved, tmp_path / "moved.toml")
+    assert 'type = "matrices"' in Path(out).read_text()
+    again = load_scene(out)
+    np.testing.assert_array_equal(np.asarray(again.camera.model_view),
+                                  np.asarray(moved.camera.model_view))
+
+
+def test_mesh_file_relative_to_the_scene_file(tmp_path):
+    pytest.importorskip("trimesh")
+    sphere = ds.icosphere(1)
+    (tmp_path / "meshes").mkdir()
+    save_mesh(tmp_path / "meshes" / "ball.ply", sphere.vertices, sphere.faces)
+    p = _write(tmp_path, PRIMITIVE.replace('type = "tetra_sphere"\nsubdivisions = 2\n'
+                                           'radius = 1.25', 'type = "file"\n'
+                                                          'path = "meshes/ball.ply"'))
+    scene = load_scene(p)
+    assert scene.geometry.n_faces == sphere.n_faces
+    out = tmp_path / "elsewhere" / "copy.toml"
+    save_scene(scene, out)
+    assert 'path = "../meshes/ball.ply"' in out.read_text()
+    assert_same_scene(scene, load_scene(out))
+
+
+def test_sphere_gbuffer_and_inline_gbuffer(tmp_path):
+    p = _write(tmp_path, """
+[geometry]
+type = "sphere_gbuffer"
+width = 12
+height = 10
+center = [0.0, 0.2, -3.0]
+
+[[lights]]
+type = "directional"
+direction = [0.0, 0.0, 1.0]
+
+[material]
+diffuse = 0.5
+""")
+    scene = load_scene(p)
+    assert scene.size == (10, 12)
+    assert_same_scene(scene, load_scene(save_scene(scene, tmp_path / "g.toml")))
+    g = scene.geometry
+    inline = scene.replace(geometry=ds.GBuffer(points=g.points + 0.0, normals=g.normals * 1.0,
+                                               mask=g.mask))
+    out = save_scene(inline.replace(geometry=ds.GBuffer(points=g.points * 2, normals=g.normals,
+                                                        mask=g.mask)), tmp_path / "i.toml")
+    assert 'type = "gbuffer"' in Path(out).read_text()
+    np.testing.assert_array_equal(np.asarray(load_scene(out).geometry.points),
+                                  np.asarray(g.points) * 2)
+
+
+def test_every_primitive_loads():
+    from diffshade.scene_file import PRIMITIVES, scene_from_dict
+
+    for name in PRIMITIVES:
+        args = {"teapot": {"n": 2}, "tetra_sphere": {"subdivisions": 1},
+                "icosphere": {"subdivisions": 0}, "uv_sphere": {"n_lat": 4, "n_lon": 6},
+                "torus": {"n_major": 6, "n_minor": 4}}.get(name, {})
+        s = scene_from_dict({"geometry": {"type": name, **args}, "material": {},
+                             "lights": [{"type": "point"}],
+                             "camera": {"eye": [0, 0, 3], "width": 8, "height": 8}})
+        assert s.geometry.n_faces > 0
+
+
+BAD = [
+    ("colour = 1\n" + PRIMITIVE, "`colour`"),
+    (PRIMITIVE.replace("[material]", "[material]\nshine = 3"), "`material.shine`"),
+    (PRIMITIVE.replace('diffuse = [0.8, 0.2, 0.2]', 'diffuse = "red"'), "`material.diffuse`"),
+    (PRIMITIVE.replace('diffuse = [0.8, 0.2, 0.2]', 'diffuse = true'), "`material.diffuse`"),
+    (PRIMITIVE.replace('diffuse = [0.8, 0.2, 0.2]', 'diffuse = [0.8, 0.2]'), "`material`"),
+    (PRIMITIVE.replace('diffuse = [0.8, 0.2, 0.2]', 'shininess = -1.0'), "`material`"),
+    (PRIMITIVE.replace("subdivisions = 2", "subdivisions = 2.5"), "`geometry.subdivisions`"),
+    (PRIMITIVE.replace("subdivisions = 2", "levels = 2"), "`geometry.levels`"),
+    (PRIMITIVE.replace('"tetra_sphere"', '"dodecahedron"'), "`geometry.type`"),
+    (PRIMITIVE.replace("width = 24", 'width = "24"'), "`camera.width`"),
+    (PRIMITIVE.replace("eye = ", "position = "), "`camera.position`"),
+    (PRIMITIVE.replace("eye = [0.0, 0.0, 3.0]", "eye = [0.0, 0.0, 0.0]"), "`camera`"),
+    (PRIMITIVE + '\n[[lights]]\ntype = "area"\n', "`lights[1].type`"),
+    (PRIMITIVE + '\n[[lights]]\ntype = "spot"\nradius = 1\n', "`lights[1].radius`"),
+    (PRIMITIVE + '\n[[lights]]\ntype = "spot"\ncutoff = 120\n', "`lights[1]`"),
+    (PRIMITIVE.replace("[[lights]]\nposition = [1.0, 2.0, 3.0]\n", ""), "`lights`"),
+    (PRIMITIVE + '\n[options]\nshading = "toon"\n', "`options`"),
+    (PRIMITIVE + '\n[options]\nclamp = "yes"\n', "`options.clamp`"),
+    (PRIMITIVE + '\n[options]\nspeed = 3\n', "`options.speed`"),
+    (PRIMITIVE.replace("[camera]\neye = [0.0, 0.0, 3.0]\nwidth = 24\nheight = 20\n", ""),
+     "`scene`"),
+    ("[material]\n", "`geometry`"),
+    (PRIMITIVE.replace('type = "tetra_sphere"', 'type = "file"\npath = "nowhere.obj"')
+     .replace("subdivisions = 2\nradius = 1.25\n", ""), "`geometry.path`"),
+    ("lights = 3\n" + PRIMITIVE.replace("[[lights]]\nposition = [1.0, 2.0, 3.0]\n", ""),
+     "`lights`"),
+    ("version = 99\n" + PRIMITIVE, "`version`"),
+    ("[geometry\n", "not a valid TOML"),
+]
+
+
+@pytest.mark.parametrize(("text", "key"), BAD)
+def test_errors_name_the_file_and_the_key(tmp_path, text, key):
+    p = _write(tmp_path, text, "bad_scene.toml")
+    with pytest.raises(SceneFileError) as err:
+        load_scene(p)
+    message = str(err.value)
+    assert "bad_scene.toml" in message
+    assert key in message
+    assert "\n" not in message
+
+
+def test_missing_file():
+    with pytest.raises(FileNotFoundError, match="no_such_scene.toml"):
+        load_scene("no_such_scene.toml")
+
+
+def test_leaf_selector(tmp_path):
+    scene = load_scene(_write(tmp_path, PRIMITIVE)).replace(lights=_lights())
+    assert leaf_selector(scene, "lights[2].cutoff")(scene) is scene.lights[2].cutoff
+    assert leaf_selector(scene, "material.diffuse")(scene) is scene.material.diffuse
+    assert jnp.shape(leaf_selector(scene, "global_ambient")(scene)) == (3,)
+    for bad, part in [("lights[3].position", "3 entries"), ("material.colour", "'colour'"),
+                      ("lights[0]", "array of floats"), ("material..x", "invalid"),
+                      ("geometry.faces", "'faces'"), ("", "invalid")]:
+        with pytest.raises(ValueError, match=part):
+            leaf_selector(scene, bad)
