@@ -42,7 +42,7 @@ _NRM = _r32(_POINTS_RNG.normal(size=(128, 3)))
 
 
 RENDERERS = [
-    ("glsl", "gouraud"), ("glsl", "phong"), ("glsl", "flat"),
+    ("glsl", "gouraud"), ("glsl", "phong"), ("glsl", "flat"), ("glsl", "phong_varyings"),
     ("fixed", "gouraud"), ("fixed", "flat"),
 ]
 
@@ -86,6 +86,65 @@ def test_quad_directional_light_closed_form(kind, shading):
     assert covered.all()
     np.testing.assert_allclose(img[..., :3], np.broadcast_to(expected, (12, 16, 3)), atol=1e-6)
     np.testing.assert_array_equal(img[..., 3], 0.75)
+
+
+def _quad_barycentrics(x, y):
+    """Barycentric coordinates of the points (x, y) of the quad's plane in whichever of its two
+    triangles (QUAD_F) holds them, with the corner index of each weight; (n, 3) and (n, 3)."""
+    out_lam, out_idx = [], []
+    for px, py in zip(x, y, strict=True):
+        for tri in QUAD_F:
+            a, b, c = QUAD_V[tri, :2]
+            m = np.array([b - a, c - a]).T
+            l1, l2 = np.linalg.solve(m, [px - a[0], py - a[1]])
+            lam = np.array([1 - l1 - l2, l1, l2])
+            if lam.min() >= -1e-12:
+                out_lam.append(lam)
+                out_idx.append(tri)
+                break
+    return np.array(out_lam), np.array(out_idx)
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_course_shader_closed_form_on_a_quad(normalize):
+    # Reference by hand: the course's varyings on the quad z = -2 seen through glOrtho (where
+    # perspective-correct interpolation is the plain barycentric blend). L is made unit at the
+    # corners, blended at each pixel centre, renormalized or not; N = E = (0, 0, 1); diffuse only,
+    # attenuated by the distance from the pixel's own eye-space point to the light.
+    light = ds.PointLight(position=(0.3, -0.2, -1.4), ambient=0.0, diffuse=(1.0, 0.8, 0.6),
+                          specular=0.0, attenuation=(1.0, 0.5, 0.0))
+    mat = ds.Material(ambient=0.0, diffuse=(0.9, 0.7, 0.5), specular=0.0)
+    w, h = 16, 12
+    img = glr.render_glsl(QUAD_V, QUAD_N, QUAD_F, light, mat, EYE4, ORTHO, w, h,
+                          shading="phong_varyings", normalize_varyings=normalize,
+                          global_ambient=0.0)
+    cols, rows = np.meshgrid(np.arange(w), np.arange(h))
+    x = (2 * cols.ravel() + 1) / w - 1
+    y = 1 - (2 * rows.ravel() + 1) / h                    # row 0 at the top
+    lam, idx = _quad_barycentrics(x, y)
+    lp = np.array([0.3, -0.2, -1.4])
+    corner_l = (lp - QUAD_V) / np.linalg.norm(lp - QUAD_V, axis=1, keepdims=True)
+    l = np.einsum("pk,pki->pi", lam, corner_l[idx])
+    if normalize:
+        l = l / np.linalg.norm(l, axis=1, keepdims=True)
+    p = np.stack([x, y, np.full_like(x, -2.0)], -1)
+    att = 1.0 / (1.0 + 0.5 * np.linalg.norm(lp - p, axis=1))
+    expected = att[:, None] * np.maximum(l[:, 2:], 0.0) * [0.9 * 1.0, 0.7 * 0.8, 0.5 * 0.6]
+    np.testing.assert_allclose(img[..., :3].reshape(-1, 3), expected, atol=2e-6)
+    exact = glr.render_glsl(QUAD_V, QUAD_N, QUAD_F, light, mat, EYE4, ORTHO, w, h,
+                            shading="phong", global_ambient=0.0)
+    assert np.abs(exact - img).max() > 1e-3                # per-vertex L is not the exact L
+
+
+def test_opengl_module_re_exports_both_pipelines():
+    from diffshade.reference import fixed_function, glsl, opengl
+
+    assert opengl.render_glsl is glsl.render_glsl is glr.render_glsl
+    assert opengl.shade_glsl is glsl.shade_glsl
+    assert opengl.render_fixed_function is fixed_function.render_fixed_function
+    assert opengl.shade_fixed_function is fixed_function.shade_fixed_function
+    assert set(opengl.__all__) <= set(dir(opengl))
+    assert "phong_varyings" in opengl.GLSL_SHADINGS
 
 
 @pytest.mark.parametrize("kind", ["glsl", "fixed"])
@@ -295,6 +354,9 @@ def test_bad_inputs_raise_clear_errors():
         glr.render_glsl(QUAD_V, QUAD_N, QUAD_F, light, mat, np.eye(3), ORTHO, 4, 4)
     with pytest.raises(ValueError, match="shading"):
         glr.render_glsl(QUAD_V, QUAD_N, QUAD_F, light, mat, EYE4, ORTHO, 4, 4, shading="toon")
+    with pytest.raises(ValueError, match="normalize_varyings"):
+        glr.render_glsl(QUAD_V, QUAD_N, QUAD_F, light, mat, EYE4, ORTHO, 4, 4,
+                        shading="gouraud", normalize_varyings=False)
     with pytest.raises(ValueError, match="softness"):
         glr.render_fixed_function(QUAD_V, QUAD_N, QUAD_F, ds.SpotLight(softness=2.0), mat, EYE4,
                                   ORTHO, 4, 4)
