@@ -19,12 +19,26 @@ Shading modes (`shading=`):
 * "gouraud": lighting at the vertices (vertex normals), colours interpolated with the
   perspective-correct barycentrics (as GL_SMOOTH).
 * "phong": eye-space positions and unit vertex normals interpolated per pixel
-  (perspective-correct), normals renormalized, lighting per pixel.
+  (perspective-correct), normals renormalized, lighting per pixel with the exact light and view
+  vectors of the interpolated position.
+* "phong_varyings": the per-fragment shader of the classic course (Angel & Shreiner's per-fragment
+  lighting example). As its vertex shader does, the unit vectors N (normal matrix x normal),
+  L (towards each light: light position - eye-space position, or the direction of a directional
+  light) and E (-eye-space position with `local_viewer=True`, else (0, 0, 1)) are computed at the
+  vertices and interpolated perspective-correctly, as GLSL's smooth varyings are.
+  `normalize_varyings=True` (default) renormalizes N, L and E per pixel; False uses them as
+  interpolated (shorter than unit inside a triangle), which is what the course's WebGL fragment
+  shader does (it normalizes only the half vector L + E). Attenuation and the spot cone use the
+  interpolated eye-space position. This is what a GPU running that shader computes: it differs
+  from "phong" by up to ~2e-3 on the test scenes (a 16 x 32 UV sphere, a spot light with
+  shininess 100), and matches Mesa running the course's shader to 1.6e-5
+  (`tests/test_conformance_gl.py`). The Phong model uses r = 2 (N.L) N - L, Blinn the half vector
+  normalize(L + E); two-sided lighting flips N for back faces.
 
 Vertex normals are `mesh.normals` when given, else area-weighted averages of the face normals.
 `clamp_vertex_colors=True` reproduces the fixed-function pipeline, which clamps each vertex colour
 to [0, 1] before interpolation (gouraud; per face/provoking vertex for flat; no effect with
-"phong", which has no vertex colours). `two_sided=True`
+"phong" and "phong_varyings", which have no vertex colours). `two_sided=True`
 lights back faces (clockwise in window space) with the flipped normal and `back_material`.
 
 Output: (height, width, 4) float RGBA, row 0 at the TOP, linear and unclamped (`clamp=True` clips
@@ -317,8 +331,11 @@ class RenderOptions:
 
     Attributes:
         shading: "gouraud" (default: OpenGL's default shade model GL_SMOOTH, lighting at the
-            vertices), "flat" (one colour per triangle) or "phong" (lighting per pixel with
-            interpolated, renormalized normals).
+            vertices), "flat" (one colour per triangle), "phong" (lighting per pixel with
+            interpolated, renormalized normals and exact light and view vectors) or
+            "phong_varyings" (the course's per-fragment shader: unit N, L, E computed at the
+            vertices and interpolated as GLSL smooth varyings; attenuation and spot from the
+            interpolated position; mesh scenes only).
         model: "blinn" (OpenGL's half-vector specular, the default) or "phong" (reflection).
         lights_in: "eye" (lights fixed to the camera) or "world" (moved by `model_view`).
         local_viewer: view vector towards the eye per point (GL_LIGHT_MODEL_LOCAL_VIEWER);
@@ -329,6 +346,9 @@ class RenderOptions:
         flat_rule: "centroid" | "last_vertex" (OpenGL's GL_FLAT provoking vertex), for flat.
         cull_backfaces: drop clockwise (back-facing) triangles in the rasterizer.
         clamp: clip the output image to [0, 1].
+        normalize_varyings: with "phong_varyings", renormalize the interpolated N, L, E per
+            pixel (True, default) or use them as interpolated (False: the course's WebGL
+            fragment shader, which normalizes only L + E). False with another shading raises.
     """
 
     shading: str = "gouraud"
@@ -433,7 +453,7 @@ def shade_fragments(
         back_material: material of back faces when two-sided (default: `material`).
         options: a `RenderOptions`; keyword arguments named like its fields (`shading=`,
             `model=`, `lights_in=`, `local_viewer=`, `two_sided=`, `clamp_vertex_colors=`,
-            `flat_rule=`, `clamp=`) override it.
+            `flat_rule=`, `clamp=`, `normalize_varyings=`) override it.
 
     Returns:
         (H, W, 4) float RGBA, row 0 at the top.
@@ -483,10 +503,11 @@ def render(
       `shade_fragments` (colours; `background`, `global_ambient`, `back_material`).
 
     The static options (`shading`, `model`, `lights_in`, `local_viewer`, `two_sided`,
-    `clamp_vertex_colors`, `flat_rule`, `cull_backfaces`, `clamp`) are the fields of
-    `RenderOptions`, given as keywords or as `options=`; the default shading is Gouraud, as
-    OpenGL's default GL_SMOOTH. Differentiable w.r.t. light and material leaves at fixed
-    coverage.
+    `clamp_vertex_colors`, `flat_rule`, `cull_backfaces`, `clamp`, `normalize_varyings`) are the
+    fields of `RenderOptions`, given as keywords or as `options=`; the default shading is
+    Gouraud, as OpenGL's default GL_SMOOTH; `shading="phong_varyings"` reproduces the course's
+    per-fragment shader (see the module docstring). Differentiable w.r.t. light and material
+    leaves at fixed coverage.
     """
     from .scene import Scene, render_scene  # the scene module builds on this one
 
