@@ -33,6 +33,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._validate import as_float_array, check_choice, check_finite, rgb
+from .kernel import UNROLL_LIMIT, Config, shade_kernel
+from .kernel import spot_constants as _spot_constants
 from .lights import DirectionalLight, Light, PointLight, SpotLight
 from .materials import Material
 
@@ -51,8 +53,9 @@ __all__ = [
 
 MODELS = ("blinn", "phong")
 
-# Lights of one type up to this count are unrolled into one fused kernel; more go through lax.scan.
-_UNROLL_LIMIT = 8
+# Lights of one type up to this count go through the kernel (diffshade.shading.kernel); more go
+# through lax.scan with plain autodiff.
+_UNROLL_LIMIT = UNROLL_LIMIT
 
 
 # ----------------------------------------------------------------------------------------------
@@ -121,19 +124,6 @@ def attenuation(distance: Float[ArrayLike, "*batch"],
     k = jnp.asarray(coefficients)
     d = jnp.asarray(distance)
     return 1.0 / (k[..., 0] + k[..., 1] * d + k[..., 2] * d * d)
-
-
-def _spot_constants(cutoff, softness):
-    """Per-light scalars of the spot factor, computed once per light rather than per point."""
-    deg = math.pi / 180.0
-    smooth_band = softness > 0
-    half = 0.5 * jnp.where(smooth_band, softness, 1.0)
-    cos_cut = jnp.cos(cutoff * deg)
-    cos_outer = jnp.cos(jnp.clip(cutoff + half, 0.0, 180.0) * deg)
-    width = jnp.cos(jnp.clip(cutoff - half, 0.0, 180.0) * deg) - cos_outer
-    soft = smooth_band & (width > 0)
-    inv_width = jnp.where(soft, 1.0 / jnp.where(soft, width, 1.0), 0.0)
-    return cos_cut, cos_outer, inv_width, soft, cutoff == 180.0
 
 
 def _spot(cos_angle, cutoff, exponent, softness):
@@ -313,8 +303,17 @@ def shade(
 
     Returns:
         Unclamped linear RGB, shape broadcast(points, normals)[:-1] + (3,). The opacity is
-        `material.alpha`. Differentiable with respect to every float leaf of the inputs.
+        `material.alpha`. Differentiable with respect to every float leaf of the inputs, in
+        forward and reverse mode (closed-form derivatives, see diffshade.shading.kernel).
     """
+    return _shade(points, normals, lights, material, model=model, global_ambient=global_ambient,
+                  local_viewer=local_viewer, two_sided=two_sided, eye=eye,
+                  front_facing=front_facing, back_material=back_material, kernel=True)
+
+
+def _shade(points, normals, lights, material, *, model, global_ambient, local_viewer, two_sided,
+           eye, front_facing, back_material, kernel):
+    """shade() after its defaults; `kernel=False` is the plain-autodiff reference (tests)."""
     check_choice(model, "model", MODELS)
     lights = _as_light_list(lights)
     if not isinstance(material, Material):
@@ -340,6 +339,60 @@ def shade(
     if eye.shape != (3,):
         raise ValueError(f"`eye` must have shape (3,), got shape {tuple(eye.shape)}")
 
+    facing = None
+    if two_sided and front_facing is not None:
+        out_shape = jnp.broadcast_shapes(points.shape, normals.shape)[:-1]
+        facing = jnp.broadcast_to(jnp.asarray(front_facing, bool), out_shape)
+    back = back_material if (two_sided and back_material is not None) else None
+    groups = _group_lights(lights)
+    if not kernel or any(jax.tree_util.tree_leaves(g)[0].shape[0] > _UNROLL_LIMIT
+                         for g in groups):
+        return _shade_scan(points, normals, groups, material, model=model, global_ambient=ga,
+                           local_viewer=local_viewer, two_sided=two_sided, eye=eye,
+                           facing=facing, back_material=back)
+    return _shade_unrolled(points, normals, groups, material, model=model, global_ambient=ga,
+                           local_viewer=local_viewer, two_sided=two_sided, eye=eye,
+                           facing=facing, back_material=back)
+
+
+_KINDS = {PointLight: "point", SpotLight: "spot", DirectionalLight: "directional"}
+_LIGHT_FIELDS = {
+    "point": ("ambient", "diffuse", "specular", "position", "attenuation"),
+    "spot": ("ambient", "diffuse", "specular", "position", "direction", "cutoff", "exponent",
+             "attenuation", "softness"),
+    "directional": ("ambient", "diffuse", "specular", "direction"),
+}
+_MATERIAL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess")
+
+
+def _shade_unrolled(points, normals, groups, material, *, model, global_ambient, local_viewer,
+                    two_sided, eye, facing, back_material):
+    """shade() through the kernel: every light unrolled, closed-form derivatives."""
+    kinds, lights = [], []
+    for group in groups:
+        kind = _KINDS[type(group)]
+        count = jax.tree_util.tree_leaves(group)[0].shape[0]
+        for i in range(count):
+            kinds.append(kind)
+            lights.append({f: getattr(group, f)[i] for f in _LIGHT_FIELDS[kind]})
+    mat = {f: getattr(material, f) for f in _MATERIAL_FIELDS}
+    back = None if back_material is None else {f: getattr(back_material, f)
+                                               for f in _MATERIAL_FIELDS}
+    cfg = Config(kinds=tuple(kinds), model=model, local_viewer=bool(local_viewer),
+                 two_sided=bool(two_sided), has_back=back is not None,
+                 has_facing=facing is not None,
+                 out_shape=tuple(jnp.broadcast_shapes(points.shape, normals.shape)[:-1]))
+    args = dict(lights=tuple(lights), mat=mat, back=back, ga=global_ambient, eye=eye,
+                points=points, normals=normals, facing=facing)
+    return shade_kernel(cfg, args)
+
+
+def _shade_scan(points, normals, groups, material, *, model, global_ambient, local_viewer,
+                two_sided, eye, facing, back_material):
+    """shade() for many lights of one type: lax.scan over each group, plain autodiff.
+
+    Also the reference implementation the kernel's derivatives are tested against."""
+    ga = global_ambient
     p = _split(points)
     n = _normalize(_split(normals))
     if local_viewer:
@@ -350,16 +403,16 @@ def shade(
     def side(n, mat):
         ka, em = _split(mat.ambient), _split(mat.emission)
         acc = tuple(em[c] + ka[c] * ga[c] for c in range(3))
-        for group in _group_lights(lights):
+        for group in groups:
             acc = _accumulate(group, p, n, v, model, mat, acc)
         return acc
 
     rgb_front = side(n, material)
     if two_sided:
-        facing = (_dot(n, v) >= 0) if front_facing is None else jnp.asarray(front_facing, bool)
+        front = (_dot(n, v) >= 0) if facing is None else facing
         flipped = tuple(-c for c in n)
         rgb_back = side(flipped, back_material if back_material is not None else material)
-        rgb_front = tuple(jnp.where(facing, f, b) for f, b in zip(rgb_front, rgb_back, strict=True))
+        rgb_front = tuple(jnp.where(front, f, b) for f, b in zip(rgb_front, rgb_back, strict=True))
     out_shape = jnp.broadcast_shapes(points.shape, normals.shape)[:-1]
     return _interleave(tuple(jnp.broadcast_to(c, out_shape) for c in rgb_front))
 
@@ -376,3 +429,12 @@ def _interleave(channels):
     if channels[0].size == 0:
         return stack(channels)
     return jax.lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), stack, stack, channels)
+
+
+def _shade_reference(points, normals, lights, material, *, model="blinn", global_ambient=0.2,
+                     local_viewer=False, two_sided=False, eye=(0.0, 0.0, 0.0), front_facing=None,
+                     back_material=None):
+    """shade() without the kernel: the equation as written above, differentiated by JAX."""
+    return _shade(points, normals, lights, material, model=model, global_ambient=global_ambient,
+                  local_viewer=local_viewer, two_sided=two_sided, eye=eye,
+                  front_facing=front_facing, back_material=back_material, kernel=False)
