@@ -197,8 +197,7 @@ def test_world_space_lights_match_fixed_function():
 
 VARYINGS_CASES = {
     # name: (lights, material, options)
-    "point+sun, blinn": ([POINT, SUN], _material(32.0), {}),
-    "spot+point, shininess 100": ([SPOT, POINT], _material(100.0, 0.03), {}),
+    "spot+point+sun, shininess 100": ([SPOT, POINT, SUN], _material(100.0, 0.03), {}),
     "local viewer, (v.r)^s": ([POINT, SUN, SPOT], _material(4.0, 0.03),
                               dict(model="phong", local_viewer=True,
                                    global_ambient=(0.1, 0.12, 0.15))),
@@ -220,7 +219,7 @@ def test_phong_varyings_matches_the_course_shader(case, normalize):
 def test_exact_phong_differs_from_the_course_shader():
     # What "phong_varyings" is for: exact per-pixel L and E ("phong") are off by more than the
     # conformance tolerance from GL running the course's shader, even with renormalization.
-    lights, material, _ = VARYINGS_CASES["spot+point, shininess 100"]
+    lights, material, _ = VARYINGS_CASES["spot+point+sun, shininess 100"]
     ours, gl_img, gl_cov = _render_both(glr.render_glsl, lights, material, shading="phong")
     v, n, f, mv, proj = _scene()
     course = glr.render_glsl(v, n, f, lights, material, mv, proj, W, H, shading="phong_varyings")

@@ -4,3 +4,6 @@ from .least_squares import FitResult as FitResult
 from .least_squares import fit as fit
 from .least_squares import free_leaf_domains as free_leaf_domains
 from .least_squares import solve as solve
+from .texels import TexelMaps as TexelMaps
+from .texels import fit_texels as fit_texels
+from .texels import woodham as woodham
