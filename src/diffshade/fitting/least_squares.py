@@ -1,35 +1,28 @@
 """Fitting light and material parameters to a target image with optimistix.
 
-`fit(render_fn, params0, target, free=...)` solves
+`fit(scene, target, free=...)` or `fit(render_fn, params0, target, free=...)` solves
 
-    min_theta  sum_pixels w * m * rho(render_fn(params(theta)) - target)
+    min_theta  sum_pixels w * m * rho(render(params(theta)) - target)
 
-for the leaves that `free` selects, by default with Levenberg-Marquardt (the problem is a nonlinear
-least-squares problem: a Gauss-Newton-type solver uses that structure, unlike the Adam loops of most
-differentiable renderers).
+for the leaves that `free` selects, by default with `BoundedLevenbergMarquardt`: the parameters
+stay in their own units and their domains (colours >= 0, shininess >= 0, cutoff in [0, 90], ...,
+see `diffshade.fitting.domains`) and the user's `bounds` are enforced by the solver, so a true
+value on a boundary (a zero colour channel, kl = kq = 0) is reached exactly. Any other optimistix
+least-squares solver or minimiser works too; it then sees the domains through smooth maps
+(softplus, exp, sigmoid), whose boundaries lie at infinity.
 
-Parameter domains are declared once on the parameter classes (`PointLight.domains`,
-`Material.domains`, ...) and mapped to unconstrained variables for the solver:
+The pure core is `solve(...)`: jit-, vmap- and grad-able (gradients with respect to the target
+through the implicit function theorem, bound-aware). Batching it is `jax.vmap` over what varies:
 
-| domain        | fields                                   | map from unconstrained z     |
-|---------------|------------------------------------------|------------------------------|
-| nonnegative   | colours, intensities, spot exponent      | softplus(z) (1)              |
-| positive      | shininess                                | exp(z)                       |
-| attenuation   | (kc, kl, kq)                             | softplus(z) per coefficient  |
-| unit_vector   | directions                               | z / |z|                      |
-| cutoff        | spot cutoff (degrees)                    | 90 sigmoid(z), in (0, 90)    |
-| unit_interval | alpha                                    | sigmoid(z)                   |
-| real          | positions                                | z                            |
+    one = lambda t: solve(render_fn, params0, t, free=free)            # targets (B, H, W, C)
+    fitted = jax.jit(jax.vmap(one))(targets)                          # params with leading B
 
-(1) sigmoid(z) for the colour coefficients when `bounded_colours=True`.
+`fit` adds progress output, the per-step loss history, multi-start (`starts=`), error bars
+(`covariance`, `stderr`, `identifiability`) and a readable report of how the solve ended.
 
 Identifiability: when both a light's intensity and a material's reflectance of the same term are
-free, only their product (ka*Ia, kd*Id, ks*Is per channel) is determined by the image; fix one
-of each pair (the solver still converges, to one point of the family).
-
-`solve(...)` is the pure, jit- and grad-able core (gradients of the solution with respect to the
-target use optimistix's implicit adjoint); `fit(...)` adds progress output, the per-step loss
-history, timing and a readable report of non-convergence.
+free, only their product (ka*Ia, kd*Id, ks*Is per channel) is determined by the image;
+`result.identifiability` says so in words.
 """
 
 from __future__ import annotations
@@ -47,27 +40,73 @@ import optimistix as optx
 from jaxtyping import Array, PyTree
 
 from .._validate import as_float_array, check_choice
+from ..raster.scene import Scene
+from . import implicit as _implicit
+from . import multistart as _ms
+from . import uncertainty as _unc
+from .bounded_lm import REASONS, BoundedLevenbergMarquardt
+from .checks import check_leaf
+from .domains import (
+    check_start,
+    domain_tree,
+    free_mask,
+    leaf_names,
+    resolve_bounds,
+    to_constrained,
+    to_unconstrained,
+)
+from .scene_problem import UserRender, scene_render_fn
 
-__all__ = ["FitResult", "fit", "solve", "free_leaf_domains"]
+__all__ = ["FitResult", "StartResults", "fit", "solve", "free_leaf_domains"]
 
-_COLOUR_FIELDS = ("ambient", "diffuse", "specular", "emission")
-_TINY = 1e-6
+
+class StartResults(eqx.Module):
+    """Per-start outcome of a multi-start fit (leading axis K = number of starts).
+
+    Attributes:
+        params: the fitted parameters of every start (pytree like params0, leading K on every
+            leaf).
+        starts: the starting parameters (same layout).
+        loss: (K,) final losses. steps: (K,) solver steps. converged: (K,) bool.
+        best: index of the start with the lowest finite loss (the one `FitResult` reports).
+        screened: number of candidates the cheap screen evaluated (0 without screen).
+    """
+
+    params: PyTree
+    starts: PyTree
+    loss: np.ndarray
+    steps: np.ndarray
+    converged: np.ndarray
+    best: int
+    screened: int
 
 
 class FitResult(eqx.Module):
     """What `fit` returns.
 
     Attributes:
-        params: the fitted parameters (same structure as `params0`, constrained values).
-        loss: final loss 0.5 * sum(residual^2) (residuals weighted and masked).
+        params: the fitted parameters (same structure as `params0`, or the fitted `Scene`).
+        loss: final loss 0.5 * sum(residual^2) (residuals weighted and masked); equal to
+            `history[-1]` and to the last progress line for the default solver.
         steps: number of solver steps taken.
         result: the optimistix `RESULTS` code (`optx.RESULTS.successful` on convergence).
         converged: True when `result` is successful and the loss is finite.
-        message: a sentence saying how the solve ended.
-        history: the loss evaluated at each step, shape (steps,); for trust-region solvers
-            (Levenberg-Marquardt) rejected trial points show up as bumps, and the running
-            minimum is the loss of the accepted iterate.
+        message: a sentence saying how the solve ended (for the default solver, which test
+            stopped it: e.g. "no decrease beyond float32 rounding").
+        history: (steps,) the loss of the iterate after each step (default solver); other
+            solvers report the loss of each trial point.
         seconds: wall time of the solve, compilation included.
+        covariance: (n, n) Gauss-Newton covariance sigma^2 (J^T J)^-1 of the free parameters at
+            the solution, in `jax.flatten_util.ravel_pytree` order of the free leaves (in the
+            order `free_leaf_domains` lists them), in the parameters' own units;
+            sigma^2 = 2 loss / (residuals - determined parameters). Rows and columns of
+            parameters in an undetermined direction are inf. None when `uncertainty=False`.
+        stderr: pytree like `params`: standard errors (sqrt of the covariance's diagonal) on the
+            free leaves, 0 on fixed leaves.
+        identifiability: an `Identifiability` (singular values of J, undetermined directions in
+            words), or None.
+        active_bounds: names of free parameter components that end on a bound.
+        starts: `StartResults` of a multi-start fit, else None.
     """
 
     params: PyTree
@@ -78,118 +117,62 @@ class FitResult(eqx.Module):
     message: str
     history: np.ndarray
     seconds: float
-
-
-# ----------------------------------------------------------------------------------------------
-# Domains
-
-
-def _domain_tree(params, bounded_colours):
-    """A pytree like `params` whose leaves are domain names, from the classes' `domains`."""
-
-    def lookup(path, _leaf):
-        parent = params
-        for key in path[:-1]:
-            parent = _child(parent, key)
-        last = path[-1] if path else None
-        name = getattr(last, "name", None)
-        domain = getattr(type(parent), "domains", {}).get(name, "real")
-        if bounded_colours and domain == "nonnegative" and name in _COLOUR_FIELDS:
-            domain = "unit_interval"
-        return domain
-
-    return jax.tree_util.tree_map_with_path(lookup, params)
-
-
-def _child(obj, key):
-    if isinstance(key, jax.tree_util.GetAttrKey):
-        return getattr(obj, key.name)
-    if isinstance(key, jax.tree_util.SequenceKey):
-        return obj[key.idx]
-    if isinstance(key, jax.tree_util.DictKey):
-        return obj[key.key]
-    return obj
-
-
-def _to_unconstrained(domain, x):
-    if domain in ("nonnegative", "attenuation"):
-        x = jnp.maximum(x, _TINY)
-        return x + jnp.log(-jnp.expm1(-x))  # inverse softplus
-    if domain == "positive":
-        return jnp.log(jnp.maximum(x, _TINY))
-    if domain == "unit_interval":
-        x = jnp.clip(x, _TINY, 1 - _TINY)
-        return jnp.log(x) - jnp.log1p(-x)
-    if domain == "cutoff":
-        x = jnp.clip(x / 90.0, _TINY, 1 - _TINY)
-        return jnp.log(x) - jnp.log1p(-x)
-    if domain == "unit_vector":
-        return x / jnp.linalg.norm(x, axis=-1, keepdims=True)
-    return x
-
-
-def _to_constrained(domain, z):
-    if domain in ("nonnegative", "attenuation"):
-        return jax.nn.softplus(z)
-    if domain == "positive":
-        return jnp.exp(z)
-    if domain == "unit_interval":
-        return jax.nn.sigmoid(z)
-    if domain == "cutoff":
-        return 90.0 * jax.nn.sigmoid(z)
-    if domain == "unit_vector":
-        sq = jnp.sum(z * z, axis=-1, keepdims=True)
-        return z / jnp.sqrt(jnp.where(sq > 0, sq, 1.0))
-    return z
-
-
-def free_leaf_domains(params, free, *, bounded_colours=False) -> list[tuple[str, str]]:
-    """(path, domain) of every leaf that `free` selects: what `fit` will vary, and how."""
-    mask = _free_mask(params, free)
-    domains = _domain_tree(params, bounded_colours)
-    out = []
-    for (path, d), m in zip(jax.tree_util.tree_flatten_with_path(domains)[0],
-                            jax.tree_util.tree_leaves(mask), strict=True):
-        if m:
-            out.append((jax.tree_util.keystr(path), d))
-    return out
-
-
-def _free_mask(params, free):
-    false_tree = jax.tree_util.tree_map(lambda _: False, params)
-    try:
-        return eqx.tree_at(free, false_tree,
-                           replace_fn=lambda node: jax.tree_util.tree_map(lambda _: True, node))
-    except Exception as err:
-        raise ValueError(
-            "`free` must be a function selecting leaves or sub-trees of `params0`, like the "
-            f"`where` of equinox.tree_at (e.g. lambda p: (p[1].diffuse, p[1].shininess)): {err}"
-        ) from err
+    covariance: np.ndarray | None = None
+    stderr: PyTree = None
+    identifiability: Any = None
+    active_bounds: tuple = ()
+    starts: StartResults | None = None
 
 
 # ----------------------------------------------------------------------------------------------
 # The problem
 
 
+def _freeze(a):
+    a = np.asarray(a, dtype=float)
+    return (a.shape, tuple(a.ravel().tolist()))
+
+
+def _thaw(f):
+    shape, values = f
+    return np.asarray(values, dtype=float).reshape(shape)
+
+
 class _Problem(eqx.Module):
-    """Splits params into free (unconstrained) and fixed parts and builds the residuals."""
+    """Splits params into free (solver variables) and fixed parts and builds the residuals."""
 
     render_fn: Callable = eqx.field(static=True)
     treedef: Any = eqx.field(static=True)
     free_mask: tuple = eqx.field(static=True)
+    kinds: tuple = eqx.field(static=True)
+    map_bounds: tuple = eqx.field(static=True)
+    names: tuple = eqx.field(static=True)
     domains: tuple = eqx.field(static=True)
     loss: str = eqx.field(static=True)
     huber_delta: float = eqx.field(static=True)
+    checked: bool = eqx.field(static=True)
 
     def params(self, y, fixed):
         leaves, yi, fi = [], iter(y), iter(fixed)
-        for is_free, domain in zip(self.free_mask, self.domains, strict=True):
-            leaves.append(_to_constrained(domain, next(yi)) if is_free else next(fi))
+        for i, is_free in enumerate(self.free_mask):
+            if not is_free:
+                leaves.append(next(fi))
+                continue
+            lo, hi = (None, None) if self.map_bounds[i] is None else (
+                _thaw(self.map_bounds[i][0]), _thaw(self.map_bounds[i][1]))
+            x = to_constrained(self.kinds[i], next(yi), lo, hi)
+            if self.checked:
+                x = check_leaf(x, self.names[i], self.domains[i])
+            leaves.append(x)
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
+    def render(self, y, args):
+        _, fixed, _, extra = args
+        return self.render_fn(self.params(y, fixed), extra)
+
     def residuals(self, y, args):
-        target, fixed, scale = args
-        r = (self.render_fn(self.params(y, fixed)) - target) * scale
+        target, _, scale, _ = args
+        r = (self.render(y, args) - target) * scale
         if self.loss == "huber":
             # sqrt(2 huber(r)) with the sign of r: r itself for |r| <= delta, smooth beyond.
             d = self.huber_delta
@@ -198,20 +181,36 @@ class _Problem(eqx.Module):
             r = jnp.where(big, jnp.sign(r) * jnp.sqrt(jnp.where(big, 2 * d * a - d * d, 1.0)), r)
         return r
 
+    def loss_value(self, y, args):
+        r = self.residuals(y, args)
+        return 0.5 * jnp.sum(r * r)
 
-def _setup(render_fn, params0, target, free, mask, weights, loss, huber_delta, bounded_colours):
-    check_choice(loss, "loss", ("l2", "huber"))
-    if not callable(render_fn):
-        raise TypeError(f"`render_fn` must be callable, got {type(render_fn).__name__}")
+
+def _is_bounded_solver(solver):
+    return isinstance(solver, BoundedLevenbergMarquardt)
+
+
+class _Setup(eqx.Module):
+    problem: _Problem
+    y0: list
+    args: tuple
+    options: dict
+    bounded: bool = eqx.field(static=True)
+    names: tuple = eqx.field(static=True)
+    lo: tuple = eqx.field(static=True)
+    hi: tuple = eqx.field(static=True)
+    params0: Any = None
+
+
+def _prepare_target(target, mask, weights, rendered_shape):
     target = as_float_array(target, "target")
     # numpy, not jnp: inside a caller's jit a jnp reduction of even a concrete target is traced.
     if not isinstance(target, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(target))):
         raise ValueError("`target` must be finite, got NaN or inf (mask such pixels with `mask`)")
-    rendered = jax.eval_shape(render_fn, params0)
-    if tuple(rendered.shape) != tuple(target.shape):
+    if tuple(rendered_shape) != tuple(target.shape):
         raise ValueError(
-            f"`target` has shape {tuple(target.shape)} but render_fn(params0) has shape "
-            f"{tuple(rendered.shape)}"
+            f"`target` has shape {tuple(target.shape)} but the render of params0 has shape "
+            f"{tuple(rendered_shape)}"
         )
     scale = jnp.ones_like(target)
     if weights is not None:
@@ -231,51 +230,141 @@ def _setup(render_fn, params0, target, free, mask, weights, loss, huber_delta, b
                              f"{target.shape}") from err
         scale = scale * m.astype(scale.dtype)
         target = jnp.where(m, target, 0.0)
+    return target, scale
 
+
+def _setup(render_fn, extra, params0, target, free, mask, weights, loss, huber_delta,
+           bounded_colours, bounds, solver, checked):
+    check_choice(loss, "loss", ("l2", "huber"))
+    if not callable(render_fn):
+        raise TypeError(f"`render_fn` must be callable, got {type(render_fn).__name__}")
+    if not (isinstance(solver, optx.AbstractLeastSquaresSolver)
+            or isinstance(solver, optx.AbstractMinimiser)):
+        raise TypeError(
+            "`solver` must be an optimistix least-squares solver or minimiser (e.g. "
+            "ds.fitting.BoundedLevenbergMarquardt, optx.LevenbergMarquardt, optx.BFGS, "
+            f"optx.OptaxMinimiser), got {type(solver).__name__}"
+        )
+    bounded = _is_bounded_solver(solver)
     leaves, treedef = jax.tree_util.tree_flatten(params0)
-    free_mask = tuple(bool(b) for b in jax.tree_util.tree_leaves(_free_mask(params0, free)))
-    if not any(free_mask):
+    is_free = tuple(bool(b) for b in jax.tree_util.tree_leaves(free_mask(params0, free)))
+    if not any(is_free):
         raise ValueError("`free` selects no parameter leaf")
-    domains = tuple(jax.tree_util.tree_leaves(_domain_tree(params0, bounded_colours)))
-    for leaf, is_free, d in zip(leaves, free_mask, domains, strict=True):
-        if is_free and d == "cutoff" and bool(jnp.any(jnp.asarray(leaf) == 180.0)):
-            raise ValueError("a free spot `cutoff` must start in (0, 90) degrees, got 180 "
-                             "(no cone), which has no neighbourhood to search")
-    problem = _Problem(render_fn, treedef, free_mask, domains, loss, float(huber_delta))
-    y0 = [_to_unconstrained(d, jnp.asarray(x)) for x, f, d in zip(leaves, free_mask, domains,
-                                                                    strict=True) if f]
-    fixed = [x for x, f in zip(leaves, free_mask, strict=True) if not f]
-    return problem, y0, (target, fixed, scale)
+    domains = tuple(jax.tree_util.tree_leaves(domain_tree(params0, bounded_colours)))
+    names = tuple(leaf_names(params0))
+    lo, hi = resolve_bounds(params0, leaves, is_free, domains, names, bounds)
+    check_start(leaves, is_free, domains, names, lo, hi)
+    user_boxed = [bool(bounds is not None and (np.any(a > b0) or np.any(b < b1)))
+                  for a, b, b0, b1 in zip(
+                      lo, hi,
+                      [np.broadcast_to(0.0 if d != "real" else -np.inf, np.shape(x))
+                       for x, d in zip(leaves, domains, strict=True)],
+                      [np.broadcast_to(np.inf, np.shape(x)) for x in leaves], strict=True)]
+    kinds, map_bounds = [], []
+    for i, (f, d) in enumerate(zip(is_free, domains, strict=True)):
+        if not f:
+            kinds.append(None)
+            map_bounds.append(None)
+        elif d == "unit_vector":
+            kinds.append("unit")
+            map_bounds.append(None)
+        elif bounded:
+            kinds.append("box")
+            map_bounds.append(None)
+        elif d == "positive" and not user_boxed[i]:
+            kinds.append("exp")
+            map_bounds.append(None)
+        elif np.all(~np.isfinite(lo[i])) and np.all(~np.isfinite(hi[i])):
+            kinds.append("identity")
+            map_bounds.append(None)
+        else:
+            kinds.append("map")
+            map_bounds.append((_freeze(lo[i]), _freeze(hi[i])))
+    problem = _Problem(render_fn, treedef, is_free, tuple(kinds), tuple(map_bounds), names,
+                       domains, loss, float(huber_delta), bool(checked))
+    y0 = []
+    for i, (x, f) in enumerate(zip(leaves, is_free, strict=True)):
+        if f:
+            x = jnp.asarray(x)
+            if not jnp.issubdtype(x.dtype, jnp.floating):
+                raise TypeError(f"free leaf `{names[i]}` must be a float array, got {x.dtype}")
+            mb = map_bounds[i]
+            y0.append(to_unconstrained(kinds[i], x, *(
+                (None, None) if mb is None else (_thaw(mb[0]), _thaw(mb[1])))))
+    fixed = [x for x, f in zip(leaves, is_free, strict=True) if not f]
+    rendered = jax.eval_shape(lambda p: render_fn(p, extra), params0)
+    target, scale = _prepare_target(target, mask, weights, rendered.shape)
+    args = (target, fixed, scale, extra)
+    options = {}
+    if bounded:
+        free_lo = [jnp.asarray(np.where(kinds[i] == "unit", -np.inf, lo[i]), y.dtype)
+                   for i, y in zip([j for j, f in enumerate(is_free) if f], y0, strict=True)]
+        free_hi = [jnp.asarray(np.where(kinds[i] == "unit", np.inf, hi[i]), y.dtype)
+                   for i, y in zip([j for j, f in enumerate(is_free) if f], y0, strict=True)]
+        # the y0 leaves are the values themselves: clip rounding of the float conversion
+        y0 = [jnp.clip(y, a, b) for y, a, b in zip(y0, free_lo, free_hi, strict=True)]
+        options = {"lower": free_lo, "upper": free_hi,
+                   "residual_scale": jnp.sqrt(jnp.sum((target * scale) ** 2))}
+    free_idx = [i for i, f in enumerate(is_free) if f]
+    return _Setup(problem, y0, args, options, bounded, names,
+                  tuple(_freeze(lo[i]) for i in free_idx), tuple(_freeze(hi[i]) for i in free_idx),
+                  params0)
 
 
 def _default_solver(rtol, atol):
-    return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    return BoundedLevenbergMarquardt(rtol=rtol, atol=atol)
 
 
-def _run(problem, solver, y0, args, max_steps):
-    if isinstance(solver, optx.AbstractLeastSquaresSolver) or isinstance(
-            solver, optx.AbstractMinimiser):
-        return optx.least_squares(problem.residuals, solver, y0, args, max_steps=max_steps,
-                                  throw=False)
-    raise TypeError(
-        "`solver` must be an optimistix least-squares solver or minimiser (e.g. "
-        f"optx.LevenbergMarquardt, optx.BFGS, optx.OptaxMinimiser), got {type(solver).__name__}"
-    )
+def _run(problem, solver, y0, args, options, max_steps):
+    bounded = _is_bounded_solver(solver)
+    if bounded:
+        options = dict(options, history_size=max_steps)
+    return optx.least_squares(problem.residuals, solver, y0, args, options=options or None,
+                              max_steps=max_steps, throw=False)
 
 
-def solve(render_fn: Callable[[PyTree], Array], params0: PyTree, target, *, free,
-          solver=None, mask=None, weights=None, loss: str = "l2", huber_delta: float = 0.1,
-          bounded_colours: bool = False, max_steps: int = 100, rtol: float = 1e-8,
-          atol: float = 1e-8, return_solution: bool = False):
+def _split_call(first, second, third, free):
+    if isinstance(first, Scene):
+        if third is not None:
+            raise TypeError("fit(scene, target, free=...) takes the scene as the starting point "
+                            "and no separate params0")
+        scene, target = first, second
+        render_fn, extra, once = scene_render_fn(scene, target, free)
+        return render_fn, extra, scene, target, once
+    if third is None:
+        raise TypeError("fit(render_fn, params0, target, free=...) needs a target (or call "
+                        "fit(scene, target, free=...))")
+    return UserRender(first), None, second, third, False
+
+
+def solve(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=None, *, free,
+          bounds=None, solver=None, mask=None, weights=None, loss: str = "l2",
+          huber_delta: float = 0.1, bounded_colours: bool = False, max_steps: int = 100,
+          rtol: float = 1e-8, atol: float = 1e-8, checked: bool = False,
+          return_solution: bool = False):
     """The fitted parameters only: pure, jit- and vmap-able, and differentiable with respect to
-    `target` (and the fixed parameters) through optimistix's implicit adjoint. See `fit` for the
-    arguments. With `return_solution=True` returns `(params, solution)`, the optimistix
-    `Solution` giving `result` and `stats["num_steps"]` (per start under vmap).
+    `target` (and the fixed parameters) through the implicit function theorem (bound-aware).
+
+    Call forms as `fit`: `solve(render_fn, params0, target, free=...)` or
+    `solve(scene, target, free=...)`. With `return_solution=True` returns `(params, solution)`,
+    the optimistix `Solution`: `result`, `stats["num_steps"]`, and for the default solver
+    `stats["loss"]`, `stats["history"]` (max_steps,), `stats["reason"]` (index into
+    `diffshade.fitting.bounded_lm.REASONS`); under vmap each has a leading batch axis.
+
+    Batching: `jax.vmap(lambda t: solve(render_fn, params0, t, free=free))(targets)` fits B
+    targets (B, H, W, C); `jax.vmap(lambda p: solve(render_fn, p, target, free=free))(starts)`
+    runs B starts (a pytree with leading B). Inside the vmapped while loop every lane runs until
+    the last one stops.
     """
-    problem, y0, args = _setup(render_fn, params0, target, free, mask, weights, loss,
-                               huber_delta, bounded_colours)
-    sol = _run(problem, solver or _default_solver(rtol, atol), y0, args, max_steps)
-    params = problem.params(sol.value, args[1])
+    core, extra, params0, target, _ = _split_call(render_fn, params0, target, free)
+    solver = solver or _default_solver(rtol, atol)
+    s = _setup(core, extra, params0, target, free, mask, weights, loss, huber_delta,
+               bounded_colours, bounds, solver, checked)
+    stop = jax.lax.stop_gradient
+    sol = _run(s.problem, solver, stop(s.y0), stop(s.args), stop(s.options), max_steps)
+    y = _implicit.attach(sol.value, s.args, s.problem.residuals, s.options.get("lower"),
+                         s.options.get("upper"))
+    params = s.problem.params(y, s.args[1])
     return (params, sol) if return_solution else params
 
 
@@ -307,76 +396,196 @@ def _with_progress(solver):
 
 
 _run_jit = eqx.filter_jit(_run)
+_run_batched = eqx.filter_jit(eqx.filter_vmap(_run, in_axes=(None, None, 0, None, None, None)))
 
 
-def fit(render_fn: Callable[[PyTree], Array], params0: PyTree, target, *, free,
-        solver=None, mask=None, weights=None, loss: str = "l2", huber_delta: float = 0.1,
-        bounded_colours: bool = False, max_steps: int = 100, rtol: float = 1e-8,
-        atol: float = 1e-8, progress: bool | Callable[[dict], None] = True) -> FitResult:
-    """Fit the parameters that `free` selects so that `render_fn(params)` matches `target`.
+def _message(sol, bounded, steps, max_steps, final, dtype):
+    ok = bool(sol.result == optx.RESULTS.successful) and bool(np.isfinite(final))
+    if ok:
+        why = ""
+        if bounded:
+            reason = REASONS[int(sol.stats["reason"])]
+            why = {"floor": f"no decrease beyond {jnp.dtype(dtype).name} rounding of the loss",
+                   "ftol": "relative decrease below rtol",
+                   "xtol": "step below atol + rtol |x|",
+                   "zero": "zero loss", "gradient": "zero projected gradient"}.get(reason, reason)
+            why = f" ({why})"
+        return ok, f"converged in {steps} steps{why}, loss {final:.3e}"
+    if not np.isfinite(final):
+        return ok, f"stopped after {steps} steps with a non-finite loss"
+    if steps >= max_steps:
+        return ok, f"did not converge: reached max_steps={max_steps}, loss {final:.3e}"
+    return ok, f"did not converge after {steps} steps ({sol.result}), loss {final:.3e}"
+
+
+def _active_bounds(setup, y):
+    out = []
+    free_names = [n for n, f in zip(setup.names, setup.problem.free_mask, strict=True) if f]
+    for name, yi, lo, hi in zip(free_names, y, setup.lo, setup.hi, strict=True):
+        v = np.asarray(yi, dtype=float).ravel()
+        a, b = _thaw(lo).ravel(), _thaw(hi).ravel()
+        for j in range(v.size):
+            suffix = f"[{j}]" if v.size > 1 else ""
+            if v[j] <= a[j]:
+                out.append(f"{name}{suffix} = {a[j]:g} (lower)")
+            elif v[j] >= b[j]:
+                out.append(f"{name}{suffix} = {b[j]:g} (upper)")
+    return tuple(out)
+
+
+def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=None, *, free,
+        bounds=None, solver=None, mask=None, weights=None, loss: str = "l2",
+        huber_delta: float = 0.1, bounded_colours: bool = False, max_steps: int = 100,
+        rtol: float = 1e-8, atol: float = 1e-8, progress: bool | Callable[[dict], None] = True,
+        starts: int | PyTree | None = None, key=None, screen: int | None = None,
+        spread: float = 1.0, checked: bool = True, uncertainty: bool = True) -> FitResult:
+    """Fit the parameters that `free` selects so that the render matches `target`.
+
+    Two call forms:
+
+    * `fit(scene, target, free=lambda s: (s.material.diffuse, s.lights[0].position))`: a
+      `diffshade.Scene`; `target` is RGB (H, W, 3) or RGBA (H, W, 4) (that many channels of
+      `render(scene)` are compared); `result.params` is the fitted Scene. When no free leaf
+      changes coverage the scene is rasterized once and only shading runs inside the solve.
+    * `fit(render_fn, params0, target, free=...)`: any traceable `render_fn(params) -> image`
+      for custom pipelines; `params0` any pytree of diffshade parameters.
 
     Args:
-        render_fn: params -> image (any shape, e.g. (H, W, 3) or (H, W, 4)); must be traceable by
-            JAX (it is compiled once).
-        params0: starting parameters, any pytree of diffshade lights/materials (e.g.
-            `([light], material)`); leaves not selected by `free` stay fixed.
-        target: the image to match, same shape as `render_fn(params0)`, finite.
-        free: function selecting the leaves (or sub-trees) to fit, like equinox.tree_at's `where`,
-            e.g. `lambda p: (p[1].diffuse, p[1].shininess)`.
+        free: function selecting the leaves (or sub-trees) to fit, like equinox.tree_at's `where`.
+        bounds: extra box bounds, a sequence of `(where, lower, upper)` triples (`where` as
+            `free`; lower/upper broadcast to the selected leaves, None for unbounded), e.g.
+            `[(lambda s: s.lights[0].position, (-3, -3, -1), (3, 3, 4))]`; intersected with the
+            leaves' domains. Unit directions take no bounds.
         solver: an optimistix least-squares solver or minimiser; default
-            `optx.LevenbergMarquardt(rtol, atol)`. Minimisers (BFGS, OptaxMinimiser for Adam)
-            minimise the same sum of squares.
+            `BoundedLevenbergMarquardt(rtol, atol)`. Other solvers see the domains and bounds
+            through smooth maps (see `diffshade.fitting.domains`).
         mask: optional boolean, broadcastable to the target (or to its leading axes): pixels
             outside the mask are ignored.
         weights: optional non-negative per-pixel (per-channel) weights of the squared residuals.
         loss: "l2" or "huber" (quadratic up to `huber_delta`, linear beyond; robust to outliers).
         bounded_colours: constrain colour coefficients to [0, 1] instead of [0, inf).
         max_steps: the solver's step limit; reaching it is reported, never raised.
-        rtol, atol: tolerances of the default solver.
-        progress: True prints one line per step (step, loss, step size); False is silent; a
-            callable receives a dict per step instead.
+        rtol, atol: tolerances of the default solver (see `BoundedLevenbergMarquardt`).
+        progress: True prints one line per step (step, loss of the iterate, step size); False is
+            silent; a callable receives a dict per step instead. Multi-start fits print one line
+            per start at the end instead.
+        starts: None (one start, params0); an int K: K starts, the first params0, the others
+            drawn around it within the domains and bounds (`key`, `spread`; see
+            `diffshade.fitting.multistart.draw_starts`); or a pytree like params0 with a leading
+            axis K on the free leaves. All starts are solved in one compiled, vmapped solve.
+        key: a `jax.random.key` for drawn starts (default key(0)).
+        screen: with an int `starts`, first draw `screen` candidates, evaluate their losses
+            (vmapped renders, cheap) and solve from the `starts` best.
+        spread: width of the drawn starts around params0 where a leaf has no finite box.
+        checked: check every free leaf at each residual evaluation (equinox.error_if: finite and
+            in its domain), raising with the leaf's name; the starting point is always checked.
+        uncertainty: compute `covariance`, `stderr` and `identifiability` at the solution (one
+            Jacobian).
 
     Returns:
         A `FitResult`. Non-convergence (step limit, non-finite loss) is reported in
         `result`/`converged`/`message` and as a `RuntimeWarning`, never as an exception.
     """
-    problem, y0, args = _setup(render_fn, params0, target, free, mask, weights, loss,
-                               huber_delta, bounded_colours)
+    core, extra, params0, target, _ = _split_call(render_fn, params0, target, free)
     solver = solver or _default_solver(rtol, atol)
-    rows = []
+    setup = _setup(core, extra, params0, target, free, mask, weights, loss, huber_delta,
+                   bounded_colours, bounds, solver, checked)
+    problem, args = setup.problem, setup.args
+    bounded = setup.bounded
+    dtype = jax.tree_util.tree_leaves(setup.y0)[0].dtype
+    start_results = None
 
-    def record(step, this, _accepted, size):
-        best = min([float(this)] + [r["loss"] for r in rows])
-        row = {"step": int(step), "loss": float(this), "best_loss": best, "step_size": float(size)}
-        rows.append(row)
-        if callable(progress):
-            progress(row)
-        elif progress:
-            print(f"  step {row['step']:4d}  loss {row['loss']:.6e}  "
-                  f"best {row['best_loss']:.6e}  step size {row['step_size']:.3e}", flush=True)
+    if starts is None:
+        rows = []
 
-    t = time.perf_counter()
-    _RECORDERS.append(record)
-    try:
-        sol = _run_jit(problem, _with_progress(solver), y0, args, max_steps)
-        jax.block_until_ready(sol.value)
-    finally:
-        _RECORDERS.pop()
-    seconds = time.perf_counter() - t
-    params = problem.params(sol.value, args[1])
-    final = 0.5 * float(jnp.sum(problem.residuals(sol.value, args) ** 2))
-    steps = int(sol.stats["num_steps"])
-    ok = bool(sol.result == optx.RESULTS.successful) and bool(np.isfinite(final))
-    if ok:
-        message = f"converged in {steps} steps, loss {final:.3e}"
-    elif not np.isfinite(final):
-        message = f"stopped after {steps} steps with a non-finite loss"
-    elif steps >= max_steps:
-        message = f"did not converge: reached max_steps={max_steps}, loss {final:.3e}"
+        def record(step, this, _accepted, size):
+            best = min([float(this)] + [r["loss"] for r in rows])
+            row = {"step": int(step), "loss": float(this), "best_loss": best,
+                   "step_size": float(size)}
+            rows.append(row)
+            if callable(progress):
+                progress(row)
+            elif progress:
+                print(f"  step {row['step']:4d}  loss {row['loss']:.6e}  "
+                      f"best {row['best_loss']:.6e}  step size {row['step_size']:.3e}",
+                      flush=True)
+
+        t = time.perf_counter()
+        _RECORDERS.append(record)
+        try:
+            run_solver = _with_progress(solver) if progress else solver
+            sol = _run_jit(problem, run_solver, setup.y0, args, setup.options, max_steps)
+            jax.block_until_ready(sol.value)
+        finally:
+            _RECORDERS.pop()
+        seconds = time.perf_counter() - t
+        y = sol.value
+        steps = int(sol.stats["num_steps"])
+        if bounded:
+            final = float(sol.stats["loss"])
+            history = np.asarray(sol.stats["history"], dtype=float)[:steps]
+        else:
+            final = float(problem.loss_value(y, args))
+            history = np.array([r["loss"] for r in rows], dtype=float)
     else:
-        message = f"did not converge after {steps} steps ({sol.result}), loss {final:.3e}"
+        t = time.perf_counter()
+        y_starts, screened = _ms.make_starts(setup, starts, key, screen, spread, dtype)
+        sol = _run_batched(problem, solver, y_starts, args, setup.options, max_steps)
+        jax.block_until_ready(sol.value)
+        seconds = time.perf_counter() - t
+        if bounded:
+            losses = np.asarray(sol.stats["loss"], dtype=float)
+        else:
+            losses = np.asarray(jax.vmap(problem.loss_value, in_axes=(0, None))(sol.value, args),
+                                dtype=float)
+        steps_all = np.asarray(sol.stats["num_steps"])
+        ok_all = np.asarray(sol.result == optx.RESULTS.successful) & np.isfinite(losses)
+        best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan))) if np.any(
+            np.isfinite(losses)) else 0
+        pick = lambda tree, i=best: jax.tree_util.tree_map(lambda a: a[i], tree)  # noqa: E731
+        batched_params = jax.vmap(problem.params, in_axes=(0, None))(sol.value, args[1])
+        start_params = jax.vmap(problem.params, in_axes=(0, None))(y_starts, args[1])
+        start_results = StartResults(params=batched_params, starts=start_params,
+                                     loss=losses, steps=steps_all, converged=ok_all, best=best,
+                                     screened=screened)
+        sol = pick(sol)
+        y = sol.value
+        steps = int(sol.stats["num_steps"])
+        final = float(losses[best])
+        history = (np.asarray(sol.stats["history"], dtype=float)[:steps] if bounded
+                   else np.array([final]))
+        if progress:
+            for k in range(losses.shape[0]):
+                mark = "  <- best" if k == best else ""
+                print(f"  start {k:3d}  steps {int(steps_all[k]):4d}  loss {losses[k]:.6e}  "
+                      f"{'converged' if ok_all[k] else 'not converged'}{mark}", flush=True)
+
+    params = problem.params(y, args[1])
+    ok, message = _message(sol, bounded, steps, max_steps, final, dtype)
+    if start_results is not None:
+        message = (f"best of {len(start_results.loss)} starts ({int(start_results.converged.sum())}"
+                   f" converged): start {start_results.best} {message}")
     if not ok:
         warnings.warn(f"fit: {message}", RuntimeWarning, stacklevel=2)
-    history = np.array([r["loss"] for r in rows], dtype=float)
+    cov = stderr = ident = None
+    if uncertainty and np.isfinite(final):
+        cov, stderr, ident = _unc.uncertainty(setup, y, final)
     return FitResult(params=params, loss=final, steps=steps, result=sol.result, converged=ok,
-                     message=message, history=history, seconds=seconds)
+                     message=message, history=history, seconds=seconds, covariance=cov,
+                     stderr=stderr, identifiability=ident,
+                     active_bounds=_active_bounds(setup, y) if bounded else (),
+                     starts=start_results)
+
+
+def free_leaf_domains(params, free, *, bounded_colours=False) -> list[tuple[str, str]]:
+    """(path, domain) of every leaf that `free` selects: what `fit` will vary, and how (the
+    order of `FitResult.covariance`)."""
+    mask = free_mask(params, free)
+    domains = domain_tree(params, bounded_colours)
+    out = []
+    for (path, d), m in zip(jax.tree_util.tree_flatten_with_path(domains)[0],
+                            jax.tree_util.tree_leaves(mask), strict=True):
+        if m:
+            out.append((jax.tree_util.keystr(path), d))
+    return out
+
