@@ -281,12 +281,16 @@ def _check_levels(level, levels, field, what="--level"):
     for lv in level:
         if not math.isfinite(lv):
             _fail(f"{what} {lv!r} is not a finite number")
-    lo, hi = float(np.nanmin(field)), float(np.nanmax(field))
+    finite = np.asarray(field)[np.isfinite(field)]
+    if finite.size == 0:
+        _fail("the field has no finite values")
+    lo, hi = float(finite.min()), float(finite.max())
     if levels is not None:
-        if not (math.isfinite(lo) and math.isfinite(hi)) or lo == hi:
-            _fail(f"--levels {levels}: the field has no range to divide ({lo} to {hi})")
-        return list(level) + list(np.linspace(lo, hi, levels + 2)[1:-1])
-    return list(level)
+        if lo == hi:
+            _fail(f"--levels {levels}: the field is constant ({lo:g}), no range to divide")
+        return [float(x) for x in level] + [float(x) for x in
+                                            np.linspace(lo, hi, levels + 2)[1:-1]]
+    return [float(x) for x in level]
 
 
 @cli.command(context_settings=_CONTEXT)
@@ -323,7 +327,8 @@ def contour(field, level, levels, key, output, overlay):
     from .plot import contour_overlay
 
     if not lvls:
-        lvls = [0.5 * (float(np.nanmin(f)) + float(np.nanmax(f)))]
+        finite = f[np.isfinite(f)]
+        lvls = [0.5 * (float(finite.min()) + float(finite.max()))]
     t = time.perf_counter()
     try:
         lines = [ds.find_contours(f, lv) for lv in lvls]

@@ -130,9 +130,7 @@ def load_field(path: str | os.PathLike, *, key: str | None = None) -> np.ndarray
                 else:
                     a = z[names[0]]
         else:
-            import imageio.v3 as iio
-
-            a = np.asarray(iio.imread(path))
+            a = _read_image(path)
             scale = 255.0 if a.dtype == np.uint8 else (65535.0 if a.dtype == np.uint16 else 1.0)
             a = a.astype(np.float64) / scale
             if a.ndim == 3:
@@ -179,6 +177,15 @@ def save_png(path: str | os.PathLike, image: ArrayLike) -> str:
 
 def load_png(path: str | os.PathLike) -> np.ndarray:
     """Read a PNG as float64 in [0, 1], shape (H, W[, C])."""
+    return np.asarray(_read_image(path), dtype=np.float64) / 255.0
+
+
+def _read_image(path: str | os.PathLike) -> np.ndarray:
+    """Decode an image file from its bytes (a file that fails to decode leaves no open handle)."""
     import imageio.v3 as iio
 
-    return np.asarray(iio.imread(os.fspath(path)), dtype=np.float64) / 255.0
+    path = os.fspath(path)
+    with open(path, "rb") as fh:
+        data = fh.read()
+    ext = os.path.splitext(path)[1].lower() or None
+    return np.asarray(iio.imread(data, extension=ext))
