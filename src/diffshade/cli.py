@@ -101,24 +101,15 @@ def _load_field(path: str, what: str, key: str | None):
 
 
 def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100):
-    """Fit the leaves `free(scene)` selects so that `render(scene)[..., :3]` matches `target`
-    (H, W, 3); returns the `FitResult` (`.params` is the fitted Scene).
-
-    Coverage (which triangle covers which pixel) is rasterized once from the start scene, as
-    `render` holds it fixed for gradients anyway.
-    """
+    """`diffshade.fit(scene, target, free=...)` on the RGB channels: fit the leaves `free(scene)`
+    selects so that `render(scene)[..., :3]` matches `target` (H, W, 3); returns the
+    `FitResult` (`.params` is the fitted Scene, `.stderr` its standard errors)."""
     import jax.numpy as jnp
 
     import diffshade as ds
 
-    target = jnp.asarray(target)
-    if isinstance(scene.geometry, ds.Mesh):
-        frags = ds.rasterize_scene(scene)
-        render_fn = lambda s: ds.render(s, fragments=frags)[..., :3]
-    else:
-        render_fn = lambda s: ds.render(s)[..., :3]
-    return ds.fit(render_fn, scene, target.astype(scene.material.diffuse.dtype), free=free,
-                  progress=progress, max_steps=max_steps)
+    target = jnp.asarray(target, scene.material.diffuse.dtype)[..., :3]
+    return ds.fit(scene, target, free=free, progress=progress, max_steps=max_steps)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -271,7 +262,12 @@ def fit(target, scene, free_paths, output, max_steps):
     import numpy as np
 
     for path, sel in zip(free_paths, selectors, strict=True):
-        _echo(f"  {path} = {np.array2string(np.asarray(sel(fitted)), precision=6)}")
+        value = np.array2string(np.asarray(sel(fitted)), precision=6)
+        err = ""
+        if result.stderr is not None:
+            err = "  ± " + np.array2string(np.asarray(sel(result.stderr)),
+                                           formatter={"float_kind": lambda x: f"{x:.2g}"})
+        _echo(f"  {path} = {value}{err}")
     _echo(f"{result.message}; wrote {out}, {cmp_path}, {loss_path}")
 
 
