@@ -105,8 +105,10 @@ def _window(vertices, mvp, width, height):
     return xs, ys, zw, w, xw, yw
 
 
-def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
-    """Per-triangle data: edges, depths, boxes and chunk counts (all (m, ...))."""
+def _setup(vertices, faces, mvp, width, height, cull_backfaces):
+    """Per-triangle data (all (m, ...)): pixel boxes and whether the triangle is drawn, the
+    canonical edge functions and depth plane (coverage, from the snapped positions) and the
+    interpolation planes (barycentrics and depth, from the unsnapped positions)."""
     xs, ys, zw, w, xr, yr = _window(vertices, mvp, width, height)
     x, y, z, ww = xs[faces], ys[faces], zw[faces], w[faces]          # (m, 3)
     xr, yr = xr[faces], yr[faces]
@@ -120,21 +122,16 @@ def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
     keep = keep & ~jnp.all(z < 0, axis=1) & ~jnp.all(z > 1, axis=1)
 
     # Pixel boxes: pixel i's centre is i + 0.5.
-    x_lo = jnp.ceil(jnp.min(x, 1) - 0.5)
-    x_hi = jnp.floor(jnp.max(x, 1) - 0.5)
-    y_lo = jnp.ceil(jnp.min(y, 1) - 0.5)
-    y_hi = jnp.floor(jnp.max(y, 1) - 0.5)
-    keep = keep & (x_lo <= x_hi) & (y_lo <= y_hi) & (x_hi >= 0) & (y_hi >= 0)
-    keep = keep & (x_lo <= width - 1) & (y_lo <= height - 1)
-    x_lo = jnp.clip(x_lo, 0, width - 1).astype(jnp.int32)
-    x_hi = jnp.clip(x_hi, 0, width - 1).astype(jnp.int32)
-    y_lo = jnp.clip(y_lo, 0, height - 1).astype(jnp.int32)
-    y_hi = jnp.clip(y_hi, 0, height - 1).astype(jnp.int32)
-    nx = (x_hi - x_lo) // chunk + 1
-    ny = (y_hi - y_lo) // chunk + 1
-    count = jnp.where(keep, nx * ny, 0).astype(jnp.int32)
+    lo = jnp.ceil(jnp.stack([jnp.min(x, 1), jnp.min(y, 1)], 1) - 0.5)
+    hi = jnp.floor(jnp.stack([jnp.max(x, 1), jnp.max(y, 1)], 1) - 0.5)
+    size = jnp.asarray([width, height], x.dtype)
+    keep = keep & jnp.all((lo <= hi) & (hi >= 0) & (lo <= size - 1), axis=1)
+    box = jnp.concatenate([jnp.clip(lo, 0, size - 1), jnp.clip(hi, 0, size - 1)], 1)
+    box = jnp.where(keep[:, None], box, 0).astype(jnp.int32)          # (m, 4) x0 y0 x1 y1
 
     # Edge k is opposite vertex k: from vertex k+1 to vertex k+2 (counter-clockwise when front).
+    # Its function is evaluated from the end points in (x, y) order, so that the two triangles
+    # that share an edge compute bit-identical values of opposite sign.
     cols = {"lo_x": [], "lo_y": [], "d_x": [], "d_y": [], "sgn": [], "tl": []}
     for k in range(3):
         ax, ay = x[:, (k + 1) % 3], y[:, (k + 1) % 3]
@@ -150,23 +147,48 @@ def _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk):
         cols["d_y"].append(hy - ly)
         cols["sgn"].append(jnp.where(a_first, 1.0, -1.0).astype(x.dtype) * orient)
         cols["tl"].append(((ey < 0) | ((ey == 0) & (ex < 0))).astype(x.dtype))
-    inv_area = 1.0 / jnp.where(area2 != 0, jnp.abs(area2), 1.0)
-    # One packed table per stage: a single row gather is much cheaper than many column gathers.
-    edge = jnp.stack(sum(cols.values(), []) + [z[:, 0], z[:, 1], z[:, 2], inv_area], axis=1)
-    boxes = jnp.stack([x_lo, y_lo, x_hi, y_hi, nx], axis=1)
-    # Interpolation uses the unsnapped positions: exact barycentrics of the true geometry.
+    # Depth plane of the snapped triangle (the depth test): z = z0 + gx (x - x0) + gy (y - y0).
+    inv_a = 1.0 / jnp.where(area2 != 0, area2, 1.0)
+    dz1, dz2 = z[:, 1] - z[:, 0], z[:, 2] - z[:, 0]
+    gx = (dz1 * (y[:, 2] - y[:, 0]) - dz2 * (y[:, 1] - y[:, 0])) * inv_a
+    gy = (dz2 * (x[:, 1] - x[:, 0]) - dz1 * (x[:, 2] - x[:, 0])) * inv_a
+    # Tables are tuples of columns: XLA's CPU gather of one element per index is ~10x faster
+    # per element than a gather of short rows.
+    edge = tuple(sum(cols.values(), [])) + (x[:, 0], y[:, 0], z[:, 0], gx, gy)
+
+    # Interpolation uses the unsnapped positions: exact barycentrics of the true geometry. With
+    # (u, v) = pixel centre - vertex 0, the screen-space weights are l_k = a_k u + b_k v + c_k
+    # (c_1 = c_2 = 0); the perspective-correct ones are l_k / w_k, normalized.
     inv_w = jnp.where(ww > 0, 1.0 / jnp.where(ww > 0, ww, 1.0), 0.0)
-    resolve = jnp.stack([xr[:, 0], xr[:, 1], xr[:, 2], yr[:, 0], yr[:, 1], yr[:, 2], inv_w[:, 0],
-                         inv_w[:, 1], inv_w[:, 2], front.astype(x.dtype), z[:, 0], z[:, 1],
-                         z[:, 2]], axis=1)
-    return dict(count=count, edge=edge, boxes=boxes, resolve=resolve)
+    a, b = [], []
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        a.append(-(yr[:, j] - yr[:, i]))
+        b.append(xr[:, j] - xr[:, i])
+    c0 = (xr[:, 2] - xr[:, 1]) * (yr[:, 0] - yr[:, 1]) - (yr[:, 2] - yr[:, 1]) * (xr[:, 0] - xr[:, 1])
+    inv_c = 1.0 / jnp.where(c0 != 0, c0, 1.0)                        # sum of the l_k
+    za = sum(a[k] * zw_k for k, zw_k in enumerate(z.T)) * inv_c
+    zb = sum(b[k] * zw_k for k, zw_k in enumerate(z.T)) * inv_c
+    resolve = tuple([xr[:, 0], yr[:, 0]] + [a[k] * inv_w[:, k] for k in range(3)]
+                    + [b[k] * inv_w[:, k] for k in range(3)]
+                    + [c0 * inv_w[:, 0], z[:, 0], za, zb, front.astype(x.dtype)])
+    return dict(keep=keep, box=box, edge=edge, resolve=resolve)
+
+
+def _tile_counts(box, tile):
+    """Tiles of side `tile` (aligned to the window grid) that each pixel box touches, and the
+    per-triangle (first tile x, first tile y, tiles in x), all (m,) int32."""
+    t = box // tile
+    nx, ny = t[:, 2] - t[:, 0] + 1, t[:, 3] - t[:, 1] + 1
+    return nx * ny, t[:, 0], t[:, 1], nx
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunks"))
 def _count(vertices, faces, mvp, *, width, height, cull_backfaces, chunks=_CHUNKS):
-    """Chunk slots needed for each chunk size in `chunks`."""
-    return jnp.stack([jnp.sum(_setup(vertices, faces, mvp, width, height, cull_backfaces,
-                                     c)["count"]) for c in chunks])
+    """Tile slots needed for each tile size in `chunks`."""
+    s = _setup(vertices, faces, mvp, width, height, cull_backfaces)
+    return jnp.stack([jnp.sum(jnp.where(s["keep"], _tile_counts(s["box"], c)[0], 0))
+                      for c in chunks])
 
 
 def _materialize(tree, always_true):
@@ -177,89 +199,95 @@ def _materialize(tree, always_true):
                         lambda t: jax.tree.map(jnp.zeros_like, t), tree)
 
 
-def _take(table, idx):
-    return jnp.take(table, idx, axis=0, mode="clip")
+def _take(columns, idx):
+    """Rows `idx` of a table given as a tuple of (m,) columns (clipped indices)."""
+    return tuple(jnp.take(c, idx, mode="clip") for c in columns)
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunk",
                                              "capacity"))
 def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capacity):
-    s = _setup(vertices, faces, mvp, width, height, cull_backfaces, chunk)
-    count = s["count"]
+    s = _setup(vertices, faces, mvp, width, height, cull_backfaces)
+    S = chunk
+    ntx, nty = -(-width // S), -(-height // S)
+    n_tiles = ntx * nty
+    count, tx0, ty0, tnx = _tile_counts(s["box"], S)
+    count = jnp.where(s["keep"], count, 0)
     incl = jnp.cumsum(count)
     total = incl[-1]
-    excl = incl - count
     # Per-triangle tables are computed once: otherwise XLA fuses their construction into every
-    # gather and rebuilds a triangle's row for each fragment and each pixel.
-    s = _materialize({k: s[k] for k in ("edge", "boxes", "resolve")}, total >= 0)
+    # gather and rebuilds a triangle's row for each slot and each pixel.
+    tabs = _materialize(dict(edge=s["edge"], resolve=s["resolve"],
+                             ints=(incl - count, tx0, ty0, tnx)), total >= 0)
 
-    # Which triangle and which of its chunks each slot holds.
+    # Slots: one per (triangle, tile its box touches), in triangle order. A slot's triangle is
+    # the number of triangles whose slots all lie before it (sort-free: marks and a prefix sum).
     slot = jnp.arange(capacity, dtype=jnp.int32)
-    tri = jnp.searchsorted(incl, slot, side="right", method="scan_unrolled").astype(jnp.int32)
-    tri = jnp.minimum(tri, faces.shape[0] - 1)
+    marks = jnp.zeros((capacity,), jnp.int32).at[incl].add(1, mode="drop")
+    tri = jnp.minimum(jnp.cumsum(marks), faces.shape[0] - 1)
     live = slot < total
-    box = _take(s["boxes"], tri)
-    local = slot - _take(excl, tri)
-    nx = box[:, 4]
-    ox = box[:, 0] + (local % nx) * chunk
-    oy = box[:, 1] + (local // nx) * chunk
+    ti = _take(tabs["ints"], tri)
+    local = slot - ti[0]
+    tx = ti[1] + local % ti[3]
+    ty = ti[2] + local // ti[3]
+    tile = jnp.where(live, ty * ntx + tx, n_tiles)                    # n_tiles: dropped
 
-    off = jnp.arange(chunk, dtype=jnp.int32)
-    px, py = jnp.broadcast_arrays(ox[:, None, None] + off[None, None, :],   # (C, S, S)
-                                  oy[:, None, None] + off[None, :, None])
-    col = lambda a, j: a[:, j][:, None, None]
-    inside = live[:, None, None] & (px <= col(box, 2)) & (py <= col(box, 3))
+    # Fragments of a slot: the S x S pixels of its tile, row-major with window y up. Every
+    # function of the pixel is affine, evaluated from the tile's corner pixel centre (ox, oy).
     dt = vertices.dtype
-    cx = px.astype(dt) + 0.5
-    cy = py.astype(dt) + 0.5
-    e = _take(s["edge"], tri)                                          # (C, 22)
-    ev = []
+    ix = jnp.tile(jnp.arange(S, dtype=dt), S)[None, :]                # (1, S*S)
+    iy = jnp.repeat(jnp.arange(S, dtype=dt), S)[None, :]
+    ox = (tx * S).astype(dt) + 0.5
+    oy = (ty * S).astype(dt) + 0.5
+    e = _take(tabs["edge"], tri)                                       # 23 x (C,)
+    inside = None
     for k in range(3):
-        f = col(e, 6 + k) * (cy - col(e, 3 + k)) - col(e, 9 + k) * (cx - col(e, k))
-        ek = col(e, 12 + k) * f                                        # canonical edge function
-        ev.append(ek)
-        inside = inside & ((ek > 0) | ((ek == 0) & (col(e, 15 + k) > 0)))
-    z = (ev[0] * col(e, 18) + ev[1] * col(e, 19) + ev[2] * col(e, 20)) * col(e, 21)
+        sg = e[12 + k]
+        d_x, d_y = e[6 + k] * sg, e[9 + k] * sg
+        f0 = (e[6 + k] * (oy - e[3 + k]) - e[9 + k] * (ox - e[k])) * sg
+        f = (f0[:, None] + d_x[:, None] * iy) - d_y[:, None] * ix     # canonical edge function
+        ok = jnp.where(e[15 + k][:, None] > 0, f >= 0, f > 0)          # top-left rule
+        inside = ok if inside is None else inside & ok
+    gx, gy = e[21], e[22]
+    z0 = e[20] + gx * (ox - e[18]) + gy * (oy - e[19])
+    z = (z0[:, None] + gx[:, None] * ix) + gy[:, None] * iy
     inside = inside & (z >= 0) & (z <= 1)
-    npix = width * height
-    # Only the depths carry the coverage test (inf = not covered): a scatter-min of inf changes
-    # nothing, so the pixel index needs no test and is cheap to recompute wherever XLA fuses it.
-    pix = jnp.clip((height - 1 - py) * width + px, 0, npix - 1).ravel()
-    z = jnp.where(inside, z, jnp.inf).ravel()
-    # Materialize the depths once: the same stored values feed both passes (so "equal to the
-    # minimum" is exact), and XLA does not recompute the coverage test for each consumer.
-    z = _materialize(z, total >= 0)
-    zbuf = jnp.full((npix,), jnp.inf, dt).at[pix].min(z, mode="drop")
-    zpix = jnp.take(zbuf, pix, mode="clip")
-    frag_tri = jnp.broadcast_to(tri[:, None], (capacity, chunk * chunk)).ravel()
-    cand = jnp.where((z == zpix) & (z < jnp.inf), frag_tri, _NO_TRI)
-    ids = jnp.full((npix,), _NO_TRI, jnp.int32).at[pix].min(cand, mode="drop")
-    hit = ids != _NO_TRI
-    r = _take(s["resolve"], jnp.where(hit, ids, 0))                    # (npix, 11)
+    # Only the depths carry the coverage test (inf = not covered). Materialize them once: the
+    # same stored values feed both passes (so "equal to the minimum" is exact).
+    z = _materialize(jnp.where(inside, z, jnp.inf), total >= 0)
 
-    # Per-pixel barycentrics of the winner (perspective-correct, from 1/w).
+    # Depth test: per tile, the smallest depth, then the smallest triangle index at that depth.
+    # Each slot updates one contiguous row of S * S pixels (a cheap windowed scatter).
+    zbuf = jnp.full((n_tiles, S * S), jnp.inf, dt).at[tile].min(z, mode="drop")
+    zt = jnp.take(zbuf, tile, axis=0, mode="clip")
+    cand = jnp.where((z == zt) & (z < jnp.inf), tri[:, None], _NO_TRI)
+    ids = jnp.full((n_tiles, S * S), _NO_TRI, jnp.int32).at[tile].min(cand, mode="drop")
+    # Tiles -> image: window rows y up, then row 0 on top.
+    ids = ids.reshape(nty, ntx, S, S).transpose(0, 2, 1, 3).reshape(nty * S, ntx * S)
+    ids = ids[:height, :width][::-1].reshape(-1)
+    # Materialized once: otherwise XLA fuses the transpose into every consumer.
+    tid = _materialize(jnp.where(ids != _NO_TRI, ids, -1), total >= 0)
+    hit = tid >= 0
+    r = _take(tabs["resolve"], jnp.maximum(tid, 0))                    # 13 x (npix,)
+
+    # Per-pixel barycentrics of the winner (perspective-correct, from 1/w), and its depth.
+    npix = width * height
     p = jnp.arange(npix, dtype=jnp.int32)
-    qx = (p % width).astype(dt) + 0.5
-    qy = (height - 1 - p // width).astype(dt) + 0.5
-    lam = []
-    for k in range(3):
-        a, b = (k + 1) % 3, (k + 2) % 3
-        # the orientation's sign cancels in the normalizations below
-        lam.append((r[:, b] - r[:, a]) * (qy - r[:, 3 + a])
-                   - (r[:, 3 + b] - r[:, 3 + a]) * (qx - r[:, a]))
-    q = [lam[k] * r[:, 6 + k] for k in range(3)]                # r[:, 6:9] holds 1 / w
-    lsum, qsum = lam[0] + lam[1] + lam[2], q[0] + q[1] + q[2]
-    ok = hit & (lsum != 0) & (qsum != 0)
+    u = (p % width).astype(dt) + 0.5 - r[0]
+    v = (height - 1 - p // width).astype(dt) + 0.5 - r[1]
+    q = (r[2] * u + r[5] * v + r[8], r[3] * u + r[6] * v, r[4] * u + r[7] * v)
+    depth = jnp.where(hit, jnp.clip(r[9] + r[10] * u + r[11] * v, 0.0, 1.0), 1.0)
+    q, depth = _materialize((q, depth), total >= 0)
+    qsum = q[0] + q[1] + q[2]
+    ok = hit & (qsum != 0)
     inv_q = jnp.where(ok, 1.0 / jnp.where(ok, qsum, 1.0), 0.0)
-    inv_l = jnp.where(ok, 1.0 / jnp.where(ok, lsum, 1.0), 0.0)
-    depth = (lam[0] * r[:, 10] + lam[1] * r[:, 11] + lam[2] * r[:, 12]) * inv_l
-    b0, b1, b2, depth = _materialize((q[0] * inv_q, q[1] * inv_q, q[2] * inv_q, depth), total >= 0)
-    bary = jnp.stack([b0, b1, b2], -1)
+    # (3, npix) then transposed: much cheaper on the CPU than stacking along a last axis of 3.
+    bary = (jnp.stack(q, 0) * inv_q).T
     return Fragments(
-        triangle_id=jnp.where(hit, ids, -1).reshape(height, width),
+        triangle_id=tid.reshape(height, width),
         barycentric=bary.reshape(height, width, 3),
-        depth=jnp.where(hit, jnp.clip(depth, 0.0, 1.0), 1.0).reshape(height, width),
-        front_facing=(hit & (r[:, 9] > 0)).reshape(height, width),
+        depth=depth.reshape(height, width),
+        front_facing=(hit & (r[12] > 0)).reshape(height, width),
         n_chunks=total.astype(jnp.int32),
     )
 
