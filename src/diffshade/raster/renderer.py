@@ -219,7 +219,7 @@ def _phong_varyings(pe, n_eye, corner, bary, front, lights, material, back_mater
     for cls, f in singles:
         if cls is not DirectionalLight:
             columns.append(jnp.stack(_unit(_cols(f["position"] - pe))[0], -1))
-    table = jnp.concatenate(columns, 1)
+    table = _materialize(jnp.concatenate(columns, 1), keep)
     att = sum(bary[:, k:k + 1] * _take(table, corner[:, k]) for k in range(3))
     att = _materialize(att, keep)
     vec = [_cols(att[:, 3 * i:3 * i + 3]) for i in range(att.shape[1] // 3)]
@@ -238,8 +238,10 @@ def _phong_varyings(pe, n_eye, corner, bary, front, lights, material, back_mater
                                   back_material if back_material is not None else material,
                                   ga, model)
         rgb = [jnp.where(front, a, b) for a, b in zip(rgb, back, strict=True)]
-    rgb = [jnp.broadcast_to(c, front.shape) for c in rgb]
-    return _materialize(jnp.stack(rgb, -1), keep)
+    # The channels are computed by one loop first (a fusion boundary), then interleaved: fused into
+    # the (P, 3) stack, XLA's CPU backend would evaluate the equation once per channel.
+    rgb = _materialize([jnp.broadcast_to(c, front.shape) for c in rgb], keep)
+    return jnp.stack(rgb, -1)
 
 
 
