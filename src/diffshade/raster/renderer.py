@@ -244,7 +244,6 @@ def _phong_varyings(pe, n_eye, corner, bary, front, lights, material, back_mater
     return jnp.stack(rgb, -1)
 
 
-
 @functools.partial(jax.jit, static_argnames=(
     "shading", "model", "lights_in", "local_viewer", "two_sided", "clamp_vertex_colors",
     "flat_rule", "clamp", "normalize_varyings"))
