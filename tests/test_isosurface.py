@@ -199,40 +199,28 @@ CASES = {
 
 @pytest.mark.parametrize("name", sorted(CASES))
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_matches_skimage_vertices_and_area(name, dtype):
-    """Reference: skimage.measure.marching_cubes (lorensen and lewiner), mesh_surface_area.
+@pytest.mark.parametrize("method", ["lewiner", "lorensen"])
+def test_matches_skimage_vertices_and_area(name, dtype, method):
+    """Reference: skimage.measure.marching_cubes (same method), mesh_surface_area.
 
-    The vertex sets agree to the last bit of float32, scikit-image's precision (here: within two
-    float32 ulps of the largest coordinate; float32 input mostly gives identical bits, float64
-    input differs by scikit-image's rounding to float32; the float64 placement itself is checked
-    to 1e-12 in `test_vertices_lie_on_the_isosurface_of_the_edge_interpolant`). Areas agree to
-    the triangulation difference; face and vertex counts agree with both methods where no face is
-    ambiguous (the smooth closed cases). The default level is the midpoint of the data range in
-    both.
+    Both compute from the float32 samples: same dtypes, same face and vertex counts, the same
+    vertex set (to two float32 ulps of the largest coordinate), areas equal up to the choice of
+    diagonals (see tests/test_skimage_cubes.py). The default level is the midpoint of the
+    float32 data range in both.
     """
     vol = CASES[name]().astype(dtype)
     level = 0.0 if name != "ellipsoid" else 0.05
-    v, f, n, val = marching_cubes(vol, level)
-    assert v.dtype == dtype and n.dtype == dtype and val.dtype == dtype and f.dtype == np.int64
-    sv, sf, sn, sval = sk_marching_cubes(vol, level, method="lewiner")
-    lv, lf, _, _ = sk_marching_cubes(vol, level, method="lorensen")
+    v, f, n, val = marching_cubes(vol, level, method=method)
+    sv, sf, sn, sval = sk_marching_cubes(vol, level, method=method)
+    assert (v.dtype, f.dtype, n.dtype, val.dtype) == (sv.dtype, sf.dtype, sn.dtype, sval.dtype)
+    assert len(f) == len(sf) and len(v) == len(sv)
     ulp2 = 2 * float(np.spacing(np.float32(np.abs(v).max())))
-    assert match_vertices(v.astype(np.float64), lv.astype(np.float64), 0) <= ulp2
-    # lewiner may add centre vertices inside cells: ours must all be among its vertices
-    assert cKDTree(sv).query(v)[0].max() <= ulp2
-    area = mesh_surface_area(v, f)
-    assert area == pytest.approx(mesh_surface_area(sv, sf), rel=2e-3)
-    assert area == pytest.approx(mesh_surface_area(lv, lf), rel=2e-3)
-    if name in ("sphere", "ellipsoid", "torus"):
-        assert len(f) == len(lf) == len(sf)
-        assert len(v) == len(lv)
-        vd, fd, _, _ = marching_cubes(vol)
-        sd, sfd, _, _ = sk_marching_cubes(vol)
-        mid = 0.5 * (float(vol.min()) + float(vol.max()))
-        np.testing.assert_array_equal(vd, marching_cubes(vol, mid)[0])
-        # scikit-image takes the midpoint of its float32 copy: same faces, vertices close
-        assert len(fd) == len(sfd)
-        assert match_vertices(vd.astype(np.float64), sd.astype(np.float64), 0) < 1e-3
+    assert match_vertices(v.astype(np.float64), sv.astype(np.float64), 0) <= ulp2
+    assert mesh_surface_area(v, f) == pytest.approx(mesh_surface_area(sv, sf), rel=5e-3)
+    vd, fd, _, _ = marching_cubes(vol, method=method)
+    sd, sfd, _, _ = sk_marching_cubes(vol, method=method)
+    assert len(fd) == len(sfd)
+    assert match_vertices(vd.astype(np.float64), sd.astype(np.float64), 0) <= ulp2
 
 
 @pytest.mark.parametrize("direction", ["descent", "ascent"])
@@ -260,7 +248,7 @@ def test_normals_match_the_analytic_normal_and_are_unit():
     vol = sphere_field(centre=centre)
     v, f, n, _ = marching_cubes(vol, 0.0)
     exact = (v - centre) / np.linalg.norm(v - centre, axis=1, keepdims=True)
-    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-6)
     assert np.einsum("ij,ij->i", n, exact).min() > 0.995
 
 
@@ -272,10 +260,11 @@ def test_normals_with_spacing_are_physical():
     vol = idx[0] + idx[1] + idx[2]  # in physical coordinates: x/s0 + y/s1 + z/s2
     v, f, n, val = marching_cubes(vol, 7.3, spacing=sp)
     g = np.array([1 / sp[0], 1 / sp[1], 1 / sp[2]])
-    np.testing.assert_allclose(n, np.broadcast_to(-g / np.linalg.norm(g), n.shape), atol=1e-12)
+    np.testing.assert_allclose(n, np.broadcast_to(-g / np.linalg.norm(g), n.shape), atol=1e-6)
     # vertices scale with the spacing: compare with the unit-spacing mesh
     v1, f1, _, _ = marching_cubes(vol, 7.3)
-    np.testing.assert_allclose(v, v1 * np.asarray(sp), atol=1e-12)
+    assert v.dtype == np.float64 and v1.dtype == np.float32  # as scikit-image
+    np.testing.assert_array_equal(v, v1 * np.asarray(sp))
     np.testing.assert_array_equal(f, f1)
 
 
@@ -287,22 +276,25 @@ def test_values_match_skimage_on_linear_fields(coef):
     level = float(vol.mean()) + 0.123
     v, f, n, val = marching_cubes(vol, level)
     _, _, _, sval = sk_marching_cubes(vol, level)
-    np.testing.assert_allclose(val, sum(abs(c) for c in coef), rtol=1e-12)
-    np.testing.assert_allclose(np.unique(np.round(sval, 4)), sum(abs(c) for c in coef), rtol=1e-6)
+    np.testing.assert_allclose(val, sum(abs(c) for c in coef), rtol=1e-6)
+    np.testing.assert_allclose(val, sval, rtol=1e-6)
 
 
 def test_vertices_lie_on_the_isosurface_of_the_edge_interpolant():
-    """Reference: linear interpolation along each vertex's grid edge equals the level."""
-    vol = smooth_noise(14, 3, sigma=1.0)
+    """Reference: linear interpolation along each vertex's grid edge equals the level (to the
+    float32 rounding of the output)."""
+    vol = smooth_noise(14, 3, sigma=1.0).astype(np.float32).astype(np.float64)
     level = 0.17
     v, f, _, _ = marching_cubes(vol, level)
+    v = v.astype(np.float64)
     frac = v - np.floor(v)
     on_axis = np.abs(frac) > 0
-    assert np.all(on_axis.sum(1) <= 1)
-    for p in v:
+    n_centre = int((on_axis.sum(1) > 1).sum())  # Lewiner's centre vertices come last
+    assert np.all(on_axis[: len(v) - n_centre].sum(1) <= 1)
+    for p in v[: len(v) - n_centre]:
         ax = np.flatnonzero(p != np.floor(p))
         if ax.size == 0:  # vertex on a grid point (t == 0): its value is the level
-            assert vol[tuple(p.astype(int))] == pytest.approx(level, abs=1e-12)
+            assert vol[tuple(p.astype(int))] == pytest.approx(level, abs=1e-6)
             continue
         (a,) = ax
         lo = np.floor(p).astype(int)
@@ -310,7 +302,8 @@ def test_vertices_lie_on_the_isosurface_of_the_edge_interpolant():
         hi[a] += 1
         t = p[a] - lo[a]
         interp = (1 - t) * vol[tuple(lo)] + t * vol[tuple(hi)]
-        assert interp == pytest.approx(level, abs=1e-12)
+        slope = abs(vol[tuple(hi)] - vol[tuple(lo)])
+        assert interp == pytest.approx(level, abs=4e-7 * 14 * slope + 1e-12)
 
 
 # ------------------------------------------------------------------------------------------
@@ -423,12 +416,12 @@ def test_nan_voxels_emit_nothing_and_never_nan():
     v0, f0, _, _ = marching_cubes(sphere_field(), 0.0)
     assert len(f) < len(f0)
     assert cKDTree(v0).query(v)[0].max() < 1e-12
-    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-6)
 
 
 def test_mask_limits_the_cells():
-    """Only cells whose 8 corners are in the mask emit triangles: the masked mesh equals the full
-    mesh restricted to those cells."""
+    """Only cells whose far corner (offset (1, 1, 1)) is in the mask emit triangles: the masked
+    mesh equals the full mesh restricted to those cells."""
     vol = sphere_field()
     mask = np.zeros(vol.shape, bool)
     mask[:13] = True
@@ -440,9 +433,12 @@ def test_mask_limits_the_cells():
     assert mesh_surface_area(v, f) == pytest.approx(mesh_surface_area(v0, f0[keep]), rel=1e-12)
 
 
-def test_empty_result():
-    v, f, n, val = marching_cubes(np.zeros((4, 4, 4)), 1.0)
-    assert v.shape == (0, 3) and f.shape == (0, 3) and n.shape == (0, 3) and val.shape == (0,)
+def test_empty_result_raises_as_skimage():
+    for call in (sk_marching_cubes, marching_cubes):
+        with pytest.raises(RuntimeError, match="No surface"):
+            call(np.zeros((4, 4, 4)), 0.0)
+        with pytest.raises(ValueError):
+            call(np.zeros((4, 4, 4)), 1.0)
 
 
 @pytest.mark.parametrize(
@@ -454,12 +450,13 @@ def test_empty_result():
         (dict(spacing=(1.0, 1.0)), ValueError, "spacing"),
         (dict(spacing=(1.0, -1.0, 1.0)), ValueError, "spacing"),
         (dict(spacing=(1.0, np.nan, 1.0)), ValueError, "spacing"),
-        (dict(level=np.nan), ValueError, "level"),
+        (dict(level=np.nan), RuntimeError, "No surface"),
         (dict(level=np.inf), ValueError, "level"),
         (dict(level="a"), TypeError, "level"),
         (dict(mask=np.ones((3, 3, 3), bool)), ValueError, "mask"),
-        (dict(mask=np.ones((4, 4, 4))), TypeError, "mask"),
         (dict(gradient_direction="up"), ValueError, "gradient_direction"),
+        (dict(method="mc33"), ValueError, "method"),
+        (dict(step_size=0), ValueError, "step_size"),
     ],
 )
 def test_bad_input_raises(kwargs, err, match):
@@ -502,26 +499,28 @@ def tri_set(tris):
 
 
 def test_static_equals_host_mesh_and_flags_overflow():
-    """Reference: the host mesh (itself checked against scikit-image above)."""
-    vol = smooth_noise(14, 5, sigma=1.2)
+    """Reference: the host mesh (itself checked against scikit-image above). The host path
+    works from float32 samples (as scikit-image): a float32-exact volume gives the same cells;
+    positions agree to float32 rounding."""
+    vol = smooth_noise(14, 5, sigma=1.2).astype(np.float32).astype(np.float64)
     v, f, n, _ = marching_cubes(vol, 0.1)
     res = marching_cubes_static(vol, 0.1, max_triangles=CAP)
     assert int(res.count) == len(f) and not bool(res.overflow)
     assert int(res.valid.sum()) == len(f)
     got = np.asarray(res.vertices)[np.asarray(res.valid)]
-    assert tri_set(got) == tri_set(v[f])
+    assert_same_triangles(got, v[f])
     # normals at the same corners agree
     nn = np.asarray(res.normals)[np.asarray(res.valid)].reshape(-1, 3)
     _, idx = cKDTree(v).query(got.reshape(-1, 3))
-    np.testing.assert_allclose(nn, n[idx], atol=1e-12)
-    assert float(surface_area(res)) == pytest.approx(mesh_surface_area(v, f), rel=1e-12)
+    np.testing.assert_allclose(nn, n[idx], atol=1e-5)
+    assert float(surface_area(res)) == pytest.approx(mesh_surface_area(v, f), rel=1e-6)
     # a mask: the same cells as the host path
     mask = np.zeros(vol.shape, bool)
     mask[:, :9] = True
     vm, fm, _, _ = marching_cubes(vol, 0.1, mask=mask)
     resm = marching_cubes_static(vol, 0.1, max_triangles=CAP, mask=mask)
     assert 0 < int(resm.count) == len(fm) < len(f)
-    assert tri_set(np.asarray(resm.vertices)[np.asarray(resm.valid)]) == tri_set(vm[fm])
+    assert_same_triangles(np.asarray(resm.vertices)[np.asarray(resm.valid)], vm[fm])
     # overflow: white noise of the same shape has more than CAP triangles
     noise = np.pad(np.random.default_rng(0).standard_normal((14, 14, 14)), 1,
                    constant_values=-5.0)
@@ -530,8 +529,18 @@ def test_static_equals_host_mesh_and_flags_overflow():
     over = marching_cubes_static(noise, 0.0, max_triangles=CAP)
     assert bool(over.overflow) and int(over.count) == CAP and bool(over.valid.all())
     # the stored triangles are the first CAP of the full list (cells in C order)
-    assert tri_set(np.asarray(over.vertices)) <= tri_set(marching_cubes(noise, 0.0)[0][
-        marching_cubes(noise, 0.0)[1]])
+    vn, fn_, _, _ = marching_cubes(noise, 0.0)
+    assert_same_triangles(np.asarray(over.vertices), vn[fn_[:CAP]])
+
+
+def assert_same_triangles(a, b, tol=1e-5):
+    """Same number of triangles, and each triangle of one has one of the other within tol (as
+    sorted vertex triples)."""
+    assert len(a) == len(b)
+    ka = np.array([sorted(map(tuple, t)) for t in np.asarray(a, np.float64)]).reshape(len(a), 9)
+    kb = np.array([sorted(map(tuple, t)) for t in np.asarray(b, np.float64)]).reshape(len(b), 9)
+    assert cKDTree(kb).query(ka)[0].max() < tol
+    assert cKDTree(ka).query(kb)[0].max() < tol
 
 
 def test_static_area_and_volume_of_a_sphere():
@@ -631,7 +640,10 @@ def test_property_no_nan_with_degenerate_values(values, level):
     """Voxels equal to the level, equal neighbours (a == b edges), NaN voxels: outputs and
     gradients stay finite; host and static meshes agree; the host mesh is a valid surface."""
     vol = np.array(values).reshape(5, 5, 5)
-    v, f, n, val = marching_cubes(vol, level)
+    try:
+        v, f, n, val = marching_cubes(vol, level)
+    except (RuntimeError, ValueError):  # no surface / level outside the data range
+        v, f, n, val = np.zeros((0, 3)), np.zeros((0, 3), int), np.zeros((0, 3)), np.zeros(0)
     assert np.all(np.isfinite(v)) and np.all(np.isfinite(n)) and np.all(np.isfinite(val))
     if len(f):
         _, counts = undirected_edges(f)

@@ -289,3 +289,391 @@ def build_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 TRIS, NTRI, CENTER_MASK = build_table()
 MAX_TRIS = TRIS.shape[1]
+
+
+# ----------------------------------------------------------------------------------------------
+# the three methods: "asymptotic" (above), "lewiner" (MC33) and "lorensen" (classic)
+#
+# A row of a method's table is ``key * 2 + tunnel`` with ``key = case * 64 + word`` as above and
+# ``tunnel`` the result of the cell's interior test (0 where the row has none). 32768 rows.
+
+METHODS = ("lewiner", "lorensen", "asymptotic")
+
+
+def _popcount(x: int) -> int:
+    return bin(x).count("1")
+
+
+_CORNER_NEIGHBOURS = [[c ^ (1 << d) for d in range(3)] for c in range(8)]
+
+
+def base_case(case: int) -> int:
+    """The Lorensen-Cline / MC33 base case (0..14) of a sign case, up to rotation, reflection
+    and complement (11 and 14, mirror images of each other, are both reported as 11)."""
+    k = _popcount(case)
+    marked = case if k <= 4 else 255 - case
+    k = min(k, 8 - k)
+    cs = [c for c in range(8) if (marked >> c) & 1]
+    edges = [(a, b) for a in cs for b in _CORNER_NEIGHBOURS[a] if b in cs and a < b]
+    amb = sum(face_ambiguous(case, f) for f in range(N_FACES))
+    if k <= 1:
+        return k
+    if k == 2:
+        return 2 if edges else (3 if amb == 1 else 4)
+    if k == 3:
+        return {2: 5, 1: 6, 0: 7}[len(edges)]
+    deg = [sum(c in e for e in edges) for c in cs]
+    if len(edges) == 4:
+        return 8
+    if len(edges) == 3:
+        return 9 if max(deg) == 3 else 11
+    if len(edges) == 2:
+        return 12 if max(deg) == 2 else 10
+    return 13
+
+
+def _corner_regions(case: int, word: int) -> list[int]:
+    """Label of each corner's region on the cube's surface: same-sign corners joined by a cube
+    edge, or by the diagonal of a face where that sign is joined (word bit set: positives)."""
+    lab = list(range(8))
+
+    def find(x):
+        while lab[x] != x:
+            lab[x] = lab[lab[x]]
+            x = lab[x]
+        return x
+
+    def union(a, b):
+        lab[find(a)] = find(b)
+
+    pos = [(case >> c) & 1 for c in range(8)]
+    for c in range(8):
+        for d in _CORNER_NEIGHBOURS[c]:
+            if pos[c] == pos[d]:
+                union(c, d)
+    for f in range(N_FACES):
+        if face_ambiguous(case, f):
+            ring = FACE_CORNERS[f]
+            joined_sign = (word >> f) & 1
+            for i in (0, 1):
+                if pos[ring[i]] == joined_sign:
+                    union(ring[i], ring[i + 2])
+    return [find(c) for c in range(8)]
+
+
+def _loop_sides(case: int, word: int, loop: list[int]) -> tuple[int, int]:
+    """(positive region, non-positive region) bordered by a loop of crossed edges."""
+    reg = _corner_regions(case, word)
+    p, q = EDGE_CORNERS[loop[0]]
+    if (case >> p) & 1:
+        return reg[p], reg[q]
+    return reg[q], reg[p]
+
+
+def tunnel_candidates(case: int, word: int) -> list[tuple[int, int, int]]:
+    """Pairs of loops ``(i, j, sign)`` that a tube could join inside the cell.
+
+    A tube joining loops ``i`` and ``j`` merges two regions of sign ``sign`` (1: positive,
+    0: non-positive) that lie on the same side of both loops, and keeps the region of the other
+    sign, which both loops must border, connected.
+    """
+    loops = cell_loops(case, word)
+    sides = [_loop_sides(case, word, lp) for lp in loops]
+    out = []
+    for i in range(len(loops)):
+        for j in range(i + 1, len(loops)):
+            for s in (1, 0):
+                mine = 0 if s else 1  # index into (positive, non-positive)
+                other = 1 - mine
+                if sides[i][mine] != sides[j][mine] and sides[i][other] == sides[j][other]:
+                    out.append((i, j, s))
+    return out
+
+
+def _mc33_tunnel(case: int, word: int) -> tuple[int, int, int] | None:
+    """The MC33 (Lewiner et al. 2003) interior ambiguity of a (case, word) row, if any.
+
+    MC33 tests the cell's interior only in the subcases where the trilinear interpolant may
+    hold a tunnel: 4 (always), 6.1 (the face separates the minority corners), 7.4 (all three
+    faces join the minority corners; the tube joins the majority corners), 10.1 and 12.1 (both
+    ambiguous faces separate one sign), 13.5 (three faces around one corner decided alike,
+    the loop around the other isolated corner joins the hexagon).
+    """
+    bc = base_case(case)
+    if bc not in (4, 6, 7, 10, 12, 13):
+        return None
+    cands = tunnel_candidates(case, word)
+    if not cands:
+        return None
+    minority = 1 if _popcount(case) < 4 else 0
+    loops = cell_loops(case, word)
+    sizes = sorted(len(lp) for lp in loops)
+    if bc in (4, 6):
+        cands = [c for c in cands if c[2] == minority]
+    elif bc == 7:
+        if len(loops) != 2:
+            return None
+        cands = [c for c in cands if c[2] != minority]
+    elif bc in (10, 12):
+        if len(loops) != 2:
+            return None
+        cands = [c for c in cands if c[2] == 1]  # MC33 10.1, 12.1: tubes of positive values
+    elif bc == 13:
+        if sizes != [3, 3, 6]:
+            return None
+        small = [i for i, lp in enumerate(loops) if len(lp) == 3]
+        signs = [_loop_sides(case, word, loops[i]) for i in small]
+        tiny_pos = [i for i, (p, n) in zip(small, signs, strict=True)
+                    if sum(1 for c in range(8) if _corner_regions(case, word)[c] == p) == 1]
+        if len(tiny_pos) != 1:  # 13.2: both small loops cut off corners of one sign
+            return None
+        cands = [c for c in cands if c[2] == 1 and tiny_pos[0] in c[:2]]
+    if len(cands) != 1:
+        return None
+    return cands[0]
+
+
+def _orient(tris: list[tuple[int, int, int]], loops: list[list[int]]):
+    """Orient unordered triangles so that each loop edge ``l[k] -> l[k+1]`` appears as such and
+    every interior edge once in each direction; None if impossible."""
+    want = {}
+    for lp in loops:
+        for k in range(len(lp)):
+            want[(lp[k], lp[(k + 1) % len(lp)])] = True
+    out: list[tuple[int, int, int] | None] = [None] * len(tris)
+    edge_tris: dict[frozenset, list[int]] = {}
+    for i, t in enumerate(tris):
+        for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])):
+            edge_tris.setdefault(frozenset((a, b)), []).append(i)
+
+    def directed(t):
+        return {(t[0], t[1]), (t[1], t[2]), (t[2], t[0])}
+
+    todo = []
+    for i, t in enumerate(tris):
+        if out[i] is None:
+            for cand in (t, (t[0], t[2], t[1])):
+                if directed(cand) & set(want):
+                    out[i] = cand
+                    todo.append(i)
+                    break
+        while todo:
+            j = todo.pop()
+            for a, b in directed(out[j]):
+                for k in edge_tris[frozenset((a, b))]:
+                    if k == j:
+                        continue
+                    t2 = tris[k]
+                    fix = t2 if (b, a) in directed(t2) else (t2[0], t2[2], t2[1])
+                    if out[k] is None:
+                        out[k] = fix
+                        todo.append(k)
+                    elif out[k] != fix:
+                        return None
+    if any(o is None for o in out):
+        return None
+    seen = set()
+    for o in out:
+        for e in directed(o):
+            if e in seen:
+                return None
+            seen.add(e)
+    if any(e not in seen or e[::-1] in seen for e in want):
+        return None
+    return out
+
+
+def _tube(a_loop: list[int], b_loop: list[int], centre: bool) -> list[tuple[int, int, int]]:
+    """Triangles of a tube joining two loops (``p + q`` triangles, or ``p + q + 2`` around a
+    centre vertex), of least total chord cost; oriented as the loops (see `_orient`)."""
+    p, q = len(a_loop), len(b_loop)
+    best = None
+    for rb in (b_loop, b_loop[::-1]):
+        for off in range(q):
+            bb = rb[off:] + rb[:off]
+            for ia in range(p):
+                aa = a_loop[ia:] + a_loop[:ia]
+                if centre:
+                    # fan around the centre over the ring (A path, rung aa[-1]-bb[0], B path,
+                    # rung bb[-1]-aa[0]) and a quad closing the gap edges aa[-1]-aa[0] and
+                    # bb[-1]-bb[0], split along aa[-1]-bb[-1]
+                    ring = aa + bb
+                    tris = [(CENTER, ring[k], ring[(k + 1) % len(ring)])
+                            for k in range(len(ring))]
+                    tris += [(aa[0], aa[-1], bb[-1]), (aa[-1], bb[0], bb[-1])]
+                    cost = (_CHORD_COST[aa[-1]][bb[0]] + _CHORD_COST[bb[-1]][aa[0]]
+                            + _CHORD_COST[aa[-1]][bb[-1]])
+                else:
+                    # strip: dynamic programming over the merge of A (aa, closed) and B (bb)
+                    tris, cost = _strip(aa + aa[:1], bb + bb[:1])
+                if best is not None and cost >= best[0]:
+                    continue
+                oriented = _orient(tris, [a_loop, b_loop])
+                if oriented is not None and _is_annulus(oriented, a_loop, b_loop):
+                    best = (cost, oriented)
+    assert best is not None, (a_loop, b_loop, centre)
+    return best[1]
+
+
+def _strip(aa: list[int], bb: list[int]) -> tuple[list[tuple[int, int, int]], float]:
+    """Least-cost triangle strip between paths ``aa`` and ``bb`` (first rung aa[0]-bb[0], last
+    rung aa[-1]-bb[-1]); cost = sum of the interior rungs' chord costs."""
+    n, m = len(aa), len(bb)
+    inf = float("inf")
+    cost = [[inf] * m for _ in range(n)]
+    back = [[None] * m for _ in range(n)]
+    cost[0][0] = 0.0
+    for i in range(n):
+        for j in range(m):
+            if i == 0 and j == 0:
+                continue
+            rung = _CHORD_COST[aa[i]][bb[j]] if (i, j) != (n - 1, m - 1) else 0.0
+            if i > 0 and cost[i - 1][j] + rung < cost[i][j]:
+                cost[i][j] = cost[i - 1][j] + rung
+                back[i][j] = (i - 1, j, (aa[i - 1], aa[i], bb[j]))
+            if j > 0 and cost[i][j - 1] + rung < cost[i][j]:
+                cost[i][j] = cost[i][j - 1] + rung
+                back[i][j] = (i, j - 1, (bb[j - 1], bb[j], aa[i]))
+    tris = []
+    i, j = n - 1, m - 1
+    while (i, j) != (0, 0):
+        pi, pj, t = back[i][j]
+        tris.append(t)
+        i, j = pi, pj
+    return tris[::-1], cost[n - 1][m - 1] + _CHORD_COST[aa[0]][bb[0]]
+
+
+def _is_annulus(tris, a_loop, b_loop) -> bool:
+    """Every vertex's triangles form one fan (no pinch), boundary = the two loops."""
+    verts = {v for t in tris for v in t}
+    e = len({frozenset(x) for t in tris for x in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))})
+    return len(verts) - e + len(tris) == 0 and len(set(a_loop) | set(b_loop)) == len(
+        verts - {CENTER})
+
+
+def _disk(loop: list[int], centre: bool, avoid_chords: bool):
+    """Triangles of a disk spanning one loop (a centre fan, or ``k - 2`` triangles)."""
+    k = len(loop)
+    if centre:
+        return [(CENTER, loop[i], loop[(i + 1) % k]) for i in range(k)], True
+    lt = list(_triangulate_cached(tuple(loop)))
+    if avoid_chords and _chord_count(loop, lt):
+        return [(CENTER, loop[i], loop[(i + 1) % k]) for i in range(k)], True
+    return lt, False
+
+
+def method_triangles(method: str, case: int, word: int, tunnel: bool):
+    """Triangles of one row of a method's table (wound towards the positive side), and the
+    centre-vertex edge mask (``asymptotic``: edges averaged into the centre; ``lewiner``: 4095
+    marks Lewiner's centre, a weighted mean of the 8 corners; 0: no centre)."""
+    if method == "asymptotic":
+        return cell_triangles(case, word)
+    if method == "lorensen":
+        # Lorensen-Cline as scikit-image's classic table: every ambiguous face separates its
+        # positive corners (a fixed choice, so neighbours agree); no interior test, no extra
+        # vertex
+        word = 0
+        tris = []
+        for loop in cell_loops(case, word):
+            tris += _disk(loop, False, False)[0]
+        return _wind(tris), 0
+    loops = cell_loops(case, word)
+    pair = _mc33_tunnel(case, word) if tunnel else None
+    tris: list[tuple[int, int, int]] = []
+    centre = False
+    skip = set()
+    if pair is not None:
+        i, j, _ = pair
+        sizes = sorted((len(loops[i]), len(loops[j])))
+        c = sizes == [3, 4]  # MC33 6.1.2: the tube passes through the centre vertex
+        tris += _tube(loops[i], loops[j], c)
+        centre |= c
+        skip = {i, j}
+    for n, loop in enumerate(loops):
+        if n in skip:
+            continue
+        lt, c = _disk(loop, len(loop) >= 8, False)  # MC33: 8-, 9-, 12-gons around the centre
+        tris += lt
+        centre |= c
+    return _wind(tris), (4095 if centre else 0)
+
+
+def _wind(tris):
+    if _WINDING < 0:
+        return [(t[0], t[2], t[1]) for t in tris]
+    return list(tris)
+
+
+def interior_test(case: int, word: int) -> tuple[int, int, int]:
+    """MC33's interior test of a (case, word) row: ``(kind, edge, sign)``.
+
+    kind 0: none. kind 1 (cases 4 and 10): the slice normal to axis 0 at the ``t`` where
+    ``A C - B D`` of the slice's bilinear corners ``A, B, C, D`` is extremal (none if ``t`` is
+    outside [0, 1]). kind 2 (cases 6, 7, 12, 13): the slice through the crossing point on cube
+    edge ``edge``, normal to it; the crossing point counts as non-negative. The test passes
+    when the slice's non-negative region joins two opposite corners of the slice; the tube
+    (of sign ``sign``: 1 positive, 0 non-positive) is built when the test passes for
+    ``sign = 1`` and when it fails for ``sign = 0``.
+    """
+    pair = _mc33_tunnel(case, word)
+    if pair is None:
+        return 0, -1, 0
+    i, j, s = pair
+    if base_case(case) in (4, 10):
+        return 1, -1, s
+    loops = cell_loops(case, word)
+    small = loops[i] if len(loops[i]) <= len(loops[j]) else loops[j]
+    pos = [(case >> c) & 1 for c in range(8)]
+    for e in sorted(small):
+        a = EDGE_AXIS[e]
+        others = [x for x in range(N_EDGES) if EDGE_AXIS[x] == a and x != e]
+        sure = sum(pos[EDGE_CORNERS[x][0]] and pos[EDGE_CORNERS[x][1]] for x in others)
+        maybe = sum(pos[EDGE_CORNERS[x][0]] != pos[EDGE_CORNERS[x][1]] for x in others)
+        if sure < 2 and sure + maybe >= 2:
+            return 2, e, s
+    return 2, int(sorted(small)[0]), s
+
+
+class MethodTable:
+    """A method's table: ``tris`` (32768, MAX, 3) int8 edge ids (12 = centre, -1 = padding),
+    ``ntri`` (32768,) int8, ``center`` (32768,) int16 (see `method_triangles`), ``test``
+    (16384, 3) int8 ``(kind, edge, sign)`` per key (see `interior_test`)."""
+
+    def __init__(self, method: str):
+        rows = {}
+        tris_rows = []
+        for key in range(256 * 64):
+            case, word = key >> 6, key & 63
+            amb = sum(1 << f for f in range(N_FACES) if face_ambiguous(case, f))
+            canon = (case, word & amb)
+            for tunnel in (0, 1):
+                r = rows.get((canon, tunnel))
+                if r is None:
+                    r = method_triangles(method, case, word & amb, bool(tunnel))
+                    rows[(canon, tunnel)] = r
+                tris_rows.append(r)
+        mx = max(len(r[0]) for r in tris_rows)
+        self.tris = np.full((len(tris_rows), mx, 3), -1, np.int8)
+        self.ntri = np.array([len(r[0]) for r in tris_rows], np.int8)
+        self.center = np.array([r[1] for r in tris_rows], np.int16)
+        for n, (r, _) in enumerate(tris_rows):
+            if r:
+                self.tris[n, : len(r)] = r
+        self.test = np.zeros((256 * 64, 3), np.int8)
+        if method == "lewiner":
+            cache = {}
+            for key in range(256 * 64):
+                case, word = key >> 6, key & 63
+                amb = sum(1 << f for f in range(N_FACES) if face_ambiguous(case, f))
+                canon = (case, word & amb)
+                if canon not in cache:
+                    cache[canon] = interior_test(*canon)
+                self.test[key] = cache[canon]
+        self.max_tris = mx
+
+
+@functools.cache
+def method_table(method: str) -> MethodTable:
+    if method not in METHODS:
+        raise ValueError(f"`method` must be one of {METHODS}, got {method!r}")
+    return MethodTable(method)

@@ -155,22 +155,26 @@ def _corner(x, c: int, cshape):
     return x[o[0]:o[0] + cshape[0], o[1]:o[1] + cshape[1], o[2]:o[2] + cshape[2]]
 
 
-def _cell_keys(vol, level, mask):
-    """(M-1, N-1, P-1) uint16 table row ``case * 64 + face word`` per cell; 0 = emits nothing.
+def _cell_keys(vol, level, mask, tie_joins: bool = False):
+    """(M-1, N-1, P-1) uint16 key ``case * 64 + face word`` per cell; 0 = emits nothing.
 
-    0 also marks cells touching a non-finite sample or a masked-out sample.
+    Face word: bit set when the face's bilinear saddle value is above the level (positives
+    joined); with ``tie_joins`` also when ``|g00 g11 - g10 g01| < 2.2e-16`` (Lewiner's tie).
+
+    0 also marks cells touching a non-finite sample and, with ``mask``, cells whose far corner
+    (offset (1, 1, 1)) is False (scikit-image's rule: one corner per cell).
     """
     cshape = tuple(n - 1 for n in vol.shape)
     pos = vol > level
     ok = jnp.isfinite(vol)
-    if mask is not None:
-        ok = ok & mask
     g = vol - level
     case = jnp.zeros(cshape, jnp.uint16)
     valid = jnp.ones(cshape, bool)
     for c in range(8):
         case = case | (_corner(pos, c, cshape).astype(jnp.uint16) << c)
         valid = valid & _corner(ok, c, cshape)
+    if mask is not None:
+        valid = valid & _corner(mask, 7, cshape)
     word = jnp.zeros(cshape, jnp.uint16)
     for a in range(3):
         u, v = [d for d in range(3) if d != a]
@@ -190,6 +194,8 @@ def _cell_keys(vol, level, mask):
         den = (g00 + g11) - (g10 + g01)
         joined = (num > 0) == (den > 0)
         joined = joined & (num != 0)
+        if tie_joins:
+            joined = joined | (jnp.abs(num) < _EPS)
         for side in range(2):
             idx = [slice(None)] * 3
             idx[a] = slice(side, side + cshape[a])
@@ -200,18 +206,16 @@ def _cell_keys(vol, level, mask):
     return jnp.where(active, key, jnp.uint16(0))
 
 
-def _host_arrays(vol, level, mask):
+def _host_arrays(vol, level, mask, tie_joins=False):
     """Everything the host path needs from XLA, in one kernel.
 
-    keys: (M-1, N-1, P-1) uint16 table rows (0 = no triangles); active: keys != 0;
+    keys: (M-1, N-1, P-1) uint16 keys (0 = no triangles); active: keys != 0;
     code: (M, N, P) uint8, bit ``a`` set when the grid edge from the point along axis ``a`` is
-    crossed (both ends finite and not masked out, signs differ).
+    crossed (both ends finite, signs differ).
     """
-    keys = _cell_keys(vol, level, mask)
+    keys = _cell_keys(vol, level, mask, tie_joins)
     pos = vol > level
     ok = jnp.isfinite(vol)
-    if mask is not None:
-        ok = ok & mask
     code = jnp.zeros(vol.shape, jnp.uint8)
     for a in range(3):
         n = vol.shape[a]
@@ -227,21 +231,101 @@ def _host_arrays(vol, level, mask):
     return keys, keys != 0, code, code != 0, jnp.all(jnp.isfinite(vol))
 
 
-_host_arrays_jit = jax.jit(_host_arrays)
+_host_arrays_jit = jax.jit(_host_arrays, static_argnums=(3,))
 
-_NTRI = _t.NTRI.astype(np.int64)
 _EDGE_LO = _t.CORNER_OFFSETS[_t.EDGE_CORNERS[:, 0]]  # (12, 3) offset of each edge's low corner
 _EDGE_AXIS = _t.EDGE_AXIS
-# ragged copy of the table: the triangles of row r are _TRI_FLAT[_ROW_START[r]:][:NTRI[r]]
-_ROW_START = (np.cumsum(_NTRI) - _NTRI).astype(np.int64)
-_TRI_FLAT = np.concatenate([_t.TRIS[r, : _t.NTRI[r]] for r in range(_t.TRIS.shape[0])]).astype(
-    np.int64
-)
 _POPCOUNT = np.array([bin(c).count("1") for c in range(8)], dtype=np.int64)
 # _RANK[code, a]: how many crossed axes below a a point with this code has
 _RANK = np.array([[bin(c & ((1 << a) - 1)).count("1") for a in range(3)] for c in range(8)],
                  dtype=np.int64)
 _RANK_FLAT = _RANK.reshape(-1)
+_EPS = float(np.spacing(1.0))  # Lewiner's tolerance in its face, interior and centre formulas
+
+
+class _Flat(NamedTuple):
+    ntri: np.ndarray  # (R,) int64
+    row_start: np.ndarray  # (R,) int64
+    tri_flat: np.ndarray  # (sum ntri, 3) int64
+    center: np.ndarray  # (R,) int64
+    test: np.ndarray  # (16384, 3) int64
+
+
+@functools.cache
+def _flat_table(method: str) -> _Flat:
+    """A method's table as a ragged array: row r's triangles are tri_flat[row_start[r]:][:ntri]."""
+    tb = _t.method_table(method)
+    ntri = tb.ntri.astype(np.int64)
+    row_start = np.cumsum(ntri) - ntri
+    tri_flat = np.concatenate([tb.tris[r, : tb.ntri[r]] for r in range(tb.tris.shape[0])])
+    return _Flat(ntri, row_start, tri_flat.astype(np.int64), tb.center.astype(np.int64),
+                 tb.test.astype(np.int64))
+
+
+# ----------------------------------------------------------------------------------------------
+# MC33 interior test and centre vertex (generic over numpy / jax.numpy)
+
+# slice corners A, B, C, D (A opposite C) at axis-0 offset 0 and 1, for the kind-1 test
+_SLICE0 = (0, 2, 6, 4)
+_SLICE1 = (1, 3, 7, 5)
+# per edge: the three other edges along the same axis (kind-2 test)
+_PARALLEL = np.array([[x for x in range(12) if _EDGE_AXIS[x] == _EDGE_AXIS[e] and x != e]
+                      for e in range(12)], dtype=np.int64)
+
+
+def _opposite_joined(xp, A, B, C, D):
+    """True where the non-negative part of the bilinear square A B C D (A opposite C) joins
+    two opposite corners (Lewiner's reading; ``A C - B D`` within eps counts as a separation
+    of A and C, and as a join of B and D)."""
+    a, b, c, d = A >= 0, B >= 0, C >= 0, D >= 0
+    n = a.astype(np.int8) + b.astype(np.int8) + c.astype(np.int8) + d.astype(np.int8)
+    det = A * C - B * D
+    two_ac = a & c & (n == 2)
+    two_bd = b & d & (n == 2)
+    return (n >= 3) | (two_ac & (det >= _EPS)) | (two_bd & (det < _EPS))
+
+
+def _interior_tunnel(xp, g, test):
+    """MC33 interior test for cells with corner values ``g`` (n, 8) (level subtracted) and
+    test descriptors ``test`` (n, 3) = (kind, edge, sign); True where the tube is built."""
+    kind, edge, sign = test[:, 0], test[:, 1], test[:, 2]
+    # kind 1: slice normal to axis 0 where A C - B D is extremal
+    A0, B0, C0, D0 = (g[:, i] for i in _SLICE0)
+    A1, B1, C1, D1 = (g[:, i] for i in _SLICE1)
+    dA, dB, dC, dD = A1 - A0, B1 - B0, C1 - C0, D1 - D0
+    qa = dA * dC - dB * dD
+    qb = C0 * dA + A0 * dC - D0 * dB - B0 * dD
+    t = -qb / (2 * qa + _EPS)
+    inside = (t >= 0) & (t <= 1)
+    At, Bt, Ct, Dt = A0 + dA * t, B0 + dB * t, C0 + dC * t, D0 + dD * t
+    n_nonneg = ((At >= 0).astype(np.int8) + (Bt >= 0).astype(np.int8)
+                + (Ct >= 0).astype(np.int8) + (Dt >= 0).astype(np.int8))
+    # a positive tube needs the slice's non-negative part to join opposite corners; a
+    # non-positive tube is built unless three slice corners are non-negative (Lewiner's test
+    # reads the two-diagonal slices as separating for that sign)
+    p1 = inside & xp.where(sign == 1, _opposite_joined(xp, At, Bt, Ct, Dt), n_nonneg >= 3)
+    # kind 2: slice through the crossing on `edge`, normal to it
+    e = xp.maximum(edge, 0)
+    lo = xp.asarray(_t.EDGE_CORNERS[:, 0])
+    hi = xp.asarray(_t.EDGE_CORNERS[:, 1])
+    par = xp.asarray(_PARALLEL)[e]  # (n, 3)
+    take = (lambda idx: xp.take_along_axis(g, idx, axis=1))
+    glo = take(lo[e][:, None])[:, 0]
+    ghi = take(hi[e][:, None])[:, 0]
+    t2 = glo / (glo - ghi + _EPS)
+    plo = take(lo[par])
+    phi = take(hi[par])
+    vals = plo + (phi - plo) * t2[:, None]
+    p2 = (vals >= 0).sum(axis=1) >= 2
+    p = xp.where(kind == 1, p1, p2)
+    return (kind > 0) & (p == (sign == 1))
+
+
+def _lewiner_centre(xp, g):
+    """Lewiner's centre vertex: mean of the 8 corner offsets weighted by 1 / (eps + |g|)."""
+    w = 1.0 / (_EPS + xp.abs(g))  # (n, 8)
+    off = xp.asarray(_t.CORNER_OFFSETS, dtype=w.dtype)  # (8, 3)
+    return (w @ off) / w.sum(axis=1, keepdims=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -287,62 +371,157 @@ def _point_gradient(xp, vol, pts):
 # host path
 
 
+def _check_method(method: str) -> None:
+    if method not in _t.METHODS:
+        raise ValueError(f"`method` must be one of {_t.METHODS}, got {method!r}")
+
+
 def marching_cubes(
     volume: ArrayLike,
     level: float | None = None,
     *,
     spacing=(1.0, 1.0, 1.0),
-    mask: ArrayLike | None = None,
     gradient_direction: str = "descent",
+    step_size: int = 1,
+    allow_degenerate: bool = True,
+    method: str = "lewiner",
+    mask: ArrayLike | None = None,
+    compat: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Triangle mesh of the isosurface ``volume == level`` (scikit-image compatible).
+    """Triangle mesh of the isosurface ``volume == level``: a drop-in for
+    ``skimage.measure.marching_cubes`` (same signature, defaults, dtypes and errors).
 
     Args:
-        volume: (M, N, P) samples, M, N, P >= 2; any real dtype (float64 is kept when
-            ``jax_enable_x64`` is on, everything else is computed in float32, as scikit-image).
-            NaN/inf samples are allowed: the cells touching them emit nothing.
-        level: the iso value; default: the midpoint of the finite samples' range.
+        volume: (M, N, P) samples, M, N, P >= 2, any real dtype; computed from its float32
+            values, as scikit-image. NaN/inf samples are allowed: the cells touching them
+            emit nothing (scikit-image emits NaN vertices there).
+        level: the iso value; default ``(min + max) / 2`` of the float32 volume. A value
+            outside ``[min, max]`` raises ValueError.
         spacing: (3,) positive sample spacing along axes 0, 1, 2; vertices are scaled by it.
-        mask: optional (M, N, P) bool; only cells whose 8 corners are all True are
-            processed (scikit-image tests a single corner).
         gradient_direction: "descent" (default): the right-hand normal of each face points
             towards higher values, in index order (i0, i1, i2); "ascent": the reverse winding.
+        step_size: int >= 1, cells of ``step_size`` samples: the volume is sampled at
+            ``volume[::s, ::s, ::s]`` (vertex coordinates stay in the full grid's units).
+        allow_degenerate: False removes the triangles with two coinciding (float32) vertices
+            and merges those vertices (faces are then int64, as scikit-image).
+        method: "lewiner" (default): MC33 as Lewiner et al. 2003, face ambiguities decided by
+            the bilinear saddle (the asymptotic decider) and the interior ambiguities of cases
+            4, 6, 7, 10, 12 and 13 by Lewiner's interior test (tunnels), with Lewiner's centre
+            vertex (a mean of the 8 corners weighted by ``1 / (eps + |f - level|)``) in
+            subcases 6.1.2, 7.3, 10.2, 12.2, 13.3 and 13.4; "lorensen": the classic table
+            (every ambiguous face separates the minority sign, positives when 4 and 4; no
+            interior test; can leave holes); "asymptotic": faces decided as "lewiner", no
+            interior test, a centre vertex (mean of the loop's points) only where a loop
+            cannot be split without a chord in a cube face.
+        mask: optional (M, N, P) array, cast to bool; a cell (after ``step_size``) is
+            processed when the mask is True at its far corner (offset (1, 1, 1)), as
+            scikit-image.
+        compat: False (default): ``normals`` are ``-grad f / |grad f|`` from central
+            differences of the samples (one-sided at the border or next to a NaN),
+            interpolated along the edge, in physical coordinates (divided by ``spacing``).
+            True: scikit-image's normals, the normalized sum over the faces using a vertex of
+            the cell-local one-sided differences of the two edge corners, weighted by
+            ``1 / (eps + |f - level|)`` (in index space; for scikit-image's centre vertex only
+            two of three components).
 
     Returns:
-        verts: (V, 3) float, ``(i0, i1, i2) * spacing`` of each vertex. Vertices on crossed
-            grid edges come first, ordered by (grid point, axis), each shared by all the
-            triangles that use its edge (no duplicates); then the rare centre vertices (mean of
-            a loop's crossing points, see the module docstring), one per cell that needs one.
-        faces: (F, 3) int64 indices into ``verts``.
-        normals: (V, 3) float unit vectors ``-grad f / |grad f|`` in physical coordinates.
-        values: (V,) float, ``|df/di0| + |df/di1| + |df/di2|`` (index units) at each vertex.
+        verts: (V, 3) float32 (float64 when ``spacing`` is not (1, 1, 1)),
+            ``(i0, i1, i2) * spacing``. Crossed grid edges first, ordered by (grid point,
+            axis), each shared by all the triangles that use it; then the centre vertices, one
+            per cell that has one. (scikit-image orders vertices by first use; the sets agree.)
+        faces: (F, 3) int32 indices into ``verts`` (int64 with ``allow_degenerate=False``);
+            cells in C order, as scikit-image.
+        normals: (V, 3) float32 unit vectors, see ``compat``.
+        values: (V,) float32, scikit-image's: for each vertex, the largest
+            ``max(0, max g) - min(0, min g)`` (``g = f - level`` at the 8 corners) over the
+            cells whose triangles use it.
 
-    An empty mesh (no crossing) returns arrays with 0 rows instead of raising.
+    Triangulation: the vertex sets, face counts and topology are those of scikit-image's
+    method (exact ties of the face and interior tests aside); the tables are constructed from
+    the cube's geometry (see `diffshade.iso.cube_table`), so a polygon with more than three
+    crossing points may be split along other diagonals than scikit-image's tables choose
+    (same vertices, slightly different area; see ``tests/test_skimage_cubes.py``).
+
+    Raises:
+        ValueError: bad ``volume`` shape, ``level`` outside the data range, ``spacing``,
+            ``step_size < 1``, ``gradient_direction``, ``method`` or ``mask`` shape.
+        RuntimeError: no surface at this level (as scikit-image).
     """
     volume = _check_volume(volume)
     sp = _check_spacing(spacing)
     _check_direction(gradient_direction)
-    wdt = _work_dtype(volume.dtype)
-    vol = _aligned(np.asarray(volume), wdt)
-    m = _check_mask(mask, vol.shape)
-    if level is None:
-        fin = vol[np.isfinite(vol)]
-        if fin.size == 0:
-            raise ValueError("`volume` has no finite sample, cannot choose a default `level`")
-        level = 0.5 * (float(fin.min()) + float(fin.max()))
+    _check_method(method)
     try:
-        level_f = float(level)
+        st = int(step_size)
     except (TypeError, ValueError) as err:
-        raise TypeError(f"`level` must be a real number, got {level!r}") from err
-    if not np.isfinite(level_f):
-        raise ValueError(f"`level` must be finite, got {level_f}")
-    lev = wdt.type(level_f)
-
+        raise TypeError(f"`step_size` must be an int >= 1, got {step_size!r}") from err
+    if st < 1:
+        raise ValueError(f"`step_size` must be at least one, got {step_size!r}")
+    vol = np.ascontiguousarray(np.asarray(volume), np.float32)
+    m = None
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.shape != vol.shape:
+            raise ValueError(f"`mask` must have the volume's shape {vol.shape}, got {m.shape}")
+        m = m.astype(bool, copy=False)
+    if level is None:
+        level = 0.5 * (vol.min() + vol.max())
+    else:
+        try:
+            level = float(level)
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"`level` must be a real number, got {level!r}") from err
+        if level < vol.min() or level > vol.max():
+            raise ValueError(f"`level` must be within the volume's data range "
+                             f"[{vol.min()}, {vol.max()}], got {level}")
+    lev = float(level)
+    if st > 1:
+        vol = np.ascontiguousarray(vol[::st, ::st, ::st])
+        if m is not None:
+            m = m[::st, ::st, ::st]
+        if min(vol.shape) < 2:
+            raise RuntimeError("No surface found at the given iso value.")
+    vol = _aligned(vol, np.dtype(np.float32))
     # device_put of a 64-byte aligned C array aliases it on the CPU (no copy)
-    out = _host_arrays_jit(jax.device_put(vol), lev, None if m is None else jnp.asarray(m))
+    out = _host_arrays_jit(jax.device_put(vol), np.float32(lev),
+                           None if m is None else jnp.asarray(m), method == "lewiner")
     keys, active, code, crossed, finite = (np.asarray(x) for x in out)
-    return _mesh_from_arrays(vol, float(lev), keys, active, code, crossed, bool(finite), sp,
-                             gradient_direction, masked=m is not None)
+    verts, faces, normals, values = _mesh_from_arrays(
+        vol, lev, keys, active, code, crossed, bool(finite), method, compat, st,
+        gradient_direction, sp)
+    if faces.shape[0] == 0:
+        raise RuntimeError("No surface found at the given iso value.")
+    if not allow_degenerate:
+        verts, faces, normals, values = _remove_degenerate(verts, faces, normals, values)
+    if not np.array_equal(sp, (1.0, 1.0, 1.0)):
+        verts = verts * sp  # float32 * float64: float64, as scikit-image
+    return verts, faces, normals, values
+
+
+def _remove_degenerate(verts, faces, normals, values):
+    """Drop faces with two coinciding vertices; merge such vertices into the lowest index."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    v = verts[faces]  # (F, 3, 3)
+    eq01 = (v[:, 0] == v[:, 1]).all(1)
+    eq02 = (v[:, 0] == v[:, 2]).all(1)
+    eq12 = (v[:, 1] == v[:, 2]).all(1)
+    bad = eq01 | eq02 | eq12
+    if not bad.any():
+        return verts, faces.astype(np.int64), normals, values
+    pairs = np.concatenate([faces[eq01][:, [0, 1]], faces[eq02][:, [0, 2]],
+                            faces[eq12][:, [1, 2]]])
+    n = verts.shape[0]
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    rep = np.full(lab.max() + 1, n, np.int64)
+    np.minimum.at(rep, lab, np.arange(n))
+    target = rep[lab]
+    keep = target == np.arange(n)
+    new = np.cumsum(keep) - 1
+    f2 = new[target[faces[~bad]]]
+    return verts[keep], f2.astype(np.int64), normals[keep], values[keep]
 
 
 def _np_gradient(vf, shape, strides, lin, ijk, all_finite):
@@ -392,33 +571,58 @@ def _aligned(a: np.ndarray, dtype) -> np.ndarray:
     return out
 
 
-def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, sp,
-                      gradient_direction, masked=False):
+# skimage's cell-local corner gradients: corner q gets the one-sided differences (low minus
+# high along each axis) taken on the cube line through corner _SK_SWAP[q] (its internal corner
+# numbering pairs corners (.., 1, 0) <-> (.., 1, 1) of axes (0, 1, 2) here)
+_SK_SWAP = np.array([c ^ (((c >> 1) & 1) << 2) for c in range(8)], dtype=np.int64)
+
+
+def _corner_descents(g):
+    """(n, 8, 3): at each corner, ``g(low) - g(high)`` along each axis on the cube."""
+    out = np.empty(g.shape + (3,), g.dtype)
+    for c in range(8):
+        for a in range(3):
+            lo, hi = c & ~(1 << a), c | (1 << a)
+            out[:, c, a] = g[:, lo] - g[:, hi]
+    return out
+
+
+def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method, compat, st,
+                      gradient_direction, sp):
     n0, n1, n2 = vol.shape
     strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
     c1, c2 = keys.shape[1], keys.shape[2]
-    wdt = vol.dtype
+    tb = _flat_table(method)
     cells = np.flatnonzero(active)
     if cells.size == 0:
-        return (np.zeros((0, 3), wdt), np.zeros((0, 3), np.int64), np.zeros((0, 3), wdt),
-                np.zeros((0,), wdt))
+        return (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32),
+                np.zeros((0, 3), np.float32), np.zeros((0,), np.float32))
     k = keys.reshape(-1)[cells].astype(np.int64)
-    nt = _NTRI[k]
-    # ragged gather of each cell's triangles from the flat table
-    first = np.cumsum(nt) - nt
-    ntot = int(first[-1] + nt[-1])
-    tri = _TRI_FLAT[np.repeat(_ROW_START[k] - first, nt) + np.arange(ntot)]  # (T, 3) local edges
     i = cells // (c1 * c2)
     r = cells - i * (c1 * c2)
     j = r // c2
     cbase = i * strides[0] + j * strides[1] + (r - j * c2)  # grid point of each cell's corner 0
+    vf = vol.reshape(-1)
+    corner_lin = (_t.CORNER_OFFSETS @ strides).astype(np.int64)  # (8,)
+    g = vf[cbase[:, None] + corner_lin[None, :]].astype(np.float64) - lev  # (cells, 8)
+    row = k * 2
+    if method == "lewiner":
+        test = tb.test[k]
+        sel = np.flatnonzero(test[:, 0] > 0)
+        if sel.size:
+            row[sel] += _interior_tunnel(np, g[sel], test[sel])
+    nt = tb.ntri[row]
+    # ragged gather of each cell's triangles from the flat table
+    first = np.cumsum(nt) - nt
+    ntot = int(first[-1] + nt[-1])
+    tri = tb.tri_flat[np.repeat(tb.row_start[row] - first, nt) + np.arange(ntot)]  # (T, 3)
 
     # vertices, numbered by (grid point, axis) over the crossed grid edges
     codef = code.reshape(-1)
     pts = np.flatnonzero(crossed)
     pcode = codef[pts]
     pfirst = np.cumsum(_POPCOUNT[pcode]) - _POPCOUNT[pcode]
-    vmap = np.empty(codef.size, dtype=np.int32)  # only read where written (page faults only)
+    vmap = np.empty(codef.size, dtype=np.int64)  # only read where written (page faults only)
     vmap[pts] = pfirst
     bits = np.unpackbits(pcode[:, None], axis=1, count=3, bitorder="little")  # (P, 3) 0/1
     flat_bits = np.flatnonzero(bits.reshape(-1).view(np.bool_))
@@ -431,72 +635,124 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, sp,
     cell_of = np.repeat(np.arange(cells.size), nt)
     tp = cbase[cell_of][:, None] + lo_off[tri]  # (T, 3) low grid point of each corner's edge
     faces = vmap[tp] + _RANK_FLAT[codef[tp] * 3 + np.append(_EDGE_AXIS, 0)[tri]]
-    ccells = np.flatnonzero(_t.CENTER_MASK[k])  # cells (in `cells`) with a centre vertex
+    ccells = np.flatnonzero(tb.center[row])  # cells (in `cells`) with a centre vertex
     has_centre = ccells.size > 0
     if has_centre:
         cid = np.full(cells.size, -1, dtype=np.int64)
         cid[ccells] = n_edge + np.arange(ccells.size)
-        rows, cols = np.nonzero(tri == _t.CENTER)
-        faces[rows, cols] = cid[cell_of[rows]]
-    if gradient_direction == "ascent":
-        faces = np.ascontiguousarray(faces[:, ::-1])
+        rows_c, cols_c = np.nonzero(tri == _t.CENTER)
+        faces[rows_c, cols_c] = cid[cell_of[rows_c]]
 
     q = p + strides[axis]
-    vf = vol.reshape(-1)
     fa = vf[p].astype(np.float64)
     fb = vf[q].astype(np.float64)
     t = (lev - fa) / (fb - fa)  # fb != fa: the edge is crossed
     i0 = p // strides[0]
-    r = p - i0 * strides[0]
-    i1 = r // strides[1]
-    ijk = [i0, i1, r - i1 * strides[1]]
+    rr = p - i0 * strides[0]
+    i1 = rr // strides[1]
+    ijk = [i0, i1, rr - i1 * strides[1]]
     on = [axis == d for d in range(3)]
     verts = np.empty((n_edge, 3), dtype=np.float64)
     for d in range(3):
-        verts[:, d] = (ijk[d] + np.where(on[d], t, 0.0)) * sp[d]
+        verts[:, d] = ijk[d] + np.where(on[d], t, 0.0)
 
-    ga = _np_gradient(vf, vol.shape, strides, p, ijk, all_finite)
-    gb = _np_gradient(vf, vol.shape, strides, q, [ijk[d] + on[d] for d in range(3)], all_finite)
-    g = [ga[d] + t * (gb[d] - ga[d]) for d in range(3)]
-    values = np.abs(g[0]) + np.abs(g[1]) + np.abs(g[2])
-    gp = [g[d] / sp[d] for d in range(3)]
-    nrm = np.sqrt(gp[0] * gp[0] + gp[1] * gp[1] + gp[2] * gp[2])
-    # a vanishing interpolated gradient (possible at saddles): fall back to the edge direction
-    bad = ~(nrm > 0)
-    if np.any(bad):
-        edge_dir = np.sign(fb - fa)
+    if not compat:
+        ga = _np_gradient(vf, vol.shape, strides, p, ijk, all_finite)
+        gb = _np_gradient(vf, vol.shape, strides, q, [ijk[d] + on[d] for d in range(3)],
+                          all_finite)
+        gsp = sp * st
+        gp = [(ga[d] + t * (gb[d] - ga[d])) / gsp[d] for d in range(3)]
+        nrm = np.sqrt(gp[0] * gp[0] + gp[1] * gp[1] + gp[2] * gp[2])
+        # a vanishing interpolated gradient (possible at saddles): fall back to the edge
+        bad = ~(nrm > 0)
+        if np.any(bad):
+            edge_dir = np.sign(fb - fa)
+            for d in range(3):
+                gp[d] = np.where(bad, np.where(on[d], edge_dir / gsp[d], 0.0), gp[d])
+            nrm = np.where(bad, 1.0 / gsp[axis], nrm)
+        normals = np.empty((n_edge, 3), dtype=np.float64)
         for d in range(3):
-            gp[d] = np.where(bad, np.where(on[d], edge_dir / sp[d], 0.0), gp[d])
-        nrm = np.where(bad, 1.0 / sp[axis], nrm)
-    normals = np.empty((n_edge, 3), dtype=np.float64)
-    for d in range(3):
-        normals[:, d] = -gp[d] / nrm
+            normals[:, d] = -gp[d] / nrm
 
     if has_centre:
-        # centre vertices: mean of the crossing points of the loop they close (table mask)
-        member = (_t.CENTER_MASK[k[ccells]][:, None].astype(np.int64) >> np.arange(12)) & 1
-        ep = cbase[ccells][:, None] + lo_off[None, :12]  # (C, 12)
-        idx = vmap[ep] + _RANK_FLAT[codef[ep] * 3 + _EDGE_AXIS[None, :]]
-        idx = np.where(member > 0, idx, 0)
-        w = member / member.sum(1, keepdims=True)
-        cv = np.einsum("ce,ced->cd", w, verts[idx])
-        cn = np.einsum("ce,ced->cd", w, normals[idx])
-        cn /= np.maximum(np.linalg.norm(cn, axis=-1, keepdims=True), 1e-300)
-        cval = np.einsum("ce,ce->c", w, values[idx])
+        gc = g[ccells]
+        if method == "lewiner":
+            loc = np.stack(np.unravel_index(cbase[ccells], vol.shape), axis=1)
+            cv = loc + _lewiner_centre(np, gc)
+        else:
+            member = (tb.center[row[ccells]][:, None] >> np.arange(12)) & 1
+            ep = cbase[ccells][:, None] + lo_off[None, :12]  # (C, 12)
+            idx = vmap[ep] + _RANK_FLAT[codef[ep] * 3 + _EDGE_AXIS[None, :]]
+            idx = np.where(member > 0, idx, 0)
+            w = member / member.sum(1, keepdims=True)
+            cv = np.einsum("ce,ced->cd", w, verts[idx])
         verts = np.concatenate([verts, cv])
-        normals = np.concatenate([normals, cn])
-        values = np.concatenate([values, cval])
+        if not compat:
+            # centre normal: the centre's own interpolated gradient direction, from the
+            # mean of the cell's edge-vertex normals it is surrounded by
+            cn = _centre_normals(faces, cell_of, ccells, normals, n_edge)
+            normals = np.concatenate([normals, cn])
 
+    # values (scikit-image's): largest corner range of the cells using each vertex
+    rng_c = np.maximum(g.max(1), 0.0) - np.minimum(g.min(1), 0.0)
+    values = np.zeros(verts.shape[0], np.float64)
+    np.maximum.at(values, faces.reshape(-1), np.repeat(rng_c[cell_of], 3))
+    if compat:
+        normals = _skimage_normals(verts.shape[0], faces, tri, cell_of, g, ccells, cells.size,
+                                   method)
+
+    if gradient_direction == "ascent":
+        faces = faces[:, ::-1]
     # crossed edges next to NaN or masked-out cells only may be unused: drop them (without
     # those, every crossed edge lies in a cell that emits triangles with it)
-    if not (all_finite and not masked):
-        used = np.zeros(verts.shape[0], dtype=bool)
-        used[faces] = True
-    if not (all_finite and not masked) and not used.all():
+    used = np.zeros(verts.shape[0], dtype=bool)
+    used[faces] = True
+    if not used.all():
         remap = np.cumsum(used) - 1
         faces = remap[faces]
         verts, normals, values = verts[used], normals[used], values[used]
-    return verts.astype(wdt), faces, normals.astype(wdt), values.astype(wdt)
+    verts = (verts * st).astype(np.float32)
+    return (verts, np.ascontiguousarray(faces, dtype=np.int32), normals.astype(np.float32),
+            values.astype(np.float32))
+
+
+def _centre_normals(faces, cell_of, ccells, normals, n_edge):
+    """Unit mean of the edge-vertex normals of each centre vertex's cell triangles."""
+    cpos = np.full(cell_of.max() + 1, -1, np.int64)
+    cpos[ccells] = np.arange(ccells.size)
+    acc = np.zeros((ccells.size, 3))
+    tri_c = cpos[cell_of]
+    sel = np.flatnonzero(tri_c >= 0)
+    for col in range(3):
+        fv = faces[sel, col]
+        ok = fv < n_edge
+        np.add.at(acc, tri_c[sel[ok]], normals[fv[ok]])
+    nn = np.linalg.norm(acc, axis=1, keepdims=True)
+    return acc / np.where(nn > 0, nn, 1.0)
+
+
+def _skimage_normals(nv, faces, tri, cell_of, g, ccells, ncells, method):
+    """scikit-image's normals: see `marching_cubes` (``compat=True``)."""
+    acc = np.zeros((nv, 3))
+    desc = _corner_descents(g)  # (cells, 8, 3)
+    w = 1.0 / (_EPS + np.abs(g))  # (cells, 8)
+    ec = _t.EDGE_CORNERS
+    for col in range(3):
+        e = tri[:, col]
+        cell = cell_of
+        is_edge = e < 12
+        ee = np.where(is_edge, e, 0)
+        ca, cb = ec[ee, 0], ec[ee, 1]
+        contrib = (w[cell, ca][:, None] * desc[cell, _SK_SWAP[ca]]
+                   + w[cell, cb][:, None] * desc[cell, _SK_SWAP[cb]])
+        if not is_edge.all():
+            s = (w[cell][:, :, None] * desc[cell]).sum(1)  # (T, 3)
+            # scikit-image's centre gradient keeps two components, axis 0's sum on axis 2
+            centre = np.stack([np.zeros(len(cell)), s[:, 1], s[:, 0]], axis=1)
+            contrib = np.where(is_edge[:, None], contrib, centre)
+        np.add.at(acc, faces[:, col], contrib)
+    nn = np.linalg.norm(acc, axis=1, keepdims=True)
+    return acc / np.where(nn > 0, nn, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -532,6 +788,7 @@ def marching_cubes_static(
     spacing=(1.0, 1.0, 1.0),
     mask: Bool[ArrayLike, "M N P"] | None = None,
     gradient_direction: str = "descent",
+    method: str = "lewiner",
 ) -> Triangles:
     """Marching cubes with static output shapes: works under `jax.jit`, `jax.grad`, `jax.vmap`.
 
@@ -551,8 +808,13 @@ def marching_cubes_static(
         level: scalar iso value.
         max_triangles: capacity T (static int > 0).
         spacing: (3,) positive spacing (may be traced).
-        mask: optional (M, N, P) bool; cells with all 8 corners True are processed.
+        mask: optional (M, N, P) bool; a cell is processed when True at its far corner
+            (offset (1, 1, 1)), as `marching_cubes`.
         gradient_direction: "descent" (default) or "ascent", see `marching_cubes`.
+        method: "lewiner" (default), "lorensen" or "asymptotic": the same tables and tests as
+            `marching_cubes` (static). Lewiner's centre vertex uses the weights
+            ``1 / (eps + |f - level|)`` with the dtype's eps (scikit-image: float64's), so
+            that its gradient stays finite.
 
     Returns:
         `Triangles` with (T, 3, 3) vertices and normals, (T,) valid, count and overflow.
@@ -562,6 +824,7 @@ def marching_cubes_static(
             or max_triangles <= 0:
         raise ValueError(f"`max_triangles` must be a positive int, got {max_triangles!r}")
     _check_direction(gradient_direction)
+    _check_method(method)
     if not isinstance(spacing, jax.core.Tracer):
         _check_spacing(spacing)
     if not isinstance(level, jax.core.Tracer):
@@ -582,40 +845,46 @@ def marching_cubes_static(
     level = jnp.asarray(level, vol.dtype)
     spacing = jnp.asarray(spacing, vol.dtype)
     return _static_impl(vol, level, spacing, mask, int(max_triangles),
-                        gradient_direction == "ascent")
+                        gradient_direction == "ascent", method)
 
 
-@functools.partial(jax.jit, static_argnums=(4, 5))
-def _static_impl(vol, level, spacing, mask, cap: int, ascent: bool) -> Triangles:
+@functools.partial(jax.jit, static_argnums=(4, 5, 6))
+def _static_impl(vol, level, spacing, mask, cap: int, ascent: bool, method: str) -> Triangles:
     dt = vol.dtype
+    tb = _t.method_table(method)
     ok = jnp.isfinite(vol)
     vsafe = jnp.where(ok, vol, jnp.zeros((), dt))  # double where: NaN never reaches arithmetic
-    keys = _cell_keys(jax.lax.stop_gradient(vol), jax.lax.stop_gradient(level), mask)
+    keys = _cell_keys(jax.lax.stop_gradient(vol), jax.lax.stop_gradient(level), mask,
+                      method == "lewiner")
     cshape = keys.shape
-    ntri_tab = jnp.asarray(_t.NTRI, jnp.int32)
-    tris_tab = jnp.asarray(_t.TRIS, jnp.int32)
     flat = keys.reshape(-1).astype(jnp.int32)
-    nt = ntri_tab[flat]
-    total = nt.sum()
-    n_active = (nt > 0).sum()
-    ncell = min(cap, flat.shape[0])
-    (cells,) = jnp.nonzero(nt > 0, size=ncell, fill_value=0)
+    n_active = (flat > 0).sum()
+    ncell = min(cap, flat.shape[0])  # every active cell has at least one triangle
+    (cells,) = jnp.nonzero(flat > 0, size=ncell, fill_value=0)
     cell_ok = jnp.arange(ncell) < n_active
     k = flat[cells]
-    ntc = jnp.where(cell_ok, ntri_tab[k], 0)
-    slot_ok = jnp.arange(_t.MAX_TRIS)[None, :] < ntc[:, None]  # (ncell, MAX)
+    cidx = jnp.stack(jnp.unravel_index(cells, cshape), axis=-1)  # (ncell, 3)
+    corners = cidx[:, None, :] + jnp.asarray(_t.CORNER_OFFSETS)[None]  # (ncell, 8, 3)
+    gc = vsafe[corners[..., 0], corners[..., 1], corners[..., 2]] - level  # (ncell, 8)
+    row = k * 2
+    if method == "lewiner":
+        test = jnp.asarray(tb.test, jnp.int32)[k]
+        tun = _interior_tunnel(jnp, jax.lax.stop_gradient(gc), test)
+        row = row + tun.astype(jnp.int32)
+    ntc = jnp.where(cell_ok, jnp.asarray(tb.ntri, jnp.int32)[row], 0)
+    total = ntc.sum()
+    slot_ok = jnp.arange(tb.max_tris)[None, :] < ntc[:, None]  # (ncell, MAX)
     (sel,) = jnp.nonzero(slot_ok.reshape(-1), size=cap, fill_value=0)
     count = jnp.minimum(total, cap).astype(jnp.int32)
     valid = jnp.arange(cap) < count
-    ci = sel // _t.MAX_TRIS
-    si = sel % _t.MAX_TRIS
-    edges = tris_tab[k[ci], si]  # (cap, 3), 12 = centre vertex
+    ci = sel // tb.max_tris
+    si = sel % tb.max_tris
+    edges = jnp.asarray(tb.tris, jnp.int32)[row[ci], si]  # (cap, 3), 12 = centre vertex
     edges = jnp.where(valid[:, None], edges, 0)
     if ascent:
         edges = edges[:, ::-1]
 
     # the 12 edge points (and the centre) of every compacted cell: (ncell, 13, 3)
-    cidx = jnp.stack(jnp.unravel_index(cells, cshape), axis=-1)  # (ncell, 3)
     lo = cidx[:, None, :] + jnp.asarray(_EDGE_LO)[None]  # (ncell, 12, 3) grid points
     e = jnp.asarray(np.eye(3, dtype=np.int64)[_EDGE_AXIS])  # (12, 3)
     hi = lo + e
@@ -638,11 +907,21 @@ def _static_impl(vol, level, spacing, mask, cap: int, ascent: bool) -> Triangles
     n2 = jnp.where(use, n2, jnp.sum(g_edge * g_edge, -1, keepdims=True))
     nrm = -g / jnp.sqrt(n2)
 
-    member = (jnp.asarray(_t.CENTER_MASK, jnp.int32)[k][:, None] >> jnp.arange(12)) & 1
+    if method == "lewiner":
+        # Lewiner's centre: corners weighted by 1 / (eps + |g|); its normal: mean of the
+        # normals of the cell's crossed edges
+        w = 1.0 / (jnp.finfo(dt).eps + jnp.abs(gc))  # (ncell, 8)
+        off = jnp.asarray(_t.CORNER_OFFSETS, dt)
+        cpos = (cidx.astype(dt) + (w @ off) / w.sum(1, keepdims=True)) * spacing
+        member = crossed.astype(dt)
+    else:
+        member = ((jnp.asarray(tb.center, jnp.int32)[row][:, None] >> jnp.arange(12))
+                  & 1).astype(dt)
     msum = member.sum(1, keepdims=True)
-    w = (member / jnp.where(msum > 0, msum, 1)).astype(dt)  # (ncell, 12)
-    cpos = jnp.einsum("ce,ced->cd", w, pos)
-    cn = jnp.einsum("ce,ced->cd", w, nrm)
+    wm = member / jnp.where(msum > 0, msum, 1)  # (ncell, 12)
+    if method != "lewiner":
+        cpos = jnp.einsum("ce,ced->cd", wm, pos)
+    cn = jnp.einsum("ce,ced->cd", wm, nrm)
     cn2 = jnp.sum(cn * cn, -1, keepdims=True)
     cn_ok = cn2 > 0
     cn = jnp.where(cn_ok, cn / jnp.sqrt(jnp.where(cn_ok, cn2, 1)), 0)
@@ -653,7 +932,7 @@ def _static_impl(vol, level, spacing, mask, cap: int, ascent: bool) -> Triangles
     nrm = nrm[ci[:, None], edges]
     pos = jnp.where(valid[:, None, None], pos, 0)
     nrm = jnp.where(valid[:, None, None], nrm, 0)
-    return Triangles(pos, nrm, valid, count, total > cap)
+    return Triangles(pos, nrm, valid, count, (total > cap) | (n_active > ncell))
 
 
 def _safe_norm(x, axis=-1):
