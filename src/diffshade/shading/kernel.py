@@ -258,15 +258,11 @@ def _materialize(x):
     return lax.optimization_barrier(x)
 
 
-_REDUCE = "dot"
-
-
 def _reduce(planes, dtype):
+    """Sums of the (materialized) planes: one matrix-vector product."""
     if not planes:
         return jnp.zeros((0,), dtype)
-    if _REDUCE == "dot":
-        return jnp.stack(planes) @ jnp.ones(planes[0].shape, dtype)
-    return jnp.stack([jnp.sum(x) for x in planes])
+    return jnp.stack(planes) @ jnp.ones(planes[0].shape, dtype)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -294,6 +290,7 @@ def _backward(cfg, active, args, ct):
     light_cts = []
     for kind, light in zip(cfg.kinds, args["lights"], strict=True):
         t = _light_terms(kind, light, geo, cfg.model, shin)
+        t = _materialize(t)
         a = ka * light["ambient"]
         dd = kd * light["diffuse"]
         sp = ks * light["specular"]
@@ -458,6 +455,15 @@ def _instantiate(tangent, primal):
         tangent, primal, is_leaf=_is_zero)
 
 
+def _under_differentiation(args) -> bool:
+    """True when the primals carry tangents of an outer derivative (second order).
+
+    `linear_call` takes its residuals (here the primals) as constants, so a derivative of the
+    derivative goes through the exact JVP instead, whose transpose is plain autodiff.
+    """
+    return any(isinstance(x, _AD_TRACERS) for x in jax.tree_util.tree_leaves(args))
+
+
 def _closed_form_backward_applies(cfg, args):
     """The closed-form backward needs materials without per-point fields and one material."""
     if cfg.two_sided and cfg.has_back:
@@ -483,7 +489,8 @@ def _kernel_jvp(cfg, primals, tangents):
         sub = {g: res[g] for g in lin}
         return jax.jvp(lambda s: _forward(cfg, {**res, **s}), (sub,), (lin,))[1]
 
-    if not (_HAS_LINEAR_CALL_BATCHING and _closed_form_backward_applies(cfg, args)):
+    if not (_HAS_LINEAR_CALL_BATCHING and _closed_form_backward_applies(cfg, args)
+            and not _under_differentiation(args)):
         return out, tangent(args, lin)
     active = {g: g in groups for g in _GROUPS}
 
@@ -562,5 +569,13 @@ def _register_linear_call_batching() -> bool:
 
 
 from jax.custom_derivatives import linear_call  # noqa: E402
+
+try:
+    from jax._src.interpreters.ad import JVPTracer as _JVPTracer
+    from jax._src.interpreters.ad import LinearizeTracer as _LinearizeTracer
+
+    _AD_TRACERS: tuple[type, ...] = (_JVPTracer, _LinearizeTracer)
+except ImportError:  # pragma: no cover - other JAX versions: never use linear_call
+    _AD_TRACERS = (jax.core.Tracer,)
 
 _HAS_LINEAR_CALL_BATCHING = _register_linear_call_batching()
