@@ -666,32 +666,47 @@ class SparseSegments(eqx.Module):
         return np.stack(comps, axis=1).reshape(-1, 2, 2)
 
 
-def _block_reduce(x, T: int, op):
-    """``op`` over rows ``[i T, i T + T]`` (clipped to the array) of ``x`` ``(N, ...)`` for
+def _minmax(lo_src, hi_src, axis):
+    """(min of ``lo_src``, max of ``hi_src``) over ``axis`` in one variadic reduction (one
+    pass over the data when both are the same array; NaN propagates)."""
+    dt = lo_src.dtype
+    return jax.lax.reduce(
+        (lo_src, hi_src), (jnp.array(jnp.inf, dt), jnp.array(-jnp.inf, dt)),
+        lambda x, y: (jnp.minimum(x[0], y[0]), jnp.maximum(x[1], y[1])), (axis,))
+
+
+def _block_minmax(lo_src, hi_src, T: int):
+    """Min / max over rows ``[i T, i T + T]`` (clipped to the array) of ``(N, M)`` arrays for
     ``i < ceil((N - 1) / T)``: the samples of the ``i``-th row of tiles, boundary row included."""
-    N = x.shape[0]
+    N, M = lo_src.shape
     nt = -(-(N - 1) // T)
     nb = N // T
-    parts = []
+    los, his = [], []
     if nb:
-        parts.append(op(x[: nb * T].reshape(nb, T, *x.shape[1:]), axis=1))
+        lo, hi = _minmax(lo_src[: nb * T].reshape(nb, T, M), hi_src[: nb * T].reshape(nb, T, M), 1)
+        los.append(lo)
+        his.append(hi)
     if nb * T < N:
-        parts.append(op(x[nb * T:], axis=0, keepdims=True))
-    red = jnp.concatenate(parts, axis=0)[:nt] if len(parts) > 1 else parts[0][:nt]
-    nbnd = (N - 1) // T  # tiles whose boundary row (i + 1) T is in the next block
+        lo, hi = _minmax(lo_src[nb * T:], hi_src[nb * T:], 0)
+        los.append(lo[None])
+        his.append(hi[None])
+    lo = jnp.concatenate(los)[:nt]
+    hi = jnp.concatenate(his)[:nt]
+    nbnd = (N - 1) // T  # tiles whose boundary row (i + 1) T is the first of the next block
     if nbnd:
-        both = op(jnp.stack([red[:nbnd], x[T::T][:nbnd]]), axis=0)
-        red = jnp.concatenate([both, red[nbnd:]], axis=0)
-    return red
+        lo = jnp.concatenate([jnp.minimum(lo[:nbnd], lo_src[T::T][:nbnd]), lo[nbnd:]])
+        hi = jnp.concatenate([jnp.maximum(hi[:nbnd], hi_src[T::T][:nbnd]), hi[nbnd:]])
+    return lo, hi
 
 
 def _tile_bounds(f, T: int):
     """Min and max of the ``(T+1) x (T+1)`` samples of every tile of ``T x T`` cells,
     ``(ceil((H-1)/T), ceil((W-1)/T))`` each.  NaN propagates (a tile with a NaN sample is
-    kept by the screening); one pass over the field per bound, rows first (vectorized)."""
-    lo = _block_reduce(_block_reduce(f, T, jnp.min).T, T, jnp.min).T
-    hi = _block_reduce(_block_reduce(f, T, jnp.max).T, T, jnp.max).T
-    return lo, hi
+    kept by the screening).  One pass over the field (rows first, which vectorizes along
+    the rows), then a pass over the 1/T as large row-reduced arrays."""
+    lo, hi = _block_minmax(f, f, T)
+    lo, hi = _block_minmax(lo.T, hi.T, T)
+    return lo.T, hi.T
 
 
 def _active_tiles(lo, hi, level, tie_above, C):
@@ -828,10 +843,14 @@ def _sparse_geometry(f, level, cell, code, total, *, interpolation, tie_above):
     first = jnp.asarray(corner[_FIRST])
     second = jnp.asarray(corner[_SECOND])
     rf, cf = r.astype(dt), c.astype(dt)
+    edges = (code >> 2, code & 3)
+    # one gather of the four corner values (its transpose: one scatter-add into the field)
+    idx = jnp.concatenate([base + first[e] for e in edges] + [base + second[e] for e in edges])
+    # empty slots read sample 0, maybe NaN: zero it so that no NaN reaches the chain rule
+    vals = jnp.where(valid, ff[idx].reshape(4, K), 0)
     out = []
-    for edge in (code >> 2, code & 3):
-        p = ff[base + first[edge]]
-        q = ff[base + second[edge]]
+    for j, edge in enumerate(edges):
+        p, q = vals[j], vals[2 + j]
         t = _edge_fraction(p, q, _above(p, level, tie_above), _above(q, level, tie_above),
                            level, interpolation, dt)
         # T: (r, c + t), B: (r + 1, c + t), L: (r + t, c), R: (r + t, c + 1)
