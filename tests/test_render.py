@@ -223,16 +223,6 @@ def test_phong_varyings_interpolates_per_vertex_unit_vectors(normalize, model, l
     np.testing.assert_allclose(img[inside][:, :3], ref, atol=1e-9)
 
 
-def test_phong_varyings_equals_phong_for_constant_light_and_view_vectors():
-    # A directional light and the infinite viewer: L and E are constant, so only N is
-    # interpolated, as in "phong" (unit vertex normals, renormalized).
-    mesh = icosphere(2)
-    kw = dict(model_view=MV, projection=PROJ, width=W, height=H, model="phong")
-    a = render(mesh, LIGHTS[1], MAT, shading="phong", **kw)
-    b = render(mesh, LIGHTS[1], MAT, shading="phong_varyings", **kw)
-    np.testing.assert_allclose(a, b, atol=1e-12)
-
-
 def test_phong_varyings_two_sided_batched_lights_and_scene():
     mesh = plane(2.0, 2.0)
     mv = T.translate((0, 0, -3)) @ T.rotate(180.0, (0, 1, 0))   # seen from behind

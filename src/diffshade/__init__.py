@@ -70,6 +70,7 @@ from .raster import lights_to_eye as lights_to_eye
 from .raster import rasterize as rasterize
 from .raster import rasterize_scene as rasterize_scene
 from .raster import render as render
+from .raster import render_tiled as render_tiled
 from .raster import shade_fragments as shade_fragments
 from .raster import sphere_gbuffer as sphere_gbuffer
 from .scene_file import SceneFileError as SceneFileError

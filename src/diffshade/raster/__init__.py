@@ -15,3 +15,4 @@ from .renderer import shade_fragments as shade_fragments
 from .scene import Scene as Scene
 from .scene import changes_coverage as changes_coverage
 from .scene import rasterize_scene as rasterize_scene
+from .tiles import render_tiled as render_tiled
