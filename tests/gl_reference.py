@@ -5,7 +5,8 @@ Not a test file. Import it after putting this folder on `sys.path`:
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
     import gl_reference as glr
 
-The renderer itself lives in `diffshade.reference.opengl` (re-exported here); this module adds the
+The renderers live in `diffshade.reference.glsl` and `diffshade.reference.fixed_function`
+(gathered by `diffshade.reference.opengl`, re-exported here); this module adds the
 test suite's skip policy and small NumPy scene builders written from the textbook formulas
 (gluPerspective, gluLookAt, a UV sphere), independent of diffshade's own geometry and transforms.
 """
@@ -17,6 +18,7 @@ import os
 import numpy as np
 
 from diffshade.reference.opengl import (  # noqa: F401 - re-exported for tests and benchmarks
+    GLSL_SHADINGS,
     LLVMPIPE_SUBPIXEL_BITS,
     MAX_LIGHTS,
     gl_available,
