@@ -1,17 +1,22 @@
 """Rendering a lit sphere mesh: diffshade.render (JAX, jit, CPU) vs Mesa llvmpipe, same run.
 
-Scene: a subdivided-tetrahedron sphere (4096 triangles by default) seen in perspective, one point
-light and one directional light, per-fragment Blinn-Phong ("phong" shading), float32. Prints
+Scene: a subdivided-tetrahedron sphere (3,968 triangles) seen in perspective, one point light and
+one directional light, per-fragment Blinn-Phong ("phong" shading), float32. Rows:
 
-* compile time of the first call (separately), then medians after warm-up of
-* rasterize alone, shade_fragments alone, the full forward render();
-* value_and_grad of an MSE loss against a target image with respect to every light and material
-  leaf: with the coverage rasterized once (fitting's use) and through render() itself;
-* time vs number of triangles (1k..64k at 512^2) and vs pixels (128^2..2048^2 at 4k triangles);
-* llvmpipe's GLSL Blinn-Phong frame of the same scene (tests/gl_reference.py, read-back
-  included) when a GL context is available, and the ratios.
+* forward render() at 256^2 .. 2048^2, with rasterize and shade_fragments alone, and llvmpipe's
+  GLSL Blinn-Phong frame of the same scene (buffers uploaded once; clear, draw and read-back
+  timed), the two timed in alternation so that both see the same machine load;
+* value_and_grad of an MSE loss w.r.t. every light and material leaf with the coverage
+  rasterized once (fitting's use) at 512^2 and 1024^2, against the forward render;
+* compile time of each jitted entry point (rasterize, shade_fragments, render, a new mesh size)
+  and the first render in a fresh process with and without the persistent compilation cache,
+  each in its own subprocess.
 
-    .venv/bin/python benchmarks/bench_render.py [--quick] [--repeats 20] [--json PATH]
+Times are medians of wall-clock time and of process CPU time (llvmpipe's worker threads run in
+this process, so its CPU time is counted too). On a shared machine the wall-clock figures of
+both sides swell with the load; the CPU-time ratio is the steadier one.
+
+    .venv/bin/python benchmarks/bench_render.py [--quick] [--repeats 15] [--json PATH]
 """
 
 from __future__ import annotations
@@ -20,8 +25,10 @@ import argparse
 import json
 import os
 import pathlib
+import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 
 import jax
@@ -44,7 +51,9 @@ else:
     if not ok:
         glr = None
 
-LEVELS = {1024: 4, 4096: 5, 16384: 6, 65536: 7}        # triangles -> subdivisions
+LEVEL = 5                      # tetra_sphere(5): 3,968 triangles
+SIZES = (256, 512, 1024, 2048)
+GRAD_SIZES = (512, 1024)
 
 
 def scene():
@@ -58,39 +67,63 @@ def scene():
                       specular=f([0.6] * 3), emission=f([0.0] * 3), shininess=f(40.0),
                       alpha=f(1.0))
     mv = np.asarray(T.translate((0.0, 0.0, -3.0)), np.float32)
-    return lights, mat, mv
-
-
-def timed(fn, repeats):
-    """(first-call seconds, median ms of `repeats` calls after 2 warm-ups)."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    for _ in range(2):
-        jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return first, float(np.median(ts) * 1e3)
-
-
-def measure(n_tri, size, repeats, grads=True):
-    lights, mat, mv = scene()
-    mesh = tetra_sphere(LEVELS[n_tri])
-    mesh = Mesh(mesh.vertices.astype(jnp.float32), mesh.faces, mesh.normals.astype(jnp.float32))
     proj = np.asarray(T.perspective(40.0, 1.0, 0.5, 20.0), np.float32)
+    return lights, mat, mv, proj
+
+
+def sphere(level=LEVEL):
+    m = tetra_sphere(level)
+    return Mesh(m.vertices.astype(jnp.float32), m.faces, m.normals.astype(jnp.float32))
+
+
+def interleaved(fns, repeats, warmup=2):
+    """{name: (wall ms, CPU ms)} medians; the functions run in turn, `repeats` rounds."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            jax.block_until_ready(fn())
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(fn())
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (float(np.median(wall[k]) * 1e3), float(np.median(cpu[k]) * 1e3)) for k in fns}
+
+
+class Llvmpipe:
+    """The same scene uploaded once to Mesa's core-profile context; `draw()` renders it and
+    reads the RGBA32F image back."""
+
+    def __init__(self, mesh, lights, mat, mv, proj, size):
+        from diffshade.reference.glsl import _GLSLScene
+
+        self._scene = _GLSLScene(
+            np.asarray(mesh.vertices, np.float64), np.asarray(mesh.normals, np.float64),
+            np.asarray(mesh.faces), lights, mat, np.asarray(mv, np.float64),
+            np.asarray(proj, np.float64), size, size, shading="phong", model="blinn",
+            background=(0.0, 0.0, 0.0, 0.0), global_ambient=0.2, local_viewer=False,
+            two_sided=False, clamp_vertex_colors=False, lights_in="eye")
+
+    def draw(self):
+        return self._scene.draw()
+
+    def release(self):
+        self._scene.release()
+
+
+def measure_size(size, repeats, grads):
+    lights, mat, mv, proj = scene()
+    mesh = sphere()
     kw = dict(model_view=mv, projection=proj, width=size, height=size)
-    out = {"triangles": n_tri, "pixels": size * size, "size": size}
-    out["compile_s"], out["forward_ms"] = timed(
-        lambda: render(mesh, lights, mat, shading="phong", **kw), repeats)
-    _, out["raster_ms"] = timed(lambda: rasterize(mesh, **kw), repeats)
     frags = rasterize(mesh, **kw)
-    _, out["shade_ms"] = timed(
-        lambda: shade_fragments(frags, mesh, lights, mat, model_view=mv, shading="phong"),
-        repeats)
-    out["covered_pixels"] = int(np.asarray(frags.mask).sum())
+    fns = {
+        "render": lambda: render(mesh, lights, mat, shading="phong", **kw),
+        "rasterize": lambda: rasterize(mesh, **kw),
+        "shade_fragments": lambda: shade_fragments(frags, mesh, lights, mat, model_view=mv,
+                                                   shading="phong"),
+    }
     if grads:
         target = jnp.full((size, size, 3), 0.5, jnp.float32)
 
@@ -101,79 +134,138 @@ def measure(n_tri, size, repeats, grads=True):
                 return jnp.mean((img[..., :3] - target) ** 2)
             return jax.value_and_grad(loss)(params)
 
-        def vg_render(params):
-            def loss(p):
-                img = render(mesh, p[0], p[1], shading="phong", **kw)
-                return jnp.mean((img[..., :3] - target) ** 2)
-            return jax.value_and_grad(loss)(params)
-
-        out["grad_compile_s"], out["value_and_grad_ms"] = timed(
-            lambda: vg_fixed((lights, mat), frags), repeats)
-        _, out["value_and_grad_render_ms"] = timed(lambda: vg_render((lights, mat)), repeats)
+        fns["value_and_grad"] = lambda: vg_fixed((lights, mat), frags)
+    gl = None
     if glr is not None:
-        v = np.asarray(mesh.vertices, np.float64)
         try:
-            out["llvmpipe_ms"] = glr.time_glsl_render(
-                v, np.asarray(mesh.normals, np.float64), np.asarray(mesh.faces), lights, mat,
-                np.asarray(mv, np.float64), np.asarray(proj, np.float64), size, size,
-                repeats=repeats, shading="phong")
+            gl = Llvmpipe(mesh, lights, mat, mv, proj, size)
+            fns["llvmpipe"] = gl.draw
         except Exception as err:   # report, do not hide
-            out["llvmpipe_error"] = f"{type(err).__name__}: {err}"
+            print(f"  llvmpipe error at {size}^2: {type(err).__name__}: {err}")
+    try:
+        t = interleaved(fns, repeats)
+    finally:
+        if gl is not None:
+            gl.release()
+    out = {"size": size, "triangles": int(mesh.n_faces), "covered_pixels":
+           int(np.asarray(frags.mask).sum())}
+    for k, (w, c) in t.items():
+        out[f"{k}_ms"], out[f"{k}_cpu_ms"] = w, c
     return out
 
 
 def _fmt(r):
-    s = (f"{r['triangles']:>6} tri {r['size']:>4}^2: compile {r['compile_s']:5.2f} s  "
-         f"forward {r['forward_ms']:8.2f} ms (raster {r['raster_ms']:7.2f}, shade "
-         f"{r['shade_ms']:7.2f})")
-    if "value_and_grad_ms" in r:
-        vg = r["value_and_grad_ms"]
-        s += (f"  value_and_grad {vg:7.2f} ms (x{vg / r['forward_ms']:.2f}"
-              f" fwd; through render {r['value_and_grad_render_ms']:.2f})")
+    s = (f"{r['size']:>4}^2: render {r['render_ms']:7.1f} ms (cpu {r['render_cpu_ms']:6.1f}) = "
+         f"rasterize {r['rasterize_ms']:6.1f} ({r['rasterize_cpu_ms']:6.1f}) + shade "
+         f"{r['shade_fragments_ms']:6.1f} ({r['shade_fragments_cpu_ms']:6.1f})")
     if "llvmpipe_ms" in r:
-        gl = r["llvmpipe_ms"]
-        s += f"  llvmpipe {gl:6.2f} ms  ratio x{r['forward_ms'] / gl:.2f}"
-    elif "llvmpipe_error" in r:
-        s += f"  llvmpipe error: {r['llvmpipe_error']}"
+        s += (f" | llvmpipe {r['llvmpipe_ms']:6.1f} ({r['llvmpipe_cpu_ms']:6.1f}) | ratio "
+              f"x{r['render_ms'] / r['llvmpipe_ms']:.2f} wall, "
+              f"x{r['render_cpu_ms'] / r['llvmpipe_cpu_ms']:.2f} cpu")
+    if "value_and_grad_ms" in r:
+        s += (f" | value_and_grad {r['value_and_grad_ms']:6.1f} ({r['value_and_grad_cpu_ms']:6.1f})"
+              f" = x{r['value_and_grad_ms'] / r['render_ms']:.2f} the forward render"
+              f" (cpu x{r['value_and_grad_cpu_ms'] / r['render_cpu_ms']:.2f})")
     return s
+
+
+# --- compile time and first render, each in a fresh process ------------------------------------
+
+_CHILD = textwrap.dedent("""
+    import json, sys, time
+    t0 = time.perf_counter()
+    import jax, jax.numpy as jnp
+    sys.path.insert(0, {bench_dir!r})
+    import bench_render as b
+    import diffshade as ds
+    from diffshade.geometry import Mesh
+    from diffshade.raster import rasterize, render, shade_fragments
+    out = {{"import_s": time.perf_counter() - t0, "cache_dir": ds.compilation_cache.cache_dir()}}
+    lights, mat, mv, proj = b.scene()
+    mesh = b.sphere()
+    kw = dict(model_view=mv, projection=proj, width={size}, height={size})
+
+    def first(name, fn):
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn())
+        out[name + "_s"] = time.perf_counter() - t0
+        out[name + "_cpu_s"] = time.process_time() - c0
+
+    if {parts!r}:
+        first("rasterize", lambda: rasterize(mesh, **kw))
+        frags = rasterize(mesh, **kw)
+        first("shade_fragments", lambda: shade_fragments(frags, mesh, lights, mat, model_view=mv,
+                                                         shading="phong"))
+    else:
+        first("render", lambda: render(mesh, lights, mat, shading="phong", **kw))
+        # a mesh with other vertex and face counts (the same bucket): no new rasterizer
+        smaller = Mesh(mesh.vertices[:-2], mesh.faces[:-40], mesh.normals[:-2])
+        first("render_new_mesh_size", lambda: render(smaller, lights, mat, shading="phong", **kw))
+    print("RESULT " + json.dumps(out))
+""")
+
+
+def fresh_process(size, *, cache, parts):
+    """Timings of the first calls in a new Python process. `cache`: a folder, or None (off)."""
+    env = dict(os.environ)
+    env["DIFFSHADE_COMPILATION_CACHE"] = "0" if cache is None else str(cache)
+    code = _CHILD.format(bench_dir=str(pathlib.Path(__file__).resolve().parent), size=size,
+                         parts=parts)
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          check=False)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    raise RuntimeError(f"benchmark subprocess failed:\n{proc.stderr[-2000:]}")
+
+
+def measure_startup(size=512):
+    res = {"uncached_parts": fresh_process(size, cache=None, parts=True),
+           "uncached": fresh_process(size, cache=None, parts=False)}
+    with tempfile.TemporaryDirectory() as tmp:
+        res["cache_cold"] = fresh_process(size, cache=tmp, parts=False)     # fills the cache
+        res["cache_warm"] = fresh_process(size, cache=tmp, parts=False)
+        res["cache_warm_parts"] = fresh_process(size, cache=tmp, parts=True)
+        res["cache_entries"] = len(os.listdir(tmp))
+    return res
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer sizes and repeats")
+    ap.add_argument("--quick", action="store_true", help="fewer repeats")
     ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--sizes", type=int, nargs="*", default=list(SIZES))
+    ap.add_argument("--no-startup", action="store_true", help="skip the fresh-process rows")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
-    repeats = args.repeats or (5 if args.quick else 20)
-    print(f"jax {jax.__version__}, backend {jax.default_backend()}, float32, {os.cpu_count()} CPUs")
-    if glr is None:
-        print(f"llvmpipe: unavailable ({GL_REASON})")
-    else:
-        print(f"llvmpipe: {glr.renderer_string('core')}")
-    results = {"headline": [], "triangles": [], "pixels": []}
-    print("\n-- headline scenes (per-fragment Blinn-Phong, 2 lights) --")
-    for size in ((256, 512) if args.quick else (256, 512)):
-        r = measure(4096, size, repeats)
-        results["headline"].append(r)
-        print(_fmt(r))
-    print("\n-- time vs triangles at 512^2 --")
-    for n in ((1024, 16384) if args.quick else (1024, 4096, 16384, 65536)):
-        r = measure(n, 512, repeats, grads=False)
-        results["triangles"].append(r)
-        print(_fmt(r))
-    print("\n-- time vs pixels, 4096 triangles --")
-    for size in ((128, 1024) if args.quick else (128, 256, 512, 1024, 2048)):
-        r = measure(4096, size, max(3, repeats // (1 if size <= 512 else 4)), grads=False)
-        results["pixels"].append(r)
-        print(_fmt(r))
-    head = results["headline"][0]
-    print("\nsummary (256^2, 4096 triangles):")
-    print(f"  forward {head['forward_ms']:.2f} ms; "
-          f"value_and_grad {head['value_and_grad_ms']:.2f} ms"
-          f" = x{head['value_and_grad_ms'] / head['forward_ms']:.2f} forward (target <= x3)")
-    if "llvmpipe_ms" in head:
-        print(f"  llvmpipe {head['llvmpipe_ms']:.2f} ms: forward = x"
-              f"{head['forward_ms'] / head['llvmpipe_ms']:.2f} llvmpipe (target <= x4)")
+    repeats = args.repeats or (5 if args.quick else 15)
+    print(f"jax {jax.__version__}, backend {jax.default_backend()}, float32, {os.cpu_count()} CPUs, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"llvmpipe: {GL_REASON if glr is None else glr.renderer_string('core')}")
+    results = {"sizes": []}
+    print(f"\n-- forward render vs llvmpipe, {sphere().n_faces} triangles, per-fragment "
+          "Blinn-Phong, 2 lights (wall ms, cpu ms in parentheses) --")
+    for size in args.sizes:
+        reps = max(3, repeats if size <= 512 else repeats // (2 if size <= 1024 else 4))
+        r = measure_size(size, reps, grads=size in GRAD_SIZES)
+        results["sizes"].append(r)
+        print(_fmt(r), flush=True)
+    if not args.no_startup:
+        print("\n-- first calls in a fresh process, 512^2 (seconds; compile time included) --")
+        st = measure_startup(512)
+        results["startup"] = st
+        u, up = st["uncached"], st["uncached_parts"]
+        print(f"no cache: rasterize {up['rasterize_s']:.2f} s, shade_fragments "
+              f"{up['shade_fragments_s']:.2f} s (separately); render {u['render_s']:.2f} s; "
+              f"then a new mesh size {u['render_new_mesh_size_s']:.2f} s")
+        for k in ("cache_cold", "cache_warm"):
+            c = st[k]
+            print(f"{k.replace('_', ' ')}: first render {c['render_s']:.2f} s (cpu "
+                  f"{c['render_cpu_s']:.2f}), new mesh size {c['render_new_mesh_size_s']:.2f} s")
+        w = st["cache_warm_parts"]
+        print(f"cache warm: rasterize {w['rasterize_s']:.2f} s, shade_fragments "
+              f"{w['shade_fragments_s']:.2f} s; {st['cache_entries']} cache entries "
+              f"(import diffshade {u['import_s']:.2f} s, not included)")
     if args.json:
         path = pathlib.Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)

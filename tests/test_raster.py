@@ -281,3 +281,23 @@ def test_fragments_type_and_bad_arguments():
     with pytest.raises(TypeError, match="mesh"):
         rasterize(np.zeros((3, 3)), model_view=np.eye(4), projection=np.eye(4), width=4,
                   height=4)
+
+
+def test_meshes_of_nearby_sizes_share_one_compiled_rasterizer():
+    from diffshade.raster import rasterizer as R
+
+    mesh = icosphere(2)                                         # 162 vertices, 320 faces
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    kw = dict(model_view=T.translate((0, 0, -3)), projection=T.perspective(45, W / H, 0.5, 10),
+              width=W, height=H, chunk=8, capacity=1024)
+    ref = rasterize(mesh, **kw)
+    before = R._raster._cache_size()
+    # extra unused vertices and a few faces fewer: the same padded shapes, the same program
+    fewer = rasterize(Mesh(np.concatenate([v, np.zeros((5, 3))]), f[:-7]), **kw)
+    assert R._raster._cache_size() == before
+    ids = np.asarray(fewer.triangle_id)
+    same = np.asarray(ref.triangle_id) < len(f) - 7
+    np.testing.assert_array_equal(ids[same], np.asarray(ref.triangle_id)[same])
+    np.testing.assert_allclose(np.asarray(fewer.barycentric)[same],
+                               np.asarray(ref.barycentric)[same], atol=1e-12)
+    assert ids.max() < len(f) - 7

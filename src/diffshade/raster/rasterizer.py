@@ -25,16 +25,21 @@ Pipeline (OpenGL conventions, see `diffshade.transforms`):
    the triangle with the smallest index wins (the first drawn, as in GL).
 6. Output images have row 0 at the TOP: window row y is image row height - 1 - y.
 
-Speed: the cost grows with the number of fragments tested, not pixels x triangles. Each
-triangle's pixel bounding box is cut into chunks of `chunk` x `chunk` pixels; every chunk tests its
-pixels and the depths are resolved by scatter-min into the z-buffer (then a second scatter-min picks
-the smallest triangle index among the nearest fragments). Under jit the number of chunks must be
-static: `capacity` chunk slots. When `rasterize` is called with concrete geometry (also inside a
-caller's jit that closes over the mesh) it counts the chunks first on the host and picks the
+Speed: the cost grows with the number of fragments tested, not pixels x triangles. The window is
+cut into square tiles of `chunk` x `chunk` pixels on a fixed grid; every (triangle, tile its pixel
+box touches) pair is a slot, listed in triangle order without sorting (a prefix sum of the
+triangles' tile counts). A slot tests the pixels of its tile with the triangle's edge and depth
+functions, affine in the pixel position, and the depth test is two scatter-min passes over whole
+tile rows (the nearest depth, then the smallest triangle index at that depth); the winners'
+perspective-correct barycentrics are evaluated once per pixel. Under jit the number of slots must
+be static: `capacity` slots. When `rasterize` is called with concrete geometry (also inside a
+caller's jit that closes over the mesh) it counts the slots first on the host and picks the
 capacity itself (rounded up to 2^k times 1, 1.25, 1.5 or 1.75, so that recompilations are rare),
-and the chunk size (4, 8 or 16) that tests the fewest pixels. When the geometry is traced (the
-caller jits over the mesh) `capacity` must be given, and a frame that needs more chunks raises an
-error at run time (`equinox.error_if`): a triangle is never silently missing.
+and the tile size (4, 8 or 16) with the least work. When the geometry is traced (the caller jits
+over the mesh) `capacity` must be given, and a frame that needs more slots raises an error at run
+time (`equinox.error_if`): a triangle is never silently missing. Vertex and face arrays are padded
+to the same rounded sizes (the extra faces have no area), so that meshes of nearby sizes share one
+compiled rasterizer.
 
 Rasterization is not differentiated: coverage is piecewise constant in the geometry. Shading
 (`diffshade.render`) differentiates through the values interpolated at fixed coverage.
@@ -59,7 +64,8 @@ __all__ = ["Fragments", "rasterize", "count_chunks", "SUBPIXEL_BITS"]
 SUBPIXEL_BITS = 8
 _SNAP = float(2**SUBPIXEL_BITS)
 _NO_TRI = np.iinfo(np.int32).max
-_CHUNKS = (4, 8, 16)   # chunk sizes tried when `chunk` is None
+_CHUNKS = (4, 8, 16)   # tile sizes tried when `chunk` is None
+_SLOT_COST = 32        # the cost of a slot beyond its pixels, in pixel tests (measured)
 
 
 class Fragments(eqx.Module):
@@ -72,7 +78,7 @@ class Fragments(eqx.Module):
             to 1; zeros where empty.
         depth: (H, W) window depth in [0, 1] (z_ndc / 2 + 1/2); 1.0 where empty (GL's clear).
         front_facing: (H, W) bool, True where the face is counter-clockwise in window space.
-        n_chunks: () int32, chunk slots the frame needed (<= capacity).
+        n_chunks: () int32, (triangle, tile) slots the frame needed (<= capacity).
     """
 
     triangle_id: Int[Array, "H W"]
@@ -105,13 +111,10 @@ def _window(vertices, mvp, width, height):
     return xs, ys, zw, w, xw, yw
 
 
-def _setup(vertices, faces, mvp, width, height, cull_backfaces):
-    """Per-triangle data (all (m, ...)): pixel boxes and whether the triangle is drawn, the
-    canonical edge functions and depth plane (coverage, from the snapped positions) and the
-    interpolation planes (barycentrics and depth, from the unsnapped positions)."""
-    xs, ys, zw, w, xr, yr = _window(vertices, mvp, width, height)
-    x, y, z, ww = xs[faces], ys[faces], zw[faces], w[faces]          # (m, 3)
-    xr, yr = xr[faces], yr[faces]
+def _triangles(vertices, faces, mvp, width, height, cull_backfaces):
+    """Per-triangle window data (all (m, ...)): pixel boxes and whether the triangle is drawn."""
+    per_vertex = jnp.stack(_window(vertices, mvp, width, height), 1)   # (n, 6)
+    x, y, z, ww, xr, yr = jnp.moveaxis(per_vertex[faces], 2, 0)      # (m, 3) each: one gather
     area2 = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
     front = area2 > 0
     orient = jnp.where(front, 1.0, -1.0).astype(x.dtype)
@@ -128,6 +131,17 @@ def _setup(vertices, faces, mvp, width, height, cull_backfaces):
     keep = keep & jnp.all((lo <= hi) & (hi >= 0) & (lo <= size - 1), axis=1)
     box = jnp.concatenate([jnp.clip(lo, 0, size - 1), jnp.clip(hi, 0, size - 1)], 1)
     box = jnp.where(keep[:, None], box, 0).astype(jnp.int32)          # (m, 4) x0 y0 x1 y1
+    return dict(x=x, y=y, z=z, ww=ww, xr=xr, yr=yr, area2=area2, front=front, orient=orient,
+                keep=keep, box=box)
+
+
+def _setup(vertices, faces, mvp, width, height, cull_backfaces):
+    """Per-triangle data (all (m, ...)): pixel boxes and whether the triangle is drawn, the
+    canonical edge functions and depth plane (coverage, from the snapped positions) and the
+    interpolation planes (barycentrics and depth, from the unsnapped positions)."""
+    t = _triangles(vertices, faces, mvp, width, height, cull_backfaces)
+    x, y, z, ww, xr, yr = (t[k] for k in ("x", "y", "z", "ww", "xr", "yr"))
+    area2, front, orient = t["area2"], t["front"], t["orient"]
 
     # Edge k is opposite vertex k: from vertex k+1 to vertex k+2 (counter-clockwise when front).
     # Its function is evaluated from the end points in (x, y) order, so that the two triangles
@@ -172,7 +186,7 @@ def _setup(vertices, faces, mvp, width, height, cull_backfaces):
     resolve = tuple([xr[:, 0], yr[:, 0]] + [a[k] * inv_w[:, k] for k in range(3)]
                     + [b[k] * inv_w[:, k] for k in range(3)]
                     + [c0 * inv_w[:, 0], z[:, 0], za, zb, front.astype(x.dtype)])
-    return dict(keep=keep, box=box, edge=edge, resolve=resolve)
+    return dict(keep=t["keep"], box=t["box"], edge=edge, resolve=resolve)
 
 
 def _tile_counts(box, tile):
@@ -186,7 +200,7 @@ def _tile_counts(box, tile):
 @functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunks"))
 def _count(vertices, faces, mvp, *, width, height, cull_backfaces, chunks=_CHUNKS):
     """Tile slots needed for each tile size in `chunks`."""
-    s = _setup(vertices, faces, mvp, width, height, cull_backfaces)
+    s = _triangles(vertices, faces, mvp, width, height, cull_backfaces)
     return jnp.stack([jnp.sum(jnp.where(s["keep"], _tile_counts(s["box"], c)[0], 0))
                       for c in chunks])
 
@@ -197,6 +211,10 @@ def _materialize(tree, always_true):
     each consumer); `always_true` must hold at run time, the other branch is never taken."""
     return jax.lax.cond(always_true, lambda t: t,
                         lambda t: jax.tree.map(jnp.zeros_like, t), tree)
+
+
+def _take_rows(table, idx):
+    return jnp.take(table, idx, axis=0, mode="clip")
 
 
 def _take(columns, idx):
@@ -217,8 +235,8 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     total = incl[-1]
     # Per-triangle tables are computed once: otherwise XLA fuses their construction into every
     # gather and rebuilds a triangle's row for each slot and each pixel.
-    tabs = _materialize(dict(edge=s["edge"], resolve=s["resolve"],
-                             ints=(incl - count, tx0, ty0, tnx)), total >= 0)
+    tabs = _materialize(dict(edge=jnp.stack(s["edge"], 1), resolve=s["resolve"],
+                             ints=jnp.stack((incl - count, tx0, ty0, tnx), 1)), total >= 0)
 
     # Slots: one per (triangle, tile its box touches), in triangle order. A slot's triangle is
     # the number of triangles whose slots all lie before it (sort-free: marks and a prefix sum).
@@ -226,7 +244,8 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     marks = jnp.zeros((capacity,), jnp.int32).at[incl].add(1, mode="drop")
     tri = jnp.minimum(jnp.cumsum(marks), faces.shape[0] - 1)
     live = slot < total
-    ti = _take(tabs["ints"], tri)
+    # Slot-level tables are gathered as rows (few indices); per-pixel ones by column.
+    ti = _take_rows(tabs["ints"], tri).T
     local = slot - ti[0]
     tx = ti[1] + local % ti[3]
     ty = ti[2] + local // ti[3]
@@ -239,7 +258,7 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     iy = jnp.repeat(jnp.arange(S, dtype=dt), S)[None, :]
     ox = (tx * S).astype(dt) + 0.5
     oy = (ty * S).astype(dt) + 0.5
-    e = _take(tabs["edge"], tri)                                       # 23 x (C,)
+    e = _take_rows(tabs["edge"], tri).T                                # (23, C)
     inside = None
     for k in range(3):
         sg = e[12 + k]
@@ -326,36 +345,82 @@ def _prepare(mesh, model_view, projection, width, height):
     return mvp, width, height
 
 
-_COUNT_CACHE: dict = {}
+def _bucket(n: int) -> int:
+    """Array length for n vertices or faces: the same rounding as capacities, so that meshes of
+    nearby sizes share one compiled rasterizer."""
+    return _round_capacity(n)
 
 
-def _cached_counts(verts, faces, mvp, chunks, kw):
-    """Chunk counts per chunk size, remembered for the last few (mesh arrays, camera) pairs so
+def _pad_rows(a, n):
+    """`a` with zero rows appended up to n rows (NumPy stays NumPy)."""
+    extra = n - a.shape[0]
+    if extra == 0:
+        return a
+    xp = np if isinstance(a, np.ndarray) else jnp
+    return xp.concatenate([a, xp.zeros((extra,) + a.shape[1:], a.dtype)], 0)
+
+
+class _WeakCache:
+    """A few values keyed by (arrays, extra key), dropped when an array is garbage-collected."""
+
+    def __init__(self, size):
+        self.size, self.data = size, {}
+
+    def get(self, arrays, key, make):
+        full = (tuple(id(a) for a in arrays), key)
+        hit = self.data.get(full)
+        if hit is not None and all(r() is a for r, a in zip(hit[0], arrays, strict=True)):
+            return hit[1]
+        value = make()
+        try:
+            refs = tuple(weakref.ref(a) for a in arrays)
+        except TypeError:      # arrays without weak references: do not cache
+            return value
+        if len(self.data) >= self.size:
+            self.data.pop(next(iter(self.data)))
+        self.data[full] = (refs, value)
+        return value
+
+
+_PADDED = _WeakCache(16)
+_COUNTS = _WeakCache(32)
+
+
+def _padded_mesh(verts, faces):
+    """Vertices and faces padded to bucket sizes with zeros; the extra faces (0, 0, 0) have no
+    area and are never drawn. Concrete arrays are padded once on the host and remembered."""
+    nv, nf = _bucket(verts.shape[0]), _bucket(faces.shape[0])
+    if not (is_concrete(verts) and is_concrete(faces)):
+        return _pad_rows(verts, nv), _pad_rows(faces.astype(jnp.int32), nf)
+
+    def make():
+        v = _pad_rows(np.asarray(verts), nv)
+        f = _pad_rows(np.asarray(faces).astype(np.int32), nf)
+        return jnp.asarray(v), jnp.asarray(f)
+
+    return _PADDED.get((verts, faces), None, make)
+
+
+def _cached_counts(mesh_arrays, padded, mvp, chunks, kw):
+    """Slot counts per tile size, remembered for the last few (mesh arrays, camera) pairs so
     that re-rendering a scene (fitting, benchmarks) skips the counting pass and its host sync."""
-    key = (id(verts), id(faces), np.asarray(mvp).tobytes(), str(np.asarray(mvp).dtype), chunks,
-           tuple(sorted(kw.items())))
-    hit = _COUNT_CACHE.get(key)
-    if hit is not None and hit[0]() is verts and hit[1]() is faces:
-        return hit[2]
-    with jax.ensure_compile_time_eval():
-        counts = np.asarray(_count(verts, faces, mvp, chunks=chunks, **kw)).tolist()
-    counts = dict(zip(chunks, counts, strict=True))
-    try:
-        refs = (weakref.ref(verts), weakref.ref(faces))
-    except TypeError:          # arrays without weak references: do not cache
-        return counts
-    if len(_COUNT_CACHE) >= 32:
-        _COUNT_CACHE.pop(next(iter(_COUNT_CACHE)))
-    _COUNT_CACHE[key] = (*refs, counts)
-    return counts
+    mvp = np.asarray(mvp)
+    key = (mvp.tobytes(), str(mvp.dtype), chunks, tuple(sorted(kw.items())))
+
+    def make():
+        with jax.ensure_compile_time_eval():
+            counts = np.asarray(_count(*padded, mvp, chunks=chunks, **kw)).tolist()
+        return dict(zip(chunks, counts, strict=True))
+
+    return _COUNTS.get(mesh_arrays, key, make)
 
 
 def count_chunks(mesh: Mesh, *, model_view, projection, width: int, height: int,
                  cull_backfaces: bool = False) -> dict[int, int]:
-    """Chunk slots a frame needs, {chunk size: count} for chunk sizes 4, 8 and 16 (concrete
-    inputs). Use it to size `capacity` before jitting over the geometry."""
+    """(Triangle, tile) slots a frame needs, {tile size: count} for tile sizes 4, 8 and 16
+    (concrete inputs). Use it to size `capacity` before jitting over the geometry."""
     mvp, width, height = _prepare(mesh, model_view, projection, width, height)
-    counts = _count(mesh.vertices, mesh.faces, mvp, width=width, height=height,
+    counts = _count(*_padded_mesh(mesh.vertices, mesh.faces), mvp, width=width, height=height,
                     cull_backfaces=bool(cull_backfaces))
     return {c: int(n) for c, n in zip(_CHUNKS, np.asarray(counts), strict=True)}
 
@@ -378,9 +443,9 @@ def rasterize(
         model_view, projection: (4, 4) matrices (OpenGL conventions, `diffshade.transforms`).
         width, height: image size in pixels.
         cull_backfaces: drop clockwise (back-facing) triangles, as glCullFace(GL_BACK).
-        chunk: side in pixels of the square chunks that triangles' boxes are cut into (static).
-            None: the size among 4, 8, 16 that tests the fewest pixels (8 when traced).
-        capacity: number of chunk slots (static). With concrete geometry the slots are always
+        chunk: side in pixels of the square window tiles (static). None: the size among 4, 8,
+            16 with the least work (8 when traced).
+        capacity: number of (triangle, tile) slots (static). With concrete geometry the slots are always
             counted first, and a missing or too small capacity is replaced by the count rounded
             up. Required when the geometry is traced; exceeding it then raises a runtime error.
 
@@ -392,15 +457,15 @@ def rasterize(
         chunk = _check_size(chunk, "chunk")
     if capacity is not None:
         capacity = _check_size(capacity, "capacity")
-    verts, faces = mesh.vertices, mesh.faces
+    verts, faces = _padded_mesh(mesh.vertices, mesh.faces)
     kw = dict(width=width, height=height, cull_backfaces=bool(cull_backfaces))
     if all(is_concrete(a) for a in (verts, faces, mvp)):
-        # Count the chunks on the host (also when called inside someone's jit over other
+        # Count the slots on the host (also when called inside someone's jit over other
         # arguments): the capacity is then always sufficient.
         chunks = _CHUNKS if chunk is None else (chunk,)
-        counts = _cached_counts(verts, faces, mvp, chunks, kw)
+        counts = _cached_counts((mesh.vertices, mesh.faces), (verts, faces), mvp, chunks, kw)
         if chunk is None:
-            chunk = min(chunks, key=lambda c: _round_capacity(counts[c]) * c * c)
+            chunk = min(chunks, key=lambda c: _round_capacity(counts[c]) * (c * c + _SLOT_COST))
         need = _round_capacity(counts[chunk])
         capacity = need if capacity is None or capacity < counts[chunk] else capacity
         return _raster(verts, faces, mvp, chunk=chunk, capacity=capacity, **kw)
