@@ -13,11 +13,13 @@ The public API is re-exported here. The subpackages follow the pipeline, and not
 
 from . import _compilation_cache as compilation_cache  # noqa: F401 - persistent JAX cache, on by default
 from . import geometry as geometry
+from .fitting import BatchFitResult as BatchFitResult
 from .fitting import BoundedLevenbergMarquardt as BoundedLevenbergMarquardt
 from .fitting import FitResult as FitResult
 from .fitting import TexelMaps as TexelMaps
 from .fitting import check_params as check_params
 from .fitting import fit as fit
+from .fitting import fit_batch as fit_batch
 from .fitting import fit_texels as fit_texels
 from .fitting import free_leaf_domains as free_leaf_domains
 from .fitting import solve as solve

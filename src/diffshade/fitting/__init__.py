@@ -1,5 +1,7 @@
 """Fitting: least-squares fits of scene parameters to images (optimistix solvers)."""
 
+from .batch import BatchFitResult as BatchFitResult
+from .batch import fit_batch as fit_batch
 from .bounded_lm import BoundedLevenbergMarquardt as BoundedLevenbergMarquardt
 from .checks import check_params as check_params
 from .least_squares import FitResult as FitResult

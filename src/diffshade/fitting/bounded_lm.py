@@ -9,7 +9,8 @@ in the manner of the projected trust-region methods of Ceres and LeastSquaresOpt
 2. Step: the damped Gauss-Newton step of the free variables,
    min ||J_F d + r||^2 + lam ||D_F d||^2, with Marquardt's scaling D^2 = the running maximum of
    diag(J^T J). The Jacobian is materialised by forward mode (one JVP per parameter) and reduced
-   once per accepted point to its R factor (J = QR), so that trial steps cost an n x n solve.
+   once per accepted point to J^T J and J^T r (n x n; XLA's QR of a tall matrix is 100x slower
+   on the CPU), so that a trial step costs an n x n solve of the scaled normal equations.
 3. Two candidates: the projection of x + d onto the box (reaches a bound in one step), and the
    step truncated at the first bound (always decreases the model). The one whose model reduction
    is larger is tried; the ratio actual / predicted reduction accepts it and updates lam
@@ -56,9 +57,7 @@ def _no_verbose(**kwargs):
 
 class _State(eqx.Module):
     f: Float[Array, ""]
-    residual: Float[Array, " m"]
-    R: Float[Array, "n n"]
-    c: Float[Array, " n"]
+    G: Float[Array, "n n"]
     g: Float[Array, " n"]
     d2: Float[Array, " n"]
     lam: Float[Array, ""]
@@ -82,20 +81,20 @@ def _linearize(fn, y, args):
     flat_y, unravel = ravel_pytree(y)
 
     def f(v):
-        return _flat_out(fn, unravel(v), args)[0]
+        # the solver works in the variables' dtype, whatever the renderer promotes to
+        return _flat_out(fn, unravel(v), args)[0].astype(flat_y.dtype)
 
     r, lin = jax.linearize(f, flat_y)
     return r, lin
 
 
 def _jacobian_factors(lin, r, n, dtype):
-    """R (n, n), c = Q^T r, g = J^T r and the column norms^2 of J, from the JVP `lin`."""
+    """J^T J (n, n), g = J^T r and the column norms^2 of J, from the JVP `lin`."""
     eye = jnp.eye(n, dtype=dtype)
     jac = jax.vmap(lin, out_axes=1)(eye)                     # (m, n)
-    q, rr = jnp.linalg.qr(jac, mode="reduced")
-    c = q.T @ r
-    g = rr.T @ c
-    return rr, c, g, jnp.sum(jac * jac, axis=0)
+    gram = jnp.matmul(jac.T, jac, precision=jax.lax.Precision.HIGHEST)
+    g = jnp.matmul(jac.T, r, precision=jax.lax.Precision.HIGHEST)
+    return gram, g, jnp.diagonal(gram)
 
 
 def _bounds(options, y, dtype):
@@ -107,20 +106,22 @@ def _bounds(options, y, dtype):
     return lo, hi
 
 
-def _damped_step(R, c, d2, lam, free):
-    """argmin ||R d + c||^2 + lam ||D d||^2 over d with d_i = 0 where not `free`."""
-    n = c.shape[0]
-    scale = jnp.sqrt(lam * d2)
-    a = jnp.concatenate([R * free[None, :], jnp.diag(jnp.where(free, scale, 1.0))], axis=0)
-    b = jnp.concatenate([-c, jnp.zeros(n, c.dtype)])
-    d, *_ = jnp.linalg.lstsq(a, b)
+def _damped_step(G, g, d2, lam, free):
+    """argmin of the model g.d + 0.5 d^T G d + 0.5 lam ||D d||^2 with d_i = 0 where not `free`
+    (scaled normal equations, solved by Cholesky)."""
+    dsc = jnp.sqrt(d2)
+    gs = jnp.where(free, g / dsc, 0.0)
+    both = free[:, None] & free[None, :]
+    a = jnp.where(both, G / (dsc[:, None] * dsc[None, :]), 0.0)
+    a = a + jnp.diag(jnp.where(free, lam, 1.0))
+    chol = jax.scipy.linalg.cho_factor(a, lower=True)
+    d = -jax.scipy.linalg.cho_solve(chol, gs) / dsc
     return jnp.where(free, d, 0.0)
 
 
-def _model_reduction(R, g, d):
-    """L(x) - m(x + d) for the Gauss-Newton model m: -g.d - 0.5 ||R d||^2."""
-    rd = R @ d
-    return -jnp.dot(g, d) - 0.5 * jnp.dot(rd, rd)
+def _model_reduction(G, g, d):
+    """L(x) - m(x + d) for the Gauss-Newton model m: -g.d - 0.5 d^T G d."""
+    return -jnp.dot(g, d) - 0.5 * jnp.dot(d, G @ d)
 
 
 class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
@@ -143,7 +144,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     rtol: float
     atol: float
     norm: Callable = optx.max_norm
-    lambda0: float = 1e-3
+    lambda0: float = 1.0
     verbose: Callable[..., None] = _no_verbose
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
@@ -152,11 +153,11 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         dtype = flat_y.dtype
         n = flat_y.shape[0]
         r, lin = _linearize(fn, y, args)
-        R, c, g, colsq = _jacobian_factors(lin, r, n, dtype)
+        G, g, colsq = _jacobian_factors(lin, r, n, dtype)
         f = 0.5 * jnp.sum(r * r)
         d2 = jnp.maximum(colsq, jnp.finfo(dtype).tiny)
         k = int(options.get("history_size", 0))
-        return _State(f=f, residual=r, R=R, c=c, g=g, d2=d2,
+        return _State(f=f, G=G, g=g, d2=d2,
                       lam=jnp.asarray(self.lambda0, dtype), nu=jnp.asarray(2.0, dtype),
                       history=jnp.full((k,), jnp.nan, dtype),
                       num_steps=jnp.array(0, jnp.int32), num_accepted=jnp.array(0, jnp.int32),
@@ -174,17 +175,17 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         g = state.g
         active = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
         free = ~active
-        d = _damped_step(state.R, state.c, state.d2, state.lam, free)
+        d = _damped_step(state.G, g, state.d2, state.lam, free)
         x_proj = jnp.clip(x + d, lo, hi)
         # largest alpha in [0, 1] with x + alpha d inside the box (free variables)
         room = jnp.where(d > 0, (hi - x) / jnp.where(d > 0, d, 1.0),
                          jnp.where(d < 0, (lo - x) / jnp.where(d < 0, d, 1.0), jnp.inf))
         alpha = jnp.clip(jnp.min(jnp.where(free, room, jnp.inf)), 0.0, 1.0)
         x_trunc = jnp.clip(x + alpha * d, lo, hi)
-        pred_p = _model_reduction(state.R, g, x_proj - x)
-        pred_t = _model_reduction(state.R, g, x_trunc - x)
+        pred_p = _model_reduction(state.G, g, x_proj - x)
+        pred_t = _model_reduction(state.G, g, x_trunc - x)
         use_p = pred_p >= pred_t
-        x_t = jnp.where(use_p, x_proj, x_trunc)
+        x_t = jnp.where(use_p, x_proj, x_trunc).astype(dtype)
         pred = jnp.where(use_p, pred_p, pred_t)
         dx = x_t - x
 
@@ -197,13 +198,13 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         accept = finite & (pred > 0) & (rho > _ACCEPT)
 
         def on_accept():
-            R, c, gg, colsq = _jacobian_factors(lin, r_t, n, dtype)
-            return R, c, gg, jnp.maximum(state.d2, colsq), r_t
+            G, gg, colsq = _jacobian_factors(lin, r_t, n, dtype)
+            return G, gg, jnp.maximum(state.d2, colsq)
 
         def on_reject():
-            return state.R, state.c, state.g, state.d2, state.residual
+            return state.G, state.g, state.d2
 
-        R, c, g_new, d2, residual = jax.lax.cond(accept, on_accept, on_reject)
+        G, g_new, d2 = jax.lax.cond(accept, on_accept, on_reject)
         lam = jnp.where(accept, state.lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3),
                         state.lam * state.nu)
         lam = jnp.clip(lam, jnp.finfo(dtype).tiny ** 0.5, 1 / jnp.finfo(dtype).tiny ** 0.5)
@@ -227,7 +228,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         self.verbose(num_steps=("Step", state.num_steps + 1),
                      loss_this_step=("Loss", f_new), loss_trial=("Trial loss", f_t),
                      step_size=("Step size", 1 / lam), accepted=("Accepted", accept))
-        new_state = _State(f=f_new, residual=residual, R=R, c=c, g=g_new, d2=d2, lam=lam, nu=nu,
+        new_state = _State(f=f_new, G=G, g=g_new, d2=d2, lam=lam, nu=nu,
                            history=history, num_steps=(state.num_steps + 1).astype(jnp.int32),
                            num_accepted=state.num_accepted + accept.astype(jnp.int32),
                            terminate=terminate, reason=reason, result=optx.RESULTS.successful)

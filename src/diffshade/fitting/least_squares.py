@@ -172,7 +172,9 @@ class _Problem(eqx.Module):
 
     def residuals(self, y, args):
         target, _, scale, _ = args
-        r = (self.render(y, args) - target) * scale
+        # in the variables' dtype (a float32 fit stays float32 whatever the renderer promotes to)
+        dtype = jax.tree_util.tree_leaves(y)[0].dtype
+        r = ((self.render(y, args) - target) * scale).astype(dtype)
         if self.loss == "huber":
             # sqrt(2 huber(r)) with the sign of r: r itself for |r| <= delta, smooth beyond.
             d = self.huber_delta
