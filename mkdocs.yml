@@ -1,0 +1,72 @@
+site_name: diffshade
+site_description: Exact, fast and differentiable classic shading and isosurfaces on JAX
+docs_dir: docs
+site_dir: site
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+  palette:
+    scheme: default
+
+hooks:
+  - docs/hooks.py
+
+plugins:
+  - search
+  - mkdocs-jupyter:
+      include: ["notebooks/*.ipynb"]
+      execute: false
+      include_source: true
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [src]
+          options:
+            docstring_style: google
+            docstring_options:
+              # several parameters share one entry ("rtol, atol: ..."), and types live in the
+              # signatures (jaxtyping shapes), so neither is worth a warning
+              warn_unknown_params: false
+              warn_missing_types: false
+            show_source: false
+            members_order: source
+            heading_level: 2
+            show_signature_annotations: true
+            separate_signature: true
+            merge_init_into_class: true
+            filters: ["!^_"]
+
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
+
+exclude_docs: |
+  /hooks.py
+
+nav:
+  - Home: index.md
+  - Command line: cli.md
+  - Scene files: scene-files.md
+  - Notebooks:
+      - Lighting: notebooks/01_lighting.ipynb
+      - Rendering: notebooks/02_rendering.ipynb
+      - Contours: notebooks/03_contours.ipynb
+      - Fitting: notebooks/04_fitting.ipynb
+      - Isosurfaces: notebooks/05_isosurfaces.ipynb
+  - API reference:
+      - Shading: api/shading.md
+      - Geometry: api/geometry.md
+      - Cameras, scenes, rendering: api/raster.md
+      - Contours and isosurfaces: api/iso.md
+      - Fitting: api/fitting.md
+      - Files and images: api/files.md
