@@ -6,8 +6,10 @@ lines.  Reported: medians (ms) after a warm-up, and ratios vs scikit-image.
 * ``find_contours``: diffshade.find_contours vs skimage.measure.find_contours vs contourpy
   (``contour_generator`` construction + ``lines``, the default serial algorithm, one chunk).
 * ``find_contours_multi``: 16 levels in one call vs 16 skimage calls.
-* ``marching_squares``: jit forward (static-shape segments), ``jax.grad`` of the total
-  length, and the ``compact_segments`` (nonzero(size=)) cost for comparison.
+* ``marching_squares``: the dense form (two slots per cell) and the sparse one
+  (``capacity=K``, tile screening) beside skimage's find_contours on the same field: jitted
+  forward and ``value_and_grad`` of the total length, ratios from the same run, compile times
+  (``--only-ms`` runs just these rows, ``--no-dense`` skips the dense form).
 
 Usage: ``python benchmarks/bench_contours.py [--quick] [--sizes 256 1024 4096]``.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from functools import partial
 
 import contourpy
 import jax
@@ -84,19 +87,78 @@ def bench_multi(name, f, reps, nlev=16):
     )
 
 
-def bench_ms(name, f, reps):
+def _interleaved(fns: dict, reps: int) -> dict:
+    """Median ms of each callable, the repetitions interleaved (fair on a loaded machine)."""
+    ts = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            ts[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) * 1e3 for k, v in ts.items()}
+
+
+def _compile_s(fn, *args) -> float:
+    """Seconds to trace, lower and compile ``jax.jit(fn)`` for ``args`` (a warm persistent
+    compilation cache shortens it: run with DIFFSHADE_COMPILATION_CACHE=0 for cold figures)."""
+    t0 = time.perf_counter()
+    jax.jit(fn).lower(*args).compile()
+    return time.perf_counter() - t0
+
+
+def bench_ms(name, f, reps, dense=True):
+    """marching_squares, dense (all cells) vs sparse (capacity=K) vs skimage find_contours.
+
+    Forward and value_and_grad of the total length, each jitted; the sparse capacity is the one
+    ``capacity="auto"`` picks (the segment count rounded up to a power of two).  Also the
+    compile times and the cost of the host count behind ``capacity="auto"``.
+    """
     fj = jnp.asarray(f)
-    fwd = jax.jit(lambda f: dc.marching_squares(f, 0.0))
-    grad = jax.jit(jax.grad(lambda f: dc.marching_squares(f, 0.0).total_length()))
-    cap = max(1024, int(2 * sum(len(c) for c in dc.find_contours(f, 0.0))))
-    comp = jax.jit(lambda f: dc.compact_segments(dc.marching_squares(f, 0.0), cap))
-    t_f = timeit(lambda: jax.block_until_ready(fwd(fj)), reps)
-    t_g = timeit(lambda: jax.block_until_ready(grad(fj)), reps)
-    t_c = timeit(lambda: jax.block_until_ready(comp(fj)), reps)
-    print(
-        f"{name:>14} {f.shape[0]:>5}^2  marching_squares jit fwd {t_f:8.1f} ms  "
-        f"grad(total length) {t_g:8.1f} ms  fwd+compact(cap={cap}) {t_c:8.1f} ms"
+    cap = dc.marching_squares(fj, 0.0, capacity="auto").capacity
+
+    def sparse(x):
+        return dc.marching_squares(x, 0.0, capacity=cap)
+
+    def sparse_len(x):
+        return sparse(x).total_length()
+
+    def dense_len(x):
+        return dc.marching_squares(x, 0.0).total_length()
+
+    fns = {
+        "skimage": lambda: skimage.measure.find_contours(f, 0.0),
+        "sparse": partial(jax.jit(sparse), fj),
+        "sparse_vg": partial(jax.jit(jax.value_and_grad(sparse_len)), fj),
+        "auto": lambda: dc.marching_squares(fj, 0.0, capacity="auto").valid,
+    }
+    if dense:
+        fns["dense"] = partial(jax.jit(lambda x: dc.marching_squares(x, 0.0)), fj)
+        fns["dense_vg"] = partial(jax.jit(jax.value_and_grad(dense_len)), fj)
+    comp = {"sparse": _compile_s(sparse, fj),
+            "sparse_vg": _compile_s(jax.value_and_grad(sparse_len), fj)}
+    if dense:
+        comp["dense"] = _compile_s(lambda x: dc.marching_squares(x, 0.0), fj)
+        comp["dense_vg"] = _compile_s(jax.value_and_grad(dense_len), fj)
+    for fn in fns.values():  # warm-up
+        jax.block_until_ready(fn())
+    t = _interleaved(fns, reps)
+    segs = fns["sparse"]()
+    line = (
+        f"{name:>14} {f.shape[0]:>5}^2  marching_squares  segments {int(segs.total):>7} "
+        f"(capacity {cap})  skimage find_contours {t['skimage']:7.1f} ms | sparse fwd "
+        f"{t['sparse']:7.1f} ms  value_and_grad {t['sparse_vg']:7.1f} ms  capacity='auto' "
+        f"{t['auto']:7.1f} ms | sparse fwd / skimage {t['sparse'] / t['skimage']:4.2f}  "
+        f"vg / fwd {t['sparse_vg'] / t['sparse']:4.2f}"
     )
+    if dense:
+        line += (
+            f" | dense fwd {t['dense']:7.1f} ms  value_and_grad {t['dense_vg']:7.1f} ms  "
+            f"dense / sparse: fwd {t['dense'] / t['sparse']:5.1f}x  vg "
+            f"{t['dense_vg'] / t['sparse_vg']:5.1f}x"
+        )
+    line += "  | compile " + "  ".join(f"{k} {v:4.2f} s" for k, v in comp.items())
+    print(line)
+    return t
 
 
 def main():
@@ -105,6 +167,8 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="*", default=None)
     ap.add_argument("--dtype", default="float64", choices=["float32", "float64"])
     ap.add_argument("--no-ms", action="store_true", help="skip the JAX marching_squares timings")
+    ap.add_argument("--only-ms", action="store_true", help="only the marching_squares timings")
+    ap.add_argument("--no-dense", action="store_true", help="marching_squares: sparse form only")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", args.dtype == "float64")
     sizes = args.sizes or ([256, 1024] if args.quick else [256, 1024, 4096])
@@ -114,13 +178,13 @@ def main():
     for n in sizes:
         reps = 3 if args.quick else (5 if n >= 4096 else 11)
         fields = [("cassini", cassini(n, dtype)), ("noise", noise(n, dtype=dtype))]
-        for name, f in fields:
+        for name, f in fields if not args.only_ms else []:
             bench_find(name, f, reps)
-        for name, f in fields:
+        for name, f in fields if not args.only_ms else []:
             bench_multi(name, f, max(1, reps // 3))
         if not args.no_ms and not (args.quick and n > 1024):
             for name, f in fields:
-                bench_ms(name, f, max(1, reps // 2))
+                bench_ms(name, f, max(1, reps // 2), dense=not args.no_dense)
 
 
 if __name__ == "__main__":
