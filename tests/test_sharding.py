@@ -1,0 +1,97 @@
+"""Sharded batches on 8 simulated CPU devices equal the unsharded ones.
+
+The device count is fixed when jax starts, so the check runs in a subprocess with
+XLA_FLAGS=--xla_force_host_platform_device_count=8 set before jax is imported.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent('''
+    import json
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    import diffshade as ds
+    from diffshade.raster.gbuffer import sphere_gbuffer
+
+    out = {"devices": len(jax.devices())}
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+
+    # fit_batch: 6 problems over 8 devices (padded), shared start
+    G = sphere_gbuffer(12, 12, center=(0.0, 0.0, -3.0))
+    light = ds.PointLight(position=(2.0, 2.0, 1.0), ambient=0.2, specular=1.0)
+    def render(params):
+        lights, material = params
+        rgb = ds.shade(G.points, G.normals, lights, material, local_viewer=True)
+        return jnp.where(G.mask[..., None], rgb, 0.0)
+    free = lambda p: (p[1].diffuse, p[1].shininess)
+    rng = np.random.default_rng(0)
+    kd, s = rng.uniform(0.1, 0.9, (6, 3)), rng.uniform(5, 40, 6)
+    targets = np.stack([np.asarray(render(([light], ds.Material(diffuse=kd[i], specular=0.5,
+                                                                  shininess=s[i]))))
+                        for i in range(6)])
+    p0 = ([light], ds.Material(diffuse=0.5, specular=0.5, shininess=15.0))
+    plain = ds.fit_batch(render, p0, targets, free=free)
+    sharded = ds.fit_batch(render, p0, targets, free=free, mesh=mesh)
+    out["batch_devices"] = sharded.devices
+    out["batch_diff"] = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+                            for a, b in [(plain.params[1].diffuse, sharded.params[1].diffuse),
+                                         (plain.params[1].shininess, sharded.params[1].shininess),
+                                         (plain.loss, sharded.loss)])
+    out["batch_err"] = float(np.max(np.abs(np.asarray(sharded.params[1].shininess) - s)))
+    # inputs already sharded along B select the mesh themselves
+    t8 = np.concatenate([targets, targets[:2]])
+    placed = jax.device_put(jnp.asarray(t8), NamedSharding(mesh, P("batch")))
+    pre = ds.fit_batch(render, p0, placed, free=free)
+    out["presharded_devices"] = pre.devices
+    out["presharded_diff"] = float(np.max(np.abs(np.asarray(pre.params[1].shininess[:6])
+                                                 - np.asarray(plain.params[1].shininess))))
+
+    # fit_texels: a small sphere, chunks split over the 8 devices
+    h = w = 12
+    x = (np.arange(w) + 0.5) / w * 2 - 1
+    gx, gy = np.meshgrid(x, -x)
+    mask = gx**2 + gy**2 < 0.8
+    n = np.stack([gx, gy, np.sqrt(np.maximum(1 - gx**2 - gy**2, 0))], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    pts = np.stack([gx, gy, 0 * gx], -1)
+    mat = ds.Material(ambient=0.0, diffuse=np.stack([0.3 + 0.4 * (gx > 0), 0.5 + 0 * gx,
+                                                     0.4 + 0.1 * gy], -1),
+                      specular=0.4, shininess=20.0 + 10 * gx)
+    lights = []
+    for i in range(8):
+        a, t = 2 * np.pi * i / 4 + 0.3 * (i >= 4), 0.35 if i < 4 else 0.9
+        lights.append(ds.DirectionalLight(direction=(t * np.cos(a), t * np.sin(a), 1.0)))
+    imgs = np.stack([np.asarray(ds.shade(pts, n, lt, mat, global_ambient=0.0)) for lt in lights])
+    a = ds.fit_texels(imgs, lights, mask=mask, progress=False, chunk_size=64)
+    b = ds.fit_texels(imgs, lights, mask=mask, progress=False, chunk_size=64, mesh=mesh)
+    m = mask
+    out["texels_diff"] = max(float(np.max(np.abs(getattr(a, k)[m] - getattr(b, k)[m])))
+                             for k in ("diffuse", "specular", "shininess", "normals", "loss"))
+    out["texels_steps_equal"] = bool(np.array_equal(a.steps, b.steps))
+    print("RESULT" + json.dumps(out))
+''')
+
+
+def test_sharded_equals_unsharded_on_8_cpu_devices():
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8")
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")][-1]
+    out = json.loads(line[len("RESULT"):])
+    assert out["devices"] == 8
+    assert out["batch_devices"] == 8 and out["presharded_devices"] == 8
+    # the same arithmetic per problem; XLA may vectorize a batch of 1 and of 6 differently
+    assert out["batch_diff"] < 1e-12, out
+    assert out["presharded_diff"] < 1e-12, out
+    assert out["batch_err"] < 1e-8
+    assert out["texels_diff"] < 1e-12 and out["texels_steps_equal"], out
