@@ -211,7 +211,7 @@ def _host_arrays(vol, level, mask, tie_joins=False):
 
     keys: (M-1, N-1, P-1) uint16 keys (0 = no triangles); active: keys != 0;
     code: (M, N, P) uint8, bit ``a`` set when the grid edge from the point along axis ``a`` is
-    crossed (both ends finite, signs differ).
+    crossed (both ends finite, signs differ); the all-finite flag.
     """
     keys = _cell_keys(vol, level, mask, tie_joins)
     pos = vol > level
@@ -312,11 +312,13 @@ def _interior_tunnel(xp, g, test):
     take = (lambda idx: xp.take_along_axis(g, idx, axis=1))
     glo = take(lo[e][:, None])[:, 0]
     ghi = take(hi[e][:, None])[:, 0]
-    t2 = glo / (glo - ghi + _EPS)
+    # the slice corners plo + (phi - plo) t2, t2 = glo / d, d = glo - ghi + eps, compared
+    # with 0 without the division (the same rounding in NumPy and XLA)
+    d = (glo - ghi + _EPS)[:, None]
     plo = take(lo[par])
     phi = take(hi[par])
-    vals = plo + (phi - plo) * t2[:, None]
-    p2 = (vals >= 0).sum(axis=1) >= 2
+    scaled = plo * d + (phi - plo) * glo[:, None]  # = value * d
+    p2 = (xp.where(d > 0, scaled >= 0, scaled <= 0)).sum(axis=1) >= 2
     p = xp.where(kind == 1, p1, p2)
     return (kind > 0) & (p == (sign == 1))
 
@@ -488,7 +490,7 @@ def marching_cubes(
     keys, active, code, crossed, finite = (np.asarray(x) for x in out)
     verts, faces, normals, values = _mesh_from_arrays(
         vol, lev, keys, active, code, crossed, bool(finite), method, compat, st,
-        gradient_direction, sp)
+        gradient_direction, sp, m is not None)
     if faces.shape[0] == 0:
         raise RuntimeError("No surface found at the given iso value.")
     if not allow_degenerate:
@@ -588,7 +590,7 @@ def _corner_descents(g):
 
 
 def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method, compat, st,
-                      gradient_direction, sp):
+                      gradient_direction, sp, masked):
     n0, n1, n2 = vol.shape
     strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
     c1, c2 = keys.shape[1], keys.shape[2]
@@ -604,13 +606,16 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method,
     cbase = i * strides[0] + j * strides[1] + (r - j * c2)  # grid point of each cell's corner 0
     vf = vol.reshape(-1)
     corner_lin = (_t.CORNER_OFFSETS @ strides).astype(np.int64)  # (8,)
-    g = vf[cbase[:, None] + corner_lin[None, :]].astype(np.float64) - lev  # (cells, 8)
+
+    def corners(sel):  # (len(sel), 8) float64 corner values minus the level
+        return vf[cbase[sel][:, None] + corner_lin[None, :]].astype(np.float64) - lev
+
     row = k * 2
     if method == "lewiner":
         test = tb.test[k]
         sel = np.flatnonzero(test[:, 0] > 0)
         if sel.size:
-            row[sel] += _interior_tunnel(np, g[sel], test[sel])
+            row[sel] += _interior_tunnel(np, corners(sel), test[sel])
     nt = tb.ntri[row]
     # ragged gather of each cell's triangles from the flat table
     first = np.cumsum(nt) - nt
@@ -646,7 +651,12 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method,
     q = p + strides[axis]
     fa = vf[p].astype(np.float64)
     fb = vf[q].astype(np.float64)
-    t = (lev - fa) / (fb - fa)  # fb != fa: the edge is crossed
+    # scikit-image's weighting t = wb / (wa + wb), w = 1 / (eps + |f - level|): the linear
+    # interpolation (level - fa) / (fb - fa) up to eps; a sample at the level lands eps away
+    # from its grid point, as there (which decides what allow_degenerate=False merges)
+    wa = 1.0 / (_EPS + np.abs(fa - lev))
+    wb = 1.0 / (_EPS + np.abs(fb - lev))
+    t = wb / (wa + wb)
     i0 = p // strides[0]
     rr = p - i0 * strides[0]
     i1 = rr // strides[1]
@@ -675,7 +685,7 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method,
             normals[:, d] = -gp[d] / nrm
 
     if has_centre:
-        gc = g[ccells]
+        gc = corners(ccells)
         if method == "lewiner":
             loc = np.stack(np.unravel_index(cbase[ccells], vol.shape), axis=1)
             cv = loc + _lewiner_centre(np, gc)
@@ -694,20 +704,31 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method,
             normals = np.concatenate([normals, cn])
 
     # values (scikit-image's): largest corner range of the cells using each vertex
-    rng_c = np.maximum(g.max(1), 0.0) - np.minimum(g.min(1), 0.0)
-    values = np.zeros(verts.shape[0], np.float64)
-    np.maximum.at(values, faces.reshape(-1), np.repeat(rng_c[cell_of], 3))
+    # (corner values of every active cell, float32: the ranges are float32 in scikit-image)
+    gmax = np.zeros(cells.size, np.float32)
+    gmin = np.zeros(cells.size, np.float32)
+    lev32 = np.float32(lev)
+    for c in range(8):
+        gc8 = vf[cbase + corner_lin[c]] - lev32
+        np.maximum(gmax, gc8, out=gmax)
+        np.minimum(gmin, gc8, out=gmin)
+    rng_c = gmax - gmin
+    rng_t = rng_c[cell_of]
+    values = np.zeros(verts.shape[0], np.float32)
+    for col in range(3):
+        np.maximum.at(values, faces[:, col], rng_t)
     if compat:
-        normals = _skimage_normals(verts.shape[0], faces, tri, cell_of, g, ccells, cells.size,
-                                   method)
+        normals = _skimage_normals(verts.shape[0], faces, tri, cell_of, corners(slice(None)))
 
     if gradient_direction == "ascent":
         faces = faces[:, ::-1]
     # crossed edges next to NaN or masked-out cells only may be unused: drop them (without
     # those, every crossed edge lies in a cell that emits triangles with it)
-    used = np.zeros(verts.shape[0], dtype=bool)
-    used[faces] = True
-    if not used.all():
+    used = None
+    if masked or not all_finite:
+        used = np.zeros(verts.shape[0], dtype=bool)
+        used[faces] = True
+    if used is not None and not used.all():
         remap = np.cumsum(used) - 1
         faces = remap[faces]
         verts, normals, values = verts[used], normals[used], values[used]
@@ -718,7 +739,7 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method,
 
 def _centre_normals(faces, cell_of, ccells, normals, n_edge):
     """Unit mean of the edge-vertex normals of each centre vertex's cell triangles."""
-    cpos = np.full(cell_of.max() + 1, -1, np.int64)
+    cpos = np.full(int(cell_of[-1]) + 1, -1, np.int64)
     cpos[ccells] = np.arange(ccells.size)
     acc = np.zeros((ccells.size, 3))
     tri_c = cpos[cell_of]
@@ -731,7 +752,7 @@ def _centre_normals(faces, cell_of, ccells, normals, n_edge):
     return acc / np.where(nn > 0, nn, 1.0)
 
 
-def _skimage_normals(nv, faces, tri, cell_of, g, ccells, ncells, method):
+def _skimage_normals(nv, faces, tri, cell_of, g):
     """scikit-image's normals: see `marching_cubes` (``compat=True``)."""
     acc = np.zeros((nv, 3))
     desc = _corner_descents(g)  # (cells, 8, 3)
