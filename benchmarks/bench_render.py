@@ -1,6 +1,6 @@
 """Rendering a lit sphere mesh: diffshade.render (JAX, jit, CPU) vs Mesa llvmpipe, same run.
 
-Scene: a subdivided-tetrahedron sphere (3,968 triangles) seen in perspective, one point light and
+Scene: a subdivided-tetrahedron sphere (4,096 triangles) seen in perspective, one point light and
 one directional light, per-fragment Blinn-Phong ("phong" shading), float32. Rows:
 
 * forward render() at 256^2 .. 2048^2, with rasterize and shade_fragments alone, and llvmpipe's
@@ -51,7 +51,7 @@ else:
     if not ok:
         glr = None
 
-LEVEL = 5                      # tetra_sphere(5): 3,968 triangles
+LEVEL = 5                      # tetra_sphere(5): 4,096 triangles
 SIZES = (256, 512, 1024, 2048)
 GRAD_SIZES = (512, 1024)
 
@@ -198,8 +198,9 @@ _CHILD = textwrap.dedent("""
                                                          shading="phong"))
     else:
         first("render", lambda: render(mesh, lights, mat, shading="phong", **kw))
-        # a mesh with other vertex and face counts (the same bucket): no new rasterizer
-        smaller = Mesh(mesh.vertices[:-2], mesh.faces[:-40], mesh.normals[:-2])
+        # 8 faces fewer: the same padded mesh size and slot capacity, so no new rasterizer
+        # (a change that crosses a capacity step compiles one); the shading compiles anew
+        smaller = Mesh(mesh.vertices, mesh.faces[:-8], mesh.normals)
         first("render_new_mesh_size", lambda: render(smaller, lights, mat, shading="phong", **kw))
     print("RESULT " + json.dumps(out))
 """)
@@ -254,18 +255,19 @@ def main(argv=None):
         print("\n-- first calls in a fresh process, 512^2 (seconds; compile time included) --")
         st = measure_startup(512)
         results["startup"] = st
-        u, up = st["uncached"], st["uncached_parts"]
-        print(f"no cache: rasterize {up['rasterize_s']:.2f} s, shade_fragments "
-              f"{up['shade_fragments_s']:.2f} s (separately); render {u['render_s']:.2f} s; "
-              f"then a new mesh size {u['render_new_mesh_size_s']:.2f} s")
-        for k in ("cache_cold", "cache_warm"):
-            c = st[k]
-            print(f"{k.replace('_', ' ')}: first render {c['render_s']:.2f} s (cpu "
-                  f"{c['render_cpu_s']:.2f}), new mesh size {c['render_new_mesh_size_s']:.2f} s")
-        w = st["cache_warm_parts"]
-        print(f"cache warm: rasterize {w['rasterize_s']:.2f} s, shade_fragments "
-              f"{w['shade_fragments_s']:.2f} s; {st['cache_entries']} cache entries "
-              f"(import diffshade {u['import_s']:.2f} s, not included)")
+        def t(r, k):
+            return f"{r[k + '_s']:.2f} s (cpu {r[k + '_cpu_s']:.2f})"
+
+        for name, parts, whole in (("no cache", "uncached_parts", "uncached"),
+                                   ("warm cache", "cache_warm_parts", "cache_warm")):
+            p, w = st[parts], st[whole]
+            print(f"{name}: rasterize {t(p, 'rasterize')}, then shade_fragments "
+                  f"{t(p, 'shade_fragments')}; render {t(w, 'render')}, then a mesh with 8 "
+                  f"faces fewer {t(w, 'render_new_mesh_size')}")
+        c = st["cache_cold"]
+        print(f"empty cache (compiles and stores): render {t(c, 'render')}; "
+              f"{st['cache_entries']} cache entries; import diffshade "
+              f"{st['uncached']['import_s']:.2f} s, not included")
     if args.json:
         path = pathlib.Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
