@@ -106,17 +106,19 @@ def _bounds(options, y, dtype):
     return lo, hi
 
 
-def _damped_step(G, g, d2, lam, free):
-    """argmin of the model g.d + 0.5 d^T G d + 0.5 lam ||D d||^2 with d_i = 0 where not `free`
-    (scaled normal equations, solved by Cholesky)."""
+def _damped_step(G, g, d2, lam, solve, fixed):
+    """argmin of the model g.d + 0.5 d^T G d + 0.5 lam ||D d||^2 over the components where
+    `solve`, the others held at `fixed` (scaled normal equations, solved by Cholesky)."""
     dsc = jnp.sqrt(d2)
-    gs = jnp.where(free, g / dsc, 0.0)
-    both = free[:, None] & free[None, :]
+    fixed = jnp.where(solve, 0.0, fixed)
+    g_eff = g + G @ fixed
+    gs = jnp.where(solve, g_eff / dsc, 0.0)
+    both = solve[:, None] & solve[None, :]
     a = jnp.where(both, G / (dsc[:, None] * dsc[None, :]), 0.0)
-    a = a + jnp.diag(jnp.where(free, lam, 1.0))
+    a = a + jnp.diag(jnp.where(solve, lam, 1.0))
     chol = jax.scipy.linalg.cho_factor(a, lower=True)
     d = -jax.scipy.linalg.cho_solve(chol, gs) / dsc
-    return jnp.where(free, d, 0.0)
+    return jnp.where(solve, d, fixed)
 
 
 def _model_reduction(G, g, d):
@@ -173,20 +175,33 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         lo, hi = _bounds(options, y, dtype)
         s = jnp.asarray(options.get("residual_scale", 0.0), dtype)
         g = state.g
-        active = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
+        # a variable within rounding of a bound counts as on it (and is snapped onto it)
+        tol = 8 * eps * (1 + jnp.abs(x))
+        near_lo = x <= jnp.where(jnp.isfinite(lo), lo + tol, -jnp.inf)
+        near_hi = x >= jnp.where(jnp.isfinite(hi), hi - tol, jnp.inf)
+        act_lo = near_lo & (g > 0)
+        act_hi = near_hi & (g < 0)
+        active = act_lo | act_hi
         free = ~active
-        d = _damped_step(state.G, g, state.d2, state.lam, free)
-        x_proj = jnp.clip(x + d, lo, hi)
+        x0 = jnp.where(act_lo, lo, jnp.where(act_hi, hi, x))
+        zero = jnp.zeros_like(x)
+        d = _damped_step(state.G, g, state.d2, state.lam, free, zero)
+        x_proj = jnp.clip(x0 + d, lo, hi)
+        # re-solve with the variables the projection stopped held on their bound
+        clamped = free & (x_proj != x0 + d)
+        d2_ = _damped_step(state.G, g, state.d2, state.lam, free & ~clamped,
+                           jnp.where(clamped, x_proj - x0, 0.0))
+        x_proj2 = jnp.clip(x0 + d2_, lo, hi)
         # largest alpha in [0, 1] with x + alpha d inside the box (free variables)
-        room = jnp.where(d > 0, (hi - x) / jnp.where(d > 0, d, 1.0),
-                         jnp.where(d < 0, (lo - x) / jnp.where(d < 0, d, 1.0), jnp.inf))
+        room = jnp.where(d > 0, (hi - x0) / jnp.where(d > 0, d, 1.0),
+                         jnp.where(d < 0, (lo - x0) / jnp.where(d < 0, d, 1.0), jnp.inf))
         alpha = jnp.clip(jnp.min(jnp.where(free, room, jnp.inf)), 0.0, 1.0)
-        x_trunc = jnp.clip(x + alpha * d, lo, hi)
-        pred_p = _model_reduction(state.G, g, x_proj - x)
-        pred_t = _model_reduction(state.G, g, x_trunc - x)
-        use_p = pred_p >= pred_t
-        x_t = jnp.where(use_p, x_proj, x_trunc).astype(dtype)
-        pred = jnp.where(use_p, pred_p, pred_t)
+        x_trunc = jnp.clip(x0 + alpha * d, lo, hi)
+        cands = jnp.stack([x_proj, x_proj2, x_trunc])
+        preds = jax.vmap(lambda xc: _model_reduction(state.G, g, xc - x))(cands)
+        best = jnp.argmax(jnp.where(jnp.isfinite(preds), preds, -jnp.inf))
+        x_t = cands[best].astype(dtype)
+        pred = preds[best]
         dx = x_t - x
 
         r_t, lin = _linearize(fn, unravel(x_t), args)
