@@ -1,14 +1,15 @@
 """Marching cubes: diffshade against scikit-image, side by side in one run.
 
-Prints medians (ms) after warm-up and ratios to skimage.measure.marching_cubes (default method
-"lewiner", and "lorensen"), for a sphere and for smooth noise at 64^3, 128^3, 256^3 (float32).
-Compile times are reported separately (first call minus the median). Also:
-
-* strategies for the compaction step: the cell classification in XLA alone, then either
-  NumPy's flatnonzero on the host (what `marching_cubes` does) or XLA's nonzero(size=) inside
-  the kernel;
-* the static-shape variant `marching_cubes_static`: forward, and value_and_grad of the surface
-  area with respect to the volume.
+1. Speed: medians (ms, wall clock) after warm-up of ``diffshade.marching_cubes`` and
+   ``skimage.measure.marching_cubes`` for both methods ("lewiner", "lorensen"), for a sphere
+   and for smooth noise at 128^3 and 256^3 (float32), with the ratios of the same run. The
+   machines are shared: compare the ratios, not the absolute times.
+2. The static-shape variant `marching_cubes_static` (sphere): forward (surface area) and
+   value_and_grad with respect to the volume.
+3. Accuracy on random single cells of the ambiguous cases (MC33 4, 6, 7, 10, 12, 13): for each
+   method, the area error against the trilinear interpolant's isosurface in the cell (sampled
+   finely: marching cubes on a 48^3 grid of the interpolant), and how often the topology (the
+   Euler characteristic of the cell's surface) agrees with that reference.
 
 Usage: .venv/bin/python benchmarks/bench_isosurface.py [--quick] [--reps N]
 """
@@ -24,7 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from skimage.measure import marching_cubes as sk_mc
+from skimage.measure import mesh_surface_area
 
+from diffshade.iso import cube_table as T
 from diffshade.iso import cubes as iso
 
 
@@ -51,67 +54,116 @@ def volumes(n):
     return {"sphere": sphere, "noise": noise}
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="64^3 and 128^3 only, fewer repeats")
-    ap.add_argument("--reps", type=int, default=None)
-    args = ap.parse_args()
-    sizes = (64, 128) if args.quick else (64, 128, 256)
-    reps = args.reps or (3 if args.quick else 7)
-    print(f"jax {jax.__version__}, backend {jax.default_backend()}, float32, {reps} repeats")
-    print()
-    print(f"{'case':<14}{'skimage':>10}{'lorensen':>10}{'diffshade':>11}{'ratio':>8}"
-          f"{'compile':>9}{'faces':>10}")
+def speed(sizes, reps):
+    print(f"{'case':<14}{'method':<10}{'skimage':>10}{'diffshade':>11}{'ratio':>8}{'faces':>10}")
     for n in sizes:
         for name, vol in volumes(n).items():
-            sk, _ = timeit(lambda: sk_mc(vol, 0.0), reps)
-            lo, _ = timeit(lambda: sk_mc(vol, 0.0, method="lorensen"), reps)
-            ds, comp = timeit(lambda: iso.marching_cubes(vol, 0.0), reps)
-            nf = len(iso.marching_cubes(vol, 0.0)[1])
-            print(f"{name + f' {n}^3':<14}{sk:>10.1f}{lo:>10.1f}{ds:>11.1f}{ds / sk:>8.2f}"
-                  f"{comp:>9.0f}{nf:>10d}")
+            for method in ("lewiner", "lorensen"):
+                sk, _ = timeit(lambda: sk_mc(vol, 0.0, method=method), reps)
+                ds, _ = timeit(lambda: iso.marching_cubes(vol, 0.0, method=method), reps)
+                nf = len(iso.marching_cubes(vol, 0.0, method=method)[1])
+                print(f"{name + f' {n}^3':<14}{method:<10}{sk:>10.1f}{ds:>11.1f}"
+                      f"{ds / sk:>8.2f}{nf:>10d}")
+    print("(ratio = diffshade / skimage, same run)")
 
+
+def static(n, reps):
+    print(f"{'n':<6}{'method':<10}{'forward':>10}{'value_and_grad':>16}{'skimage':>10}")
+    vol = volumes(n)["sphere"]
+    vj = jnp.asarray(vol)
+    sk, _ = timeit(lambda: sk_mc(vol, 0.0), reps)
+    for method in ("lewiner", "asymptotic"):
+        cap = int(len(iso.marching_cubes(vol, 0.0, method=method)[1]) * 1.01) + 16
+
+        def area(v):
+            return iso.surface_area(iso.marching_cubes_static(v, 0.0, max_triangles=cap,
+                                                              method=method))
+
+        fwd = jax.jit(area)
+        vg = jax.jit(jax.value_and_grad(area))
+        f_ms, _ = timeit(lambda: fwd(vj), reps)
+        g_ms, _ = timeit(lambda: vg(vj), reps)
+        print(f"{n:<6}{method:<10}{f_ms:>10.1f}{g_ms:>16.1f}{sk:>10.1f}")
+
+
+def _trilinear(g, m):
+    """The trilinear interpolant of the 8 corner values g (corner c at offset bits of c) on an
+    m^3 grid of the unit cube."""
+    t = np.linspace(0.0, 1.0, m)
+    X, Y, Z = np.meshgrid(t, t, t, indexing="ij")
+    out = np.zeros_like(X)
+    for c in range(8):
+        o = T.CORNER_OFFSETS[c]
+        w = ((X if o[0] else 1 - X) * (Y if o[1] else 1 - Y) * (Z if o[2] else 1 - Z))
+        out += g[c] * w
+    return out
+
+
+def _euler(v, f):
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1),
+                  axis=0)
+    return len(np.unique(f)) - len(e) + len(f)
+
+
+def accuracy(per_case, m=48):
+    rng = np.random.default_rng(1)
+    cases = [c for c in range(1, 255) if T.base_case(c) in (4, 6, 7, 10, 12, 13)]
+    methods = ("lewiner", "asymptotic", "lorensen")
+    err = {k: 0.0 for k in methods}
+    topo = {k: 0 for k in methods}
+    topo_t = {k: 0 for k in methods}
+    total = 0.0
+    n = n_t = 0
+    for _ in range(per_case):
+        for case in cases:
+            mags = rng.uniform(0.0, 1.0, 8) ** rng.integers(1, 4)
+            vol = np.zeros((2, 2, 2), np.float32)
+            for c in range(8):
+                vol[tuple(T.CORNER_OFFSETS[c])] = mags[c] if (case >> c) & 1 else -mags[c]
+            g = vol[tuple(T.CORNER_OFFSETS.T)].astype(np.float64)
+            try:
+                fv, ff, _, _ = sk_mc(_trilinear(g, m), 0.0, spacing=(1 / (m - 1),) * 3)
+            except RuntimeError:
+                continue
+            ref_area = mesh_surface_area(fv, ff)
+            ref_chi = _euler(fv, ff)
+            total += ref_area
+            n += 1
+            res = {}
+            for k in methods:
+                v, f, _, _ = iso.marching_cubes(vol, 0.0, method=k)
+                err[k] += abs(mesh_surface_area(v, f) - ref_area)
+                res[k] = _euler(v, f) == ref_chi
+                topo[k] += res[k]
+            # cells whose reference topology is not the one of separate disks (tunnels)
+            v, f, _, _ = iso.marching_cubes(vol, 0.0, method="asymptotic")
+            if _euler(v, f) != ref_chi:
+                n_t += 1
+                for k in methods:
+                    topo_t[k] += res[k]
+    print(f"{n} random cells of MC33 cases 4, 6, 7, 10, 12, 13 ({n_t} where the trilinear "
+          f"interpolant's surface is not a set of disks); reference: the interpolant sampled "
+          f"on {m}^3")
+    print(f"{'method':<12}{'area error / area':>19}{'topology agrees':>17}{'(those cells)':>15}")
+    for k in methods:
+        tt = f"{topo_t[k] / n_t:.1%}" if n_t else "-"
+        print(f"{k:<12}{err[k] / total:>19.4f}{topo[k] / n:>16.1%}{tt:>15}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="128^3 only, fewer repeats and cells")
+    ap.add_argument("--reps", type=int, default=None)
+    args = ap.parse_args()
+    sizes = (128,) if args.quick else (128, 256)
+    reps = args.reps or (3 if args.quick else 5)
+    print(f"jax {jax.__version__}, backend {jax.default_backend()}, float32, {reps} repeats")
     print()
-    print("compaction strategies (noise volume): XLA classification, then compaction")
-    print(f"{'n':<6}{'classify':>10}{'np.flatnonzero':>16}{'jnp.nonzero(size=)':>20}"
-          f"{'host rest':>11}")
-    for n in sizes:
-        vol = volumes(n)["noise"]
-        vj = jax.device_put(iso._aligned(vol, np.dtype(np.float32)))
-        lev = np.float32(0.0)
-        cls, _ = timeit(lambda: iso._host_arrays_jit(vj, lev, None), reps)
-        out = [np.asarray(o) for o in iso._host_arrays_jit(vj, lev, None)]
-        npnz, _ = timeit(lambda: np.flatnonzero(out[1]), reps)
-        cap = int(out[1].sum()) + 16
-
-        @jax.jit
-        def xla_nonzero(v):
-            keys = iso._cell_keys(v, lev, None)
-            (idx,) = jnp.nonzero(keys.reshape(-1) != 0, size=cap, fill_value=0)
-            return idx, keys.reshape(-1)[idx]
-
-        xnz, _ = timeit(lambda: xla_nonzero(vj), reps)
-        rest, _ = timeit(
-            lambda: iso._mesh_from_arrays(vol, 0.0, *out[:4], bool(out[4]), np.ones(3),
-                                          "descent"), reps
-        )
-        print(f"{n:<6}{cls:>10.1f}{npnz:>16.1f}{xnz - cls:>20.1f}{rest:>11.1f}")
-    print("(jnp.nonzero column: the classify+nonzero kernel minus the classify kernel)")
-
+    speed(sizes, reps)
     print()
-    print("static-shape variant (sphere), capacity = triangle count + 1%")
-    print(f"{'n':<6}{'forward':>10}{'compile':>9}{'value_and_grad':>16}{'compile':>9}")
-    for n in (sizes[:2] if not args.quick else sizes[:1]):
-        vol = volumes(n)["sphere"]
-        cap = int(len(iso.marching_cubes(vol, 0.0)[1]) * 1.01) + 16
-        vj = jnp.asarray(vol)
-        fwd = jax.jit(lambda v: iso.surface_area(iso.marching_cubes_static(v, 0.0,
-                                                                          max_triangles=cap)))
-        vg = jax.jit(jax.value_and_grad(
-            lambda v: iso.surface_area(iso.marching_cubes_static(v, 0.0, max_triangles=cap))))
-        f_ms, f_c = timeit(lambda: fwd(vj), reps)
-        g_ms, g_c = timeit(lambda: vg(vj), reps)
-        print(f"{n:<6}{f_ms:>10.1f}{f_c:>9.0f}{g_ms:>16.1f}{g_c:>9.0f}")
+    static(64 if args.quick else 128, reps)
+    print()
+    accuracy(2 if args.quick else 6)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ linear interpolation ``p = p_a + t (p_b - p_a)``, ``t = (level - f_a) / (f_b - f
 lookup table, indexed by the cell's 8 corner signs and the resolution of its ambiguous faces,
 joins them into triangles.
 
-Numbering (index coordinates, axes in the volume's order 0, 1, 2; see `diffshade._mc_table`):
+Numbering (index coordinates, axes in the volume's order 0, 1, 2; see `.cube_table`):
 corner ``c`` is at offset ``(c & 1, (c >> 1) & 1, (c >> 2) & 1)``; edge ``e = 4 a + m`` runs along
 axis ``a`` with offsets ``m = o_u + 2 o_v`` along the other two axes ``u < v``; face
 ``f = 2 a + side`` is the cube face at offset ``side`` along axis ``a``. A crossed grid edge is
@@ -26,27 +26,45 @@ appended after the edge vertices). ``tests/test_isosurface.py`` checks every row
 triangle edges are shared by exactly two triangles with opposite orientations, and the boundary
 edges are exactly the faces' segments, so neighbouring cells stitch without cracks.
 
-Ambiguity rule. A face whose positive corners lie on one diagonal and non-positive corners on the
-other is decided by the *asymptotic decider* (Nielson and Hamann 1991): with ``g = f - level`` at
-the face corners ``g00, g10, g01, g11`` (offsets along the face's two axes), the bilinear
-interpolant's saddle value is ``(g00 g11 - g10 g01) / (g00 + g11 - g10 - g01)``; the positive
-corners are joined across the face when it is > 0, separated otherwise (a tie separates them, as a
-value equal to the level counts as below). Both cells sharing a face evaluate the same expression
-on the same four values, so closed isosurfaces come out watertight (every edge shared by exactly
-two triangles). Interior ambiguities (the tunnels of MC33 / Lewiner's cases 4, 6, 7, 10, 12, 13)
-are *not* resolved: each loop of crossing points becomes its own disk, so where the trilinear
-interpolant has a tunnel inside one cell, this mesh has two sheets instead. Scikit-image's default
-(``method="lewiner"``) resolves those and can add a vertex inside the cell; its
-``method="lorensen"`` does not decide faces at all and so can leave holes.
+Methods (``method=``, the same tables in `marching_cubes` and `marching_cubes_static`):
 
-Conventions (as scikit-image's ``measure.marching_cubes``): vertices in index coordinates times
-``spacing``; with ``gradient_direction="descent"`` (default) the right-hand normal of each face
-``(v0, v1, v2)`` points towards higher values (``"ascent"`` reverses the winding); ``normals``
-point towards *lower* values whatever the winding (``-grad f / |grad f|``), computed from central
-differences of the samples (one-sided at the border or next to a NaN) interpolated along the edge,
-in physical coordinates (divided by ``spacing``; scikit-image leaves them in index space);
-``values`` are scikit-image's: the L1 norm ``|df/di0| + |df/di1| + |df/di2|`` of that gradient in
-index units.
+* ``"lewiner"`` (default, scikit-image's default): MC33 as implemented by Lewiner et al. 2003.
+  An ambiguous face (positive corners on one diagonal, non-positive on the other) is decided by
+  the bilinear saddle value ``(g00 g11 - g10 g01) / (g00 + g11 - g10 - g01)`` (``g = f - level``):
+  positives joined when it is > 0, and also when ``|g00 g11 - g10 g01| < 2.2e-16`` (Lewiner's
+  tie). The interior ambiguities are decided by Lewiner's interior test (`_interior_tunnel`): in
+  cases 4 and 10 on the slice normal to axis 0 where ``A C - B D`` is extremal, in cases 6, 7,
+  12 and 13 on the slice through the crossing point of a reference edge; a tube then joins two
+  loops (MC33 4.2, 6.1.2, 7.4.2, 10.1.2, 12.1.2, 13.5.2). 8-, 9- and 12-point loops (7.3, 10.2,
+  12.2, 13.3, 13.4) and the 6.1.2 tube are fanned around Lewiner's centre vertex, the mean of
+  the 8 corners weighted by ``1 / (eps + |g|)``.
+* ``"lorensen"``: the classic table as scikit-image's: every ambiguous face separates its
+  positive corners, no interior test, no extra vertex.
+* ``"asymptotic"``: faces as ``"lewiner"`` (a tie separates), no interior test: each loop is
+  its own disk (where the trilinear interpolant has a tunnel inside one cell this mesh has two
+  sheets); a centre vertex (mean of the loop's points) only where a loop cannot be split
+  without a chord lying in a cube face.
+
+What is measured against scikit-image (``tests/test_skimage_cubes.py``): for both of its
+methods, on all 256 sign cases with random values and on random volumes, the face counts and
+the vertex sets (centre vertices included) agree; the tables are constructed, not copied, so a
+polygon of 4 to 7 crossing points may be split along other diagonals than scikit-image's tables
+choose: the area of a cell's surface then differs (median ~0.005, at most ~0.7 per cell on
+skewed values; 0.3 % / 1 % of the total on white noise for lewiner / lorensen), and so do the
+normals of ``compat=True`` at those vertices. Known cases where the topology can differ: exact
+ties of the interior tests and samples exactly at the level on an ambiguous face (both depend on
+the orientation conventions of scikit-image's tables), and the reference edge of the interior
+test in cases 6 and 7 (a mirror-symmetric choice).
+
+Conventions (as scikit-image's ``measure.marching_cubes``): computed from the float32 samples;
+vertices in index coordinates times ``spacing`` (float32; float64 when spacing is not 1);
+faces int32; with ``gradient_direction="descent"`` (default) the right-hand normal of each face
+``(v0, v1, v2)`` points towards higher values (``"ascent"`` reverses the winding); ``values``
+are scikit-image's (the largest corner range of the cells using a vertex). ``normals`` point
+towards *lower* values (``-grad f / |grad f|``), from central differences of the samples
+(one-sided at the border or next to a NaN) interpolated along the edge, in physical coordinates
+(divided by ``spacing``); ``compat=True`` gives scikit-image's instead (cell-local one-sided
+differences accumulated over the faces, in index space; see `marching_cubes`).
 
 Two entry points:
 
@@ -59,8 +77,8 @@ Two entry points:
   `surface_area` and `signed_volume` on its result.
 
 NaN samples: every cell touching a NaN (or an infinite value) emits nothing, so no output is ever
-NaN; the surface stops at such cells and is open there. A ``mask`` works the same way: only cells
-whose 8 corners are all True emit triangles.
+NaN (scikit-image emits NaN vertices there); the surface stops at such cells and is open there.
+A ``mask`` selects the cells whose far corner (offset (1, 1, 1)) is True, as scikit-image.
 """
 
 from __future__ import annotations
