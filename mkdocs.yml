@@ -70,3 +70,4 @@ nav:
       - Contours and isosurfaces: api/iso.md
       - Fitting: api/fitting.md
       - Files and images: api/files.md
+      - Plot helpers: plot.md
