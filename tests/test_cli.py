@@ -279,9 +279,9 @@ def test_console_script_reports_one_line(tmp_path):
         "diffshade")
     cmd = [exe] if exe else [sys.executable, "-m", "diffshade.cli"]
     scene = tmp_path / "s.toml"
-    scene.write_text(MESH_SCENE.replace("[material]", "[material]\nglow = 1"))
+    scene.write_text("glow = 1\n" + MESH_SCENE)
     p = subprocess.run(cmd + ["render", str(scene)], capture_output=True, text=True,
                        timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and "Traceback" not in p.stderr
-    assert "material.glow" in p.stderr and "s.toml" in p.stderr
+    assert "`glow`" in p.stderr and "s.toml" in p.stderr
