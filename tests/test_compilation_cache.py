@@ -60,9 +60,12 @@ def test_cached_compilation_gives_identical_images_and_the_switches_work(tmp_pat
     assert info_cold["dir"] == str(cache) and info_cold["min_time"] == 0.0
     stored = sorted(os.listdir(cache))
     assert len(stored) >= 3                      # count, rasterize and shade at least
+    executables = sorted(os.listdir(cache / "diffshade-executables"))
+    assert len(executables) == 2                 # the rasterizer's count and raster programs
     warm, info_warm = _run(tmp_path, "warm", {"DIFFSHADE_COMPILATION_CACHE": str(cache)})
     assert info_warm["dir"] == str(cache)
     assert sorted(os.listdir(cache)) == stored   # everything was found: nothing new written
+    assert sorted(os.listdir(cache / "diffshade-executables")) == executables
     assert cold[..., 3].sum() > 100              # something was drawn
     np.testing.assert_array_equal(warm, cold)    # loaded executables compute the same bits
     # the default folder follows XDG_CACHE_HOME; a user's own JAX folder is respected

@@ -21,6 +21,12 @@ Switches:
   ...)` or `JAX_COMPILATION_CACHE_DIR`) is respected: diffshade then changes nothing, neither the
   folder nor the thresholds.
 
+JAX's cache still traces and lowers every program before it can look it up, which costs more than
+loading the executable. The rasterizer's programs therefore also keep their serialized
+executables in `<cache folder>/diffshade-executables`, keyed by the arguments' shapes and dtypes,
+the static options, the jax/jaxlib versions, the backend and the source of the module that
+defines them, and call them without tracing in a later process (only in diffshade's own folder).
+
 Entries are keyed by JAX on the program, the compile options, the backend and the jax/jaxlib
 versions, so a cached executable computes exactly what a freshly compiled one does. The folder is
 created private to the user (mode 0700): a compilation cache is trusted code.
@@ -33,7 +39,7 @@ import pathlib
 
 import jax
 
-__all__ = ["ENV_VAR", "default_cache_dir", "enable", "disable", "cache_dir"]
+__all__ = ["ENV_VAR", "default_cache_dir", "enable", "disable", "cache_dir", "executable_dir"]
 
 ENV_VAR = "DIFFSHADE_COMPILATION_CACHE"
 _OFF = ("0", "false", "no", "off")
@@ -86,6 +92,14 @@ def enable(path: str | os.PathLike | None = None) -> str | None:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     _owned = folder
     return folder
+
+
+def executable_dir() -> pathlib.Path | None:
+    """diffshade's folder of serialized executables (inside the cache folder it configured), or
+    None when diffshade does not own the cache in use (switched off, or the user's folder)."""
+    if _owned is None or cache_dir() != _owned:
+        return None
+    return pathlib.Path(_owned) / "diffshade-executables"
 
 
 def disable() -> None:

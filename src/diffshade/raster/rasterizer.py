@@ -48,14 +48,21 @@ Rasterization is not differentiated: coverage is piecewise constant in the geome
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
+import pathlib
+import pickle
+import tempfile
 import weakref
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental.serialize_executable import deserialize_and_load, serialize
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from .. import _compilation_cache
 from .._validate import as_float_array, is_concrete
 from ..geometry.mesh import Mesh
 
@@ -311,6 +318,57 @@ def _raster(vertices, faces, mvp, *, width, height, cull_backfaces, chunk, capac
     )
 
 
+_FRAGMENTS_TREE = jax.tree.structure(Fragments(*[0] * 5))
+_COUNT_TREE = jax.tree.structure(0)
+_SOURCE = hashlib.sha256(pathlib.Path(__file__).read_bytes()).hexdigest()
+_EXECUTABLES: dict = {}
+
+
+def _under_trace() -> bool:
+    return isinstance(jnp.zeros(()), jax.core.Tracer)
+
+
+def _run(fn, args, static, out_tree):
+    """`fn(*args, **static)` for concrete `args`; outside any trace and with diffshade's
+    compilation cache on, through an executable serialized to that folder, so that a later
+    process loads it instead of tracing, lowering and compiling (see diffshade._compilation_cache).
+    `out_tree`: the structure of the result (a module's structure is rebuilt, not stored)."""
+    folder = _compilation_cache.executable_dir()
+    if folder is None or _under_trace():
+        return fn(*args, **static)
+    sig = [(tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False))) for a in args]
+    backend = jax.devices()[0].client
+    key = hashlib.sha256(repr((
+        fn.__name__, sig, sorted(static.items()), jax.__version__, jax.lib.__version__,
+        backend.platform, backend.platform_version, jax.config.jax_enable_x64,
+        os.environ.get("XLA_FLAGS", ""), _SOURCE)).encode()).hexdigest()
+    exe = _EXECUTABLES.get(key)
+    if exe is None:
+        path = folder / f"{fn.__name__}-{key[:40]}.bin"
+        try:
+            payload, in_tree = pickle.loads(path.read_bytes())
+            exe = deserialize_and_load(payload, in_tree, out_tree)
+        except Exception:                      # missing, unreadable or stale: compile
+            exe = None
+        if exe is None:
+            exe = fn.lower(*args, **static).compile()
+            try:
+                payload, in_tree, tree = serialize(exe)
+                if tree != out_tree:
+                    raise ValueError("unexpected result structure")
+                folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(pickle.dumps((payload, in_tree)))
+                os.replace(tmp, path)          # atomic: readers never see a partial file
+            except Exception:                  # a cache is an optimization
+                pass
+        if len(_EXECUTABLES) >= 64:
+            _EXECUTABLES.pop(next(iter(_EXECUTABLES)))
+        _EXECUTABLES[key] = exe
+    return exe(*args)
+
+
 def _round_capacity(n: int) -> int:
     """Round up to 2^k times 1, 1.25, 1.5 or 1.75 (at least 64): few distinct static sizes."""
     n = max(int(n), 64)
@@ -409,7 +467,8 @@ def _cached_counts(mesh_arrays, padded, mvp, chunks, kw):
 
     def make():
         with jax.ensure_compile_time_eval():
-            counts = np.asarray(_count(*padded, mvp, chunks=chunks, **kw)).tolist()
+            counts = np.asarray(_run(_count, (*padded, mvp), dict(chunks=chunks, **kw),
+                                     _COUNT_TREE)).tolist()
         return dict(zip(chunks, counts, strict=True))
 
     return _COUNTS.get(mesh_arrays, key, make)
@@ -468,7 +527,8 @@ def rasterize(
             chunk = min(chunks, key=lambda c: _round_capacity(counts[c]) * (c * c + _SLOT_COST))
         need = _round_capacity(counts[chunk])
         capacity = need if capacity is None or capacity < counts[chunk] else capacity
-        return _raster(verts, faces, mvp, chunk=chunk, capacity=capacity, **kw)
+        return _run(_raster, (verts, faces, mvp), dict(chunk=chunk, capacity=capacity, **kw),
+                    _FRAGMENTS_TREE)
     if capacity is None:
         raise ValueError(
             "`capacity` (number of chunk slots) must be given when the mesh or matrices are "
