@@ -544,7 +544,8 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         ok_all = np.asarray(sol.result == optx.RESULTS.successful) & np.isfinite(losses)
         best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan))) if np.any(
             np.isfinite(losses)) else 0
-        pick = lambda tree, i=best: jax.tree_util.tree_map(lambda a: a[i], tree)  # noqa: E731
+        pick = lambda tree, i=best: jax.tree_util.tree_map(  # noqa: E731
+            lambda a: a[i] if eqx.is_array(a) and a.ndim > 0 else a, tree)
         batched_params = jax.vmap(problem.params, in_axes=(0, None))(sol.value, args[1])
         start_params = jax.vmap(problem.params, in_axes=(0, None))(y_starts, args[1])
         start_results = StartResults(params=batched_params, starts=start_params,
