@@ -108,7 +108,15 @@ def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100):
 
     import diffshade as ds
 
+    from .raster.scene import changes_coverage
+
     target = jnp.asarray(target, scene.material.diffuse.dtype)[..., :3]
+    if isinstance(scene.geometry, ds.Mesh) and changes_coverage(scene, free):
+        # geometry or camera leaves are free: hold the start's coverage fixed (render's
+        # gradients ignore silhouettes anyway) and fit through the render-function form
+        frags = ds.rasterize_scene(scene)
+        return ds.fit(lambda s: ds.render(s, fragments=frags)[..., :3], scene, target,
+                      free=free, progress=progress, max_steps=max_steps)
     return ds.fit(scene, target, free=free, progress=progress, max_steps=max_steps)
 
 
