@@ -391,6 +391,11 @@ def _point_gradient(xp, vol, pts):
 # host path
 
 
+class NoSurfaceError(RuntimeError, ValueError):
+    """No surface at the given level: scikit-image's ``RuntimeError`` (also a ``ValueError``,
+    the error of a bad argument)."""
+
+
 def _check_method(method: str) -> None:
     if method not in _t.METHODS:
         raise ValueError(f"`method` must be one of {_t.METHODS}, got {method!r}")
@@ -415,8 +420,8 @@ def marching_cubes(
         volume: (M, N, P) samples, M, N, P >= 2, any real dtype; computed from its float32
             values, as scikit-image. NaN/inf samples are allowed: the cells touching them
             emit nothing (scikit-image emits NaN vertices there).
-        level: the iso value; default ``(min + max) / 2`` of the float32 volume. A value
-            outside ``[min, max]`` raises ValueError.
+        level: the iso value; default ``(min + max) / 2`` of the float32 volume's finite
+            samples. A value outside ``[min, max]`` raises ValueError.
         spacing: (3,) positive sample spacing along axes 0, 1, 2; vertices are scaled by it.
         gradient_direction: "descent" (default): the right-hand normal of each face points
             towards higher values, in index order (i0, i1, i2); "ascent": the reverse winding.
@@ -465,7 +470,8 @@ def marching_cubes(
     Raises:
         ValueError: bad ``volume`` shape, ``level`` outside the data range, ``spacing``,
             ``step_size < 1``, ``gradient_direction``, ``method`` or ``mask`` shape.
-        RuntimeError: no surface at this level (as scikit-image).
+        NoSurfaceError: no surface at this level; a ``RuntimeError`` as scikit-image's
+            (and a ``ValueError``).
     """
     volume = _check_volume(volume)
     sp = _check_spacing(spacing)
@@ -485,7 +491,14 @@ def marching_cubes(
             raise ValueError(f"`mask` must have the volume's shape {vol.shape}, got {m.shape}")
         m = m.astype(bool, copy=False)
     if level is None:
-        level = 0.5 * (vol.min() + vol.max())
+        lo, hi = vol.min(), vol.max()
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            # scikit-image's min and max are NaN with a NaN sample: use the finite ones
+            fin = vol[np.isfinite(vol)]
+            if fin.size == 0:
+                raise NoSurfaceError("`volume` has no finite sample: no surface")
+            lo, hi = fin.min(), fin.max()
+        level = 0.5 * (lo + hi)
     else:
         try:
             level = float(level)
@@ -500,7 +513,7 @@ def marching_cubes(
         if m is not None:
             m = m[::st, ::st, ::st]
         if min(vol.shape) < 2:
-            raise RuntimeError("No surface found at the given iso value.")
+            raise NoSurfaceError("No surface found at the given iso value.")
     vol = _aligned(vol, np.dtype(np.float32))
     # device_put of a 64-byte aligned C array aliases it on the CPU (no copy)
     out = _host_arrays_jit(jax.device_put(vol), np.float32(lev),
@@ -510,7 +523,7 @@ def marching_cubes(
         vol, lev, keys, active, code, crossed, bool(finite), method, compat, st,
         gradient_direction, sp, m is not None)
     if faces.shape[0] == 0:
-        raise RuntimeError("No surface found at the given iso value.")
+        raise NoSurfaceError(f"No surface found at the given iso value ({lev}).")
     if not allow_degenerate:
         verts, faces, normals, values = _remove_degenerate(verts, faces, normals, values)
     if not np.array_equal(sp, (1.0, 1.0, 1.0)):
