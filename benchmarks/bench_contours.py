@@ -141,7 +141,7 @@ def bench_ms(name, f, reps, dense=True):
         comp["dense_vg"] = _compile_s(jax.value_and_grad(dense_len), fj)
     for fn in fns.values():  # warm-up
         jax.block_until_ready(fn())
-    t = _interleaved(fns, reps)
+    t = _interleaved(fns, reps if dense else max(reps, 7))  # the dense form is the slow one
     segs = fns["sparse"]()
     line = (
         f"{name:>14} {f.shape[0]:>5}^2  marching_squares  segments {int(segs.total):>7} "

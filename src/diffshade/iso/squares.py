@@ -78,15 +78,35 @@ A cell with a NaN, +-inf or masked-out (``mask == False``) corner emits nothing.
 therefore stay open where they meet missing data (as in scikit-image, which also excludes NaN;
 scikit-image does not exclude inf).
 
-Two entry points
-----------------
-* :func:`marching_squares` (JAX): static output shapes, one slot pair per cell -
+Entry points
+------------
+* :func:`marching_squares` (JAX), dense: static output shapes, one slot pair per cell -
   ``Segments`` with ``start``/``end`` of shape ``(H-1, W-1, 2, 2)`` (cell row, cell col,
   slot, (row, col)), a ``valid`` mask ``(H-1, W-1, 2)`` and the ``case`` of every cell.
   jit-, vmap- and grad-able with respect to the field values and the level; many levels at
-  once by passing a 1-D ``level`` array.  (Measured: this dense per-cell layout is cheaper
-  on the CPU than compacting to a fixed capacity, whose ``nonzero(size=)`` pass costs about
-  as much as the whole classification; :func:`compact_segments` offers it anyway.)
+  once by passing a 1-D ``level`` array.  Its cost and memory grow with the number of cells.
+* ``marching_squares(field, level, capacity=K)`` (JAX), sparse: a list of ``K`` segment slots
+  with ``total`` and an ``overflow`` flag (:class:`SparseSegments`); jit- and grad-able for a
+  static ``K``, same segments, vertices and gradients as the dense form.  How it stays cheap
+  where contours are sparse:
+
+  1. screening: the min and max of the ``17 x 17`` samples of every tile of ``16 x 16`` cells,
+     in one pass over the field (a variadic min/max reduction over rows first, which XLA
+     vectorizes; a masked ``where`` before the reduction measured 4-6x slower, so NaN simply
+     propagates and keeps its tile).  It does not depend on the level: several levels share it.
+  2. the active tiles (range containing the level) are compacted with ``nonzero`` over the
+     tile grid only (65536 entries at 4096^2 instead of 16.7 M cells: XLA's CPU ``nonzero`` is
+     slow per element).
+  3. a ``while_loop`` classifies 256 active tiles per step (their windows gathered from the
+     field) and writes the segments of each step to consecutive slots (a scatter of the cells
+     and one of their edge codes).
+     These steps are integer work on ``stop_gradient`` values.
+  4. the end points are computed from the listed cells and edges by one gather of the corner
+     values and the dense form's own interpolation, so autodiff sees only that gather: the
+     backward pass is one scatter-add of ``4 K`` values into the field's gradient.
+
+  Compacting the dense output instead (:func:`compact_segments`, a ``nonzero(size=)`` pass
+  over all slots) costs more than the dense classification itself on the CPU.
 * :func:`find_contours` / :func:`find_contours_multi` (host, NumPy): polylines as in
   scikit-image.  The only dense work is one comparison pass (one level) or a tile min/max
   pre-pass shared by all levels (many); the rest only touches the tiles and cells a contour
@@ -543,8 +563,9 @@ def compact_segments(segments: Segments, capacity: int) -> CompactSegments:
     """Compacts the valid slots of a single-level :class:`Segments` into ``capacity`` rows.
 
     jit-able and differentiable (``capacity`` is a static Python int).  The compaction is an
-    O(cells) ``nonzero(size=capacity)`` pass; on the CPU it costs about as much as
-    :func:`marching_squares` itself, so masking with ``segments.valid`` is usually cheaper.
+    O(cells) ``nonzero(size=capacity)`` pass; on the CPU it costs about as much as the dense
+    :func:`marching_squares` itself: ``marching_squares(..., capacity=K)`` gives the same
+    list without the dense pass and is much faster on large grids.
     """
     if segments.valid.ndim != 3:
         raise ValueError(
@@ -901,6 +922,8 @@ def _auto_capacity(total) -> int:
 
 def _marching_squares_sparse(field, level, mask, capacity, interpolation, saddle):
     H, W = field.shape
+    if H * W >= 2**31 - 2**24:
+        raise ValueError(f"the sparse form indexes samples with int32: field {field.shape} is too large")
     if capacity == "auto":
         if _is_traced(field, level, mask):
             raise ValueError(
