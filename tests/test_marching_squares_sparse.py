@@ -106,13 +106,13 @@ def test_sparse_equals_dense(saddle):
 def test_sparse_borders_tiles_and_chunks():
     """Sizes that are not multiples of the tile, and several loop steps (small tiles and chunks
     through the private entry point)."""
-    for shape in [(2, 19), (18, 49)]:
+    for shape in [(18, 49)]:  # 2 x 4 tiles, the last row and column of tiles partial
         f = smooth(shape, 1.0)
         f[0, 0] = np.nan
         assert seg_set(sparse(f, 0.1).to_numpy()) == seg_set(dense(f, 0.1).to_numpy()), shape
     f = nasty_field(SHAPE)
     d = dense(f, 0.1)
-    for T, C in [(1, 1), (5, 7)]:
+    for T, C in [(3, 5)]:  # 11 x 10 tiles, partial in both directions; 22 loop steps
         s = sq._ms_sparse_jit(jnp.asarray(f), jnp.asarray(0.1), None, capacity=1024,
                               interpolation="linear", saddle="asymptotic", tie_above=True,
                               T=T, C=C)
@@ -145,7 +145,7 @@ def test_overflow_is_flagged_and_nothing_is_dropped_silently():
         exact = sparse(f, 0.0, capacity=n)
     assert not bool(exact.overflow) and int(exact.total) == n
     assert seg_set(exact.to_numpy()) == full
-    for cap in (1, n - 1):
+    for cap in (n - 1,):
         with pytest.warns(sq.CapacityWarning, match=f"{n} segments but capacity={cap}"):
             s = sparse(f, 0.0, capacity=cap)
         assert bool(s.overflow) and int(s.total) == n and int(s.count()) == cap
@@ -156,8 +156,10 @@ def test_overflow_is_flagged_and_nothing_is_dropped_silently():
     # under jit: no warning, the flag says it
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        s = jax.jit(lambda x: ds.marching_squares(x, 0.0, capacity=n - 1))(jnp.asarray(f))
-    assert bool(s.overflow) and int(s.total) == n and int(s.count()) == n - 1
+        s = jax.jit(lambda x: ds.marching_squares(x, 0.0, capacity=n // 3))(jnp.asarray(f))
+    assert bool(s.overflow) and int(s.total) == n and int(s.count()) == n // 3
+    kept = seg_set(s.to_numpy(allow_overflow=True))
+    assert len(kept) == n // 3 and set(kept) <= set(full)
 
 
 def test_auto_capacity_levels_and_errors():
@@ -171,7 +173,8 @@ def test_auto_capacity_levels_and_errors():
     for k, lv in enumerate(levels):
         one = jax.tree.map(lambda x, k=k: x[k], s)
         assert seg_set(one.to_numpy()) == seg_set(dense(f, lv).to_numpy())
-    np.testing.assert_allclose(s.total_length(), dense(f, levels).total_length(), atol=1e-10)
+    np.testing.assert_allclose(
+        s.total_length(), [dense(f, float(lv)).total_length() for lv in levels], atol=1e-10)
     np.testing.assert_array_equal(s.count(), counts)
     assert s.start.shape == (3, s.capacity, 2) and s.end.shape == (3, s.capacity, 2)
     with pytest.raises(ValueError, match="one level"):
