@@ -29,31 +29,29 @@ from diffshade.raster.gbuffer import sphere_gbuffer  # noqa: E402
 
 
 def fit_section(out: Path) -> dict:
-    """Recover all material coefficients of a sphere from its image, with Levenberg-Marquardt."""
+    """Recover all material coefficients of a sphere from its image: `fit(scene, target)` with
+    the bounded Levenberg-Marquardt, error bars from one noisy image."""
     from diffshade.fitting import fit
 
     size = 96
     g = sphere_gbuffer(size, size, center=(0.0, 0.0, -3.0))
     light = ds.PointLight(position=(2.0, 2.0, 1.0), ambient=0.2, diffuse=(1.0, 0.9, 0.8),
                           specular=1.0, attenuation=(1.0, 0.05, 0.01))
-
-    def render(material):
-        rgb = ds.shade(g.points, g.normals, light, material, local_viewer=True,
-                       global_ambient=0.1)
-        return jnp.where(g.mask[..., None], rgb, 0.0)
-
     true = ds.Material(ambient=(0.3, 0.1, 0.1), diffuse=(0.7, 0.3, 0.2),
                        specular=(0.5, 0.6, 0.7), shininess=25.0)
     start = ds.Material(ambient=0.2, diffuse=0.5, specular=0.3, shininess=8.0)
-    target = render(true)
+    scene = ds.Scene(g, [light], start, global_ambient=0.1, local_viewer=True)
+    target = ds.render(scene.replace(material=true))[..., :3]
     noise = np.random.default_rng(0).normal(scale=0.01, size=target.shape)
     noisy = target + jnp.asarray(noise) * g.mask[..., None]
-    free = lambda m: (m.ambient, m.diffuse, m.specular, m.shininess)
-    runs = {"noise-free": fit(render, start, target, free=free, progress=True),
-            "1% noise": fit(render, start, noisy, free=free, progress=False)}
+    free = lambda s: (s.material.ambient, s.material.diffuse, s.material.specular,  # noqa: E731
+                      s.material.shininess)
+    runs = {"noise-free": fit(scene, target, free=free, progress=True),
+            "1% noise": fit(scene, noisy, free=free, mask=g.mask, progress=False)}
 
     fig, axes = plt.subplots(1, 4, figsize=(12, 3))
-    for ax, img, title in zip(axes[:3], [render(start), noisy, render(runs["1% noise"].params)],
+    for ax, img, title in zip(axes[:3], [ds.render(scene)[..., :3], noisy,
+                                         ds.render(runs["1% noise"].params)[..., :3]],
                               ["start", "target (1% noise)", "fitted"], strict=True):
         ax.imshow(np.clip(np.asarray(img), 0, 1))
         ax.set_title(title)
@@ -71,11 +69,15 @@ def fit_section(out: Path) -> dict:
                              / np.abs(np.asarray(getattr(true, n)))))
                 for n in ("ambient", "diffuse", "specular", "shininess")}
 
+    noisy_fit = runs["1% noise"]
     return {"figures": ["fit_material.png"],
             "runs": {name: {"converged": r.converged, "steps": r.steps, "loss": r.loss,
-                            "seconds": round(r.seconds, 3), "max_relative_error": errors(r.params),
+                            "seconds": round(r.seconds, 3),
+                            "max_relative_error": errors(r.params.material),
                             "message": r.message}
-                     for name, r in runs.items()}}
+                     for name, r in runs.items()},
+            "stderr_1%_noise": {n: np.asarray(getattr(noisy_fit.stderr.material, n)).tolist()
+                                for n in ("ambient", "diffuse", "specular", "shininess")}}
 
 
 def main(argv=None) -> int:

@@ -15,7 +15,9 @@ no free leaf moves coverage) with
 * optimistix's `LevenbergMarquardt` (the domains through softplus/exp maps, boundary at
   infinity: the previous behaviour),
 
-in the same run; times are after compilation (second call), on a shared 2-core machine.
+in the same run; the bounded fit's times are after compilation (second call), the baseline's
+include it (one call, 100 steps; `benchmarks/bench_fit.py` times both compiled); shared 2-core
+machine.
 
     .venv/bin/python experiments/fit_zero_channels.py [--out out/fit_zero_channels] [--quick]
 """
@@ -90,17 +92,20 @@ def gl_target(scene):
     return np.asarray(img)[..., :3], np.asarray(cov)
 
 
-def run_pair(label, start, target, mask, max_steps):
+def run_pair(label, start, target, mask, max_steps, baseline=True):
     rows = {}
-    solvers = {"bounded LM (default)": None,
-               "optx LM + softplus map": optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)}
+    solvers = {"bounded LM (default)": None}
+    if baseline:
+        solvers["optx LM + softplus map"] = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)
     for sname, solver in solvers.items():
         kw = dict(free=FREE, mask=mask, max_steps=max_steps, uncertainty=False)
         if solver is not None:
             kw["solver"] = solver
         try:
+            # the baseline runs once (its seconds include compilation; benchmarks/bench_fit.py
+            # times it compiled); the bounded fit is timed on its second call
             first = quiet_fit(start, target, **kw)
-            r = quiet_fit(start, target, **kw)   # compiled
+            r = quiet_fit(start, target, **kw) if solver is None else first
         except Exception as err:  # optimistix 0.1.0's LM mixes dtypes on float32 under x64
             rows[sname] = ({"target": label, "solver": sname, "converged": False,
                             "error": f"{type(err).__name__}: {str(err)[:200]}"}, None)
@@ -122,7 +127,7 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
     t0 = time.perf_counter()
     out = Path(out_dir) if out_dir is not None else ROOT / "out" / NAME
     size = 64 if quick else 256
-    max_steps = 100 if quick else 400
+    max_steps = 100
     start_light = ds.PointLight(position=START_POS, ambient=LIGHT.ambient, diffuse=LIGHT.diffuse,
                                 specular=LIGHT.specular, attenuation=LIGHT.attenuation)
     cases = []
@@ -133,7 +138,7 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
         target = ds.render(truth)[..., :3]
         mask = np.asarray(ds.rasterize_scene(truth).mask)
         label = f"diffshade, {jnp.dtype(dtype).name}"
-        rows = run_pair(label, start, target, mask, max_steps)
+        rows = run_pair(label, start, target, mask, max_steps, baseline=dtype == jnp.float64)
         cases += [r for r, _ in rows.values()]
         if dtype == jnp.float64:
             panels.append((label, target, ds.render(start)[..., :3],
@@ -150,7 +155,8 @@ def main(out_dir=None, quick: bool = False, results_dir=None) -> dict:
         for dtype in (jnp.float64, jnp.float32):
             start = make_scene(size, start_light, START_MAT, dtype)
             label = f"Mesa llvmpipe, fit {jnp.dtype(dtype).name}"
-            rows = run_pair(label, start, jnp.asarray(img, dtype), mask, max_steps)
+            rows = run_pair(label, start, jnp.asarray(img, dtype), mask, max_steps,
+                            baseline=dtype == jnp.float64)
             cases += [r for r, _ in rows.values()]
             if dtype == jnp.float64:
                 panels.append((label, img, ds.render(start)[..., :3],
