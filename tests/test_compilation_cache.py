@@ -68,6 +68,12 @@ def test_cached_compilation_gives_identical_images_and_the_switches_work(tmp_pat
     assert sorted(os.listdir(cache / "diffshade-executables")) == executables
     assert cold[..., 3].sum() > 100              # something was drawn
     np.testing.assert_array_equal(warm, cold)    # loaded executables compute the same bits
+    # unreadable executables are dropped and the programs compiled (here: loaded by JAX)
+    for name in executables:
+        (cache / "diffshade-executables" / name).write_bytes(b"not an executable")
+    broken, _ = _run(tmp_path, "broken", {"DIFFSHADE_COMPILATION_CACHE": str(cache)})
+    np.testing.assert_array_equal(broken, cold)
+    assert os.listdir(cache / "diffshade-executables") == []
     # the default folder follows XDG_CACHE_HOME; a user's own JAX folder is respected
     _, info_xdg = _run(tmp_path, "xdg", {"XDG_CACHE_HOME": str(tmp_path / "xdg")}, "config")
     assert info_xdg["dir"] == str(tmp_path / "xdg" / "diffshade" / "jax")

@@ -47,12 +47,14 @@ Rasterization is not differentiated: coverage is piecewise constant in the geome
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
 import pathlib
 import pickle
 import tempfile
+import threading
 import weakref
 
 import equinox as eqx
@@ -328,6 +330,25 @@ def _under_trace() -> bool:
     return isinstance(jnp.zeros(()), jax.core.Tracer)
 
 
+_LOADED_FROM_JAX_CACHE = threading.local()
+
+
+def _on_jax_event(event, **kwargs):
+    if event == "/jax/compilation_cache/cache_hits":
+        _LOADED_FROM_JAX_CACHE.hit = True
+
+
+jax.monitoring.register_event_listener(_on_jax_event)
+
+
+def _compile_fresh(fn, args, static):
+    """(executable, whether XLA compiled it here): an executable that JAX's persistent cache
+    returned was itself deserialized, and serializing it again does not give a loadable one."""
+    _LOADED_FROM_JAX_CACHE.hit = False
+    exe = fn.lower(*args, **static).compile()
+    return exe, not _LOADED_FROM_JAX_CACHE.hit
+
+
 def _run(fn, args, static, out_tree):
     """`fn(*args, **static)` for concrete `args`; outside any trace and with diffshade's
     compilation cache on, through an executable serialized to that folder, so that a later
@@ -343,15 +364,21 @@ def _run(fn, args, static, out_tree):
         backend.platform, backend.platform_version, jax.config.jax_enable_x64,
         os.environ.get("XLA_FLAGS", ""), _SOURCE)).encode()).hexdigest()
     exe = _EXECUTABLES.get(key)
+    if exe is not None:
+        return exe(*args)
+    path = folder / f"{fn.__name__}-{key[:40]}.bin"
+    try:
+        payload, in_tree = pickle.loads(path.read_bytes())
+        exe = deserialize_and_load(payload, in_tree, out_tree)
+        out = jax.block_until_ready(exe(*args))      # checked once per process
+    except Exception:                      # missing, unreadable, stale or broken: compile
+        with contextlib.suppress(OSError):
+            path.unlink(missing_ok=True)
+        exe = None
     if exe is None:
-        path = folder / f"{fn.__name__}-{key[:40]}.bin"
-        try:
-            payload, in_tree = pickle.loads(path.read_bytes())
-            exe = deserialize_and_load(payload, in_tree, out_tree)
-        except Exception:                      # missing, unreadable or stale: compile
-            exe = None
-        if exe is None:
-            exe = fn.lower(*args, **static).compile()
+        exe, fresh = _compile_fresh(fn, args, static)
+        out = exe(*args)
+        if fresh:
             try:
                 payload, in_tree, tree = serialize(exe)
                 if tree != out_tree:
@@ -360,13 +387,13 @@ def _run(fn, args, static, out_tree):
                 fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
                 with os.fdopen(fd, "wb") as fh:
                     fh.write(pickle.dumps((payload, in_tree)))
-                os.replace(tmp, path)          # atomic: readers never see a partial file
-            except Exception:                  # a cache is an optimization
+                os.replace(tmp, path)      # atomic: readers never see a partial file
+            except Exception:              # a cache is an optimization
                 pass
-        if len(_EXECUTABLES) >= 64:
-            _EXECUTABLES.pop(next(iter(_EXECUTABLES)))
-        _EXECUTABLES[key] = exe
-    return exe(*args)
+    if len(_EXECUTABLES) >= 64:
+        _EXECUTABLES.pop(next(iter(_EXECUTABLES)))
+    _EXECUTABLES[key] = exe
+    return out
 
 
 def _round_capacity(n: int) -> int:
