@@ -1,0 +1,269 @@
+"""Derivatives of shade(): the closed-form backward pass (reverse mode) and the JVP (forward mode).
+
+References: float64 central finite differences of shade itself; JAX's plain autodiff of the
+reference implementation (`lighting._shade_reference`: the same equation written with jnp
+operations and a lax.scan over lights, no custom derivative), which agrees with the independent
+NumPy transcription of OpenGL 2.1 to 1e-12 (tests/test_lighting.py). Every leaf is checked: all
+light fields of point, spot (hard and smooth edge) and directional lights, a batched light, every
+material field, the global ambient, the eye, points and normals.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from jax.flatten_util import ravel_pytree
+
+import diffshade as ds
+from diffshade.shading.lighting import _shade_reference
+from test_lighting_properties import scenes
+
+N = 12
+
+
+def scene(rng, *, points=None, normals=None, shininess=12.0):
+    """Every light type, a batched light, a smooth and a hard spot edge; N points, some back-facing."""
+    lights = [
+        ds.PointLight(position=np.array([[1.0, 1.5, 2.0], [-1.0, 0.5, 2.5]]),
+                      ambient=rng.uniform(0, 0.2, (2, 3)), diffuse=rng.uniform(0, 1, (2, 3)),
+                      specular=rng.uniform(0, 1, (2, 3)), attenuation=(1.0, 0.2, 0.05)),
+        ds.SpotLight(position=(-0.5, 0.5, 2.5), direction=(0.2, -0.1, -1.0), cutoff=14.0,
+                     exponent=4.0, ambient=0.05, diffuse=(0.5, 0.6, 0.4), specular=0.4,
+                     attenuation=(0.8, 0.1, 0.02), softness=8.0),
+        ds.SpotLight(position=(0.3, -0.4, 3.0), direction=(0.0, 0.1, -1.0), cutoff=40.0,
+                     exponent=1.5, ambient=0.1, diffuse=0.3, specular=0.2),
+        ds.DirectionalLight(direction=(0.3, 1.0, 0.8), ambient=0.02, diffuse=(0.3, 0.2, 0.4),
+                            specular=(0.2, 0.3, 0.1)),
+    ]
+    material = ds.Material(ambient=(0.1, 0.2, 0.3), diffuse=(0.6, 0.5, 0.4),
+                           specular=(0.3, 0.4, 0.5), emission=(0.01, 0.02, 0.03),
+                           shininess=shininess)
+    if normals is None:
+        theta = rng.uniform(0, 0.8, N)
+        phi = rng.uniform(0, 2 * np.pi, N)
+        normals = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi),
+                            np.cos(theta)], -1) * rng.uniform(0.5, 2.0, (N, 1))
+        points = normals * 0.3 + rng.normal(size=(N, 3)) * 0.05
+        normals[:3] *= -1  # back faces for two-sided lighting
+    return (lights, material, jnp.asarray(points, float), jnp.asarray(normals, float),
+            jnp.array([0.1, 0.15, 0.2]), jnp.array([0.05, -0.1, 3.0]))
+
+
+def weighted(shade_fn, weights, **kw):
+    def f(lights, material, points, normals, ga, eye):
+        c = shade_fn(points, normals, lights, material, global_ambient=ga, eye=eye, **kw)
+        return jnp.sum(weights * c)
+    return f
+
+
+@functools.partial(jax.jit, static_argnames=("model", "local_viewer", "two_sided"))
+def derivatives(params, tangent, weights, *, model, local_viewer, two_sided):
+    """Gradients of a weighted sum of the colours (shade and the reference) and shade's JVP."""
+    kw = dict(model=model, local_viewer=local_viewer, two_sided=two_sided)
+    f, r = weighted(ds.shade, weights, **kw), weighted(_shade_reference, weights, **kw)
+    argnums = tuple(range(len(params)))
+    return (jax.grad(f, argnums)(*params), jax.grad(r, argnums)(*params),
+            jax.jvp(f, params, tangent)[1])
+
+
+def assert_trees_close(got, want, rtol=1e-10):
+    flat_got = jax.tree_util.tree_flatten_with_path(got)[0]
+    flat_want = jax.tree_util.tree_leaves(want)
+    assert len(flat_got) == len(flat_want)
+    for (path, g), w in zip(flat_got, flat_want, strict=True):
+        g, w = np.asarray(g), np.asarray(w)
+        assert np.all(np.isfinite(g)), jax.tree_util.keystr(path)
+        np.testing.assert_allclose(g, w, rtol=rtol, atol=rtol * (1 + np.abs(w).max()),
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+# Two compilations cover every option value; the finite-difference test adds blinn with the local
+# viewer on a two-sided surface, the hypothesis test blinn-infinite and phong-local-two-sided.
+CONFIGS = [dict(model="blinn", local_viewer=False, two_sided=False),
+           dict(model="phong", local_viewer=True, two_sided=True)]
+IDS = ["blinn-infinite", "phong-local-two-sided"]
+
+
+def check_against_reference(params, kw, weights=None):
+    weights = jnp.ones((N, 3)) if weights is None else weights
+    tangent = jax.tree_util.tree_map(lambda x: jnp.full_like(x, 0.3), params)
+    got, want, jvp_got = derivatives(params, tangent, weights, **kw)
+    assert_trees_close(got, want)
+    # Forward mode: the JVP along t equals <reference gradient, t>.
+    dot = sum(jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(want),
+                                              jax.tree_util.tree_leaves(tangent), strict=True))
+    np.testing.assert_allclose(jvp_got, dot, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("kw", CONFIGS, ids=IDS)
+def test_reverse_and_forward_mode_match_autodiff_of_the_reference(kw):
+    rng = np.random.default_rng(0)
+    params = scene(rng)
+    # The closed-form backward is what reverse mode runs (linear_call carries it).
+    f = weighted(ds.shade, 1.0, **kw)
+    assert "linear_call" in str(jax.make_jaxpr(jax.grad(f, (0, 1)))(*params))
+    check_against_reference(params, kw, jnp.asarray(rng.uniform(0.5, 1.5, (N, 3))))
+
+
+@pytest.mark.parametrize("kw", CONFIGS, ids=IDS)
+def test_degenerate_points_exactly(kw):
+    # Exact zeros, with the lights of scene() (coordinates chosen so that the zeros are exact in
+    # floating point, whatever the order of the operations): a point at a point light; a point
+    # below it whose normal is perpendicular to l = (0, 0, 1), so n.l = 0 and, for the infinite
+    # viewer, n.h = 0; a zero normal; a point on the smooth spot's axis; shininess 0, 1 and 12.
+    axis = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
+    spot = np.array([-0.5, 0.5, 2.5])
+    points = np.array([[1.0, 1.5, 2.0], [1.0, 1.5, 0.0], [0.1, 0.2, 0.3], [1.0, 1.5, 0.0],
+                       spot + 2 * axis, [-1.0, 0.5, 2.5]] * 2)
+    normals = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0],
+                        -axis, [0.0, 0.3, 1.0]] * 2)
+    normals[6:] *= -1
+    for shininess in (0.0, 1.0, 12.0):
+        params = scene(np.random.default_rng(4), points=points, normals=normals,
+                       shininess=shininess)
+        check_against_reference(params, kw)
+
+
+def test_gradient_matches_central_differences_for_every_leaf():
+    kw = dict(model="blinn", local_viewer=True, two_sided=True)
+    rng = np.random.default_rng(1)
+    params = scene(rng)
+    weights = jnp.asarray(rng.uniform(0.5, 1.5, (N, 3)))
+    flat, unravel = ravel_pytree(params)
+    f = jax.jit(lambda x: weighted(ds.shade, weights, **kw)(*unravel(x)))
+    grad = jax.jit(jax.grad(f))(flat)
+    h = 1e-6
+    basis = jnp.eye(flat.size)
+    fd = jax.vmap(lambda e: (f(flat + h * e) - f(flat - h * e)) / (2 * h))(basis)
+    np.testing.assert_allclose(grad, fd, rtol=2e-6, atol=2e-7)
+    # Every leaf reaches the colours (no gradient is silently lost) except the opacity and the
+    # hard spot edge (lights[2]), whose cutoff and softness have zero derivatives (OpenGL's step).
+    named = jax.tree_util.tree_flatten_with_path(unravel(grad))[0]
+    for path, g in named:
+        name = jax.tree_util.keystr(path)
+        if not (name.endswith(".alpha") or name in ("[0][2].cutoff", "[0][2].softness")):
+            assert float(jnp.abs(g).max()) > 0, name
+
+
+def small_scene():
+    lights = [ds.PointLight(position=(1.0, 1.5, 2.0), specular=0.6, attenuation=(1.0, 0.2, 0.05)),
+              ds.SpotLight(position=(-0.5, 0.5, 2.5), direction=(0.2, -0.1, -1.0), cutoff=30.0,
+                           exponent=4.0, softness=8.0)]
+    material = ds.Material(ambient=0.1, diffuse=(0.6, 0.5, 0.4), specular=0.4, shininess=12.0)
+    points = jnp.array([[0.0, 0.0, 0.0], [0.1, -0.2, 0.1], [-0.3, 0.1, 0.2]])
+    normals = jnp.array([[0.0, 0.0, 1.0], [0.2, 0.1, 1.0], [-0.3, 0.2, 0.9]])
+    return lights, material, points, normals
+
+
+def test_jit_vmap_jvp_vjp_compose():
+    lights, material, points, normals = small_scene()
+    kw = dict(model="blinn", local_viewer=True, eye=(0.0, 0.0, 3.0))
+    f = lambda m, lg, p: ds.shade(p, normals[: len(p)], lg, m, **kw)
+    r = lambda m, lg, p: _shade_reference(p, normals[: len(p)], lg, m, **kw)
+    args = (material, lights, points)
+    both = lambda transform: [jax.jit(transform(fn))(*args) for fn in (f, r)]
+    # jacfwd is vmap over jvp, jacrev vmap over the pullback (the closed-form backward).
+    assert_trees_close(*both(lambda fn: jax.jacfwd(fn, (0, 1))))
+    assert_trees_close(*both(lambda fn: jax.jacrev(fn, (0, 1))))
+    # vmap of grad over points: per-point gradients of the material and the lights.
+    loss = lambda fn: (lambda m, lg, p: jnp.sum(fn(m, lg, p[None]) ** 2))
+    assert_trees_close(*both(lambda fn: jax.vmap(jax.grad(loss(fn), (0, 1)),
+                                                 in_axes=(None, None, 0))))
+    # Second order goes through the exact JVP (plain autodiff of it).
+    assert_trees_close(*both(lambda fn: lambda m, lg, p: jax.hessian(
+        lambda m: loss(fn)(m, lg, p[:1]))(m)))
+
+
+@pytest.mark.parametrize("case", ["per-point material", "back material", "many lights"])
+def test_paths_without_the_closed_form_backward_are_exact_too(case):
+    lights, material, points, normals = small_scene()
+    rng = np.random.default_rng(3)
+    kw = dict(model="phong", local_viewer=True, eye=(0.0, 0.0, 3.0), two_sided=True)
+    normals = normals.at[0].set(-normals[0])  # a back face
+    if case == "per-point material":
+        material = ds.Material(ambient=rng.uniform(0, 1, (3, 3)), diffuse=rng.uniform(0, 1, (3, 3)),
+                               specular=0.5, shininess=rng.uniform(1, 30, 3))
+    elif case == "back material":
+        kw["back_material"] = ds.Material(ambient=0.3, diffuse=(0.1, 0.9, 0.2), shininess=3.0)
+    else:  # more lights of one type than the kernel unrolls: lax.scan, plain autodiff
+        lights = [ds.PointLight(position=rng.normal(size=(10, 3)) + 2.0, specular=0.5)]
+    g = lambda fn: jax.grad(lambda lg, m, p, n: jnp.sum(fn(p, n, lg, m, **kw)), (0, 1, 2, 3))(
+        lights, material, points, normals)
+    assert_trees_close(g(ds.shade), g(_shade_reference))
+
+
+@functools.partial(jax.jit, static_argnames=("model", "local_viewer", "two_sided"))
+def per_point_gradients(lights, material, points, normals, *, model, local_viewer, two_sided):
+    """Gradients of each point's colour sum (vmap over points): shade and the reference."""
+    kw = dict(model=model, local_viewer=local_viewer, two_sided=two_sided, eye=EYE)
+
+    def grads(fn):
+        g = lambda lg, m, p, n: jnp.sum(fn(p[None], n[None], lg, m, **kw))
+        return jax.vmap(jax.grad(g, (0, 1, 2, 3)), in_axes=(None, None, 0, 0))(
+            lights, material, points, normals)
+
+    return grads(ds.shade), grads(_shade_reference)
+
+
+EYE = jnp.array([0.1, -0.2, 0.3])
+
+
+def _unit(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(n > 0, v / np.where(n > 0, n, 1), 0)
+
+
+def near_kinks(lights, points, normals, model, local_viewer, two_sided, tol=1e-9):
+    """Points within rounding of a place where a derivative jumps or blows up.
+
+    There (n.l = 0, a specular base of 0, cos = 0 or the hard cone edge of a spot, n.v = 0 on a
+    two-sided surface) the sign of a rounding error picks the branch, and two compilations of
+    the same equation may round differently; elsewhere they must agree to rounding.
+    """
+    n = _unit(normals)
+    v = _unit(np.asarray(EYE) - points) if local_viewer else np.array([0.0, 0.0, 1.0])
+    nv = np.sum(n * v, -1)
+    near = np.zeros(len(points), bool)
+    if two_sided:
+        near |= np.abs(nv) < tol
+        n = np.where(nv[:, None] < 0, -n, n)
+    for light in lights:
+        if isinstance(light, ds.DirectionalLight):
+            l = _unit(np.asarray(light.direction)) + 0 * points
+        else:
+            l = _unit(np.asarray(light.position) - points)
+        ndl = np.sum(n * l, -1)
+        if model == "blinn":
+            base = np.sum(n * _unit(l + v), -1)
+        else:
+            base = 2 * ndl * np.sum(n * v, -1) - np.sum(l * v, -1)
+        near |= (np.abs(ndl) < tol) | (np.abs(base) < tol)
+        if isinstance(light, ds.SpotLight) and float(light.cutoff) != 180.0:
+            c = -np.sum(l * _unit(np.asarray(light.direction)), -1)
+            near |= np.abs(c) < tol
+            if float(light.softness) == 0.0:
+                near |= np.abs(c - np.cos(np.radians(float(light.cutoff)))) < tol
+    return near
+
+
+# Degenerate places drawn by the strategy of test_lighting_properties: n.l = 0, n.h = 0, zero
+# normals, a light on the surface, the cone edge, shininess and exponent 0, cutoff 0/90/180.
+@pytest.mark.parametrize("model, local_viewer, two_sided",
+                         [("blinn", False, False), ("phong", True, True)])
+@settings(max_examples=15)
+@given(scene=scenes())
+def test_gradients_at_degenerate_points_match_the_reference(scene, model, local_viewer,
+                                                             two_sided):
+    lights, material, points, normals = scene
+    got, want = per_point_gradients(lights, material, jnp.asarray(points), jnp.asarray(normals),
+                                    model=model, local_viewer=local_viewer, two_sided=two_sided)
+    for g in jax.tree_util.tree_leaves(got):
+        assert bool(jnp.all(jnp.isfinite(g)))
+    keep = ~near_kinks(lights, points, normals, model, local_viewer, two_sided)
+    total = lambda tree: jax.tree_util.tree_map(lambda g: np.asarray(g)[keep].sum(0), tree)
+    # Exponents up to 500 and attenuation 1/kc = 1000 next to a light amplify rounding: the two
+    # compilations differ by up to ~2e-9 relative here (1e-10 in the tests above).
+    assert_trees_close(total(got), total(want), rtol=1e-8)
