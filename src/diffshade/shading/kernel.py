@@ -15,8 +15,11 @@ Derivatives. `shade_kernel` is a `jax.custom_jvp` function:
   them through the attenuation, the spot factor (exponent, hard or smooth edge), the Phong or Blinn
   specular term, the normalizations and the viewer, and reduces them over the points: the colour
   coefficients of every light and of the material with one matrix product of the per-point factors
-  with the cotangent image, the remaining leaves with one reduction of a stack of per-point
-  partials. Nothing of the forward pass is stored; the backward recomputes what it needs.
+  with the cotangent image, the remaining leaves with one matrix-vector product of a stack of
+  per-point partials. Nothing of the forward pass is stored; the backward recomputes the per-light
+  intermediates once (materialized behind an optimization barrier, so that XLA neither recomputes
+  them in every consumer nor fuses them into unvectorized reduction loops).
+* Second order (`hessian`, `jacfwd` of `grad`) differentiates the exact JVP (plain autodiff).
 
 The two are tied together with `jax.custom_derivatives.linear_call` (a linear function with a
 custom transpose): the JVP rule emits the tangent through it, and JAX's transposition of the
@@ -37,7 +40,8 @@ type, batched light fields flattened), Phong and Blinn, local and infinite viewe
 two-sided lighting, emission, global ambient, shininess and spot exponent 0, and derivatives with
 respect to every light and material leaf, the global ambient, the eye, points and normals. Not
 covered, and differentiated by plain autodiff of the JVP instead: materials with per-point fields
-and a separate `back_material` (their cotangents are per point, not reductions).
+and a separate `back_material` (their cotangents are per point, not reductions). More than
+`UNROLL_LIMIT` lights of one type go through shade()'s lax.scan path (plain autodiff).
 """
 
 from __future__ import annotations

@@ -20,6 +20,10 @@ edge has an optional smooth band (`SpotLight.softness`).
 
 Speed. Vectors are handled as three separate component arrays: XLA fuses the whole equation into one
 loop over points, whereas (..., 3) arrays reduced over their short last axis are not fused.
+`shade` evaluates the equation through diffshade.shading.kernel, which also carries its closed-form
+derivatives (a custom JVP and a hand-written backward pass); the functions below are the equation's
+pieces for direct use, and `_shade_reference` is the whole equation differentiated by plain autodiff
+(the reference of the derivative tests).
 """
 
 from __future__ import annotations
