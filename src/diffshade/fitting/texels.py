@@ -26,7 +26,8 @@ The pipeline, per texel:
    Woodham's solve is redone with every lit sample (a better normal) and so is the linear start.
 3. Levenberg-Marquardt refinement of all free maps together: one compiled, vmapped solve over
    texels, each a dense problem of 3K residuals and at most 9 unknowns (kd 3, ks 3 or 1, s 1,
-   normal 2) with forward-mode Jacobians. Bounds kd, ks >= 0 and 0 <= s <= `max_shininess` are
+   normal 2) with forward-mode Jacobians. Bounds 0 <= kd, ks <= `max_reflectance` and
+   0 <= s <= `max_shininess` are
    handled inside the solver by projection onto the box with an active set (variables at a bound
    whose gradient points out of the box are held), so that a true value of 0 is reached exactly.
    Normals are parametrised in gradient space, n = (a, b, 1) / |(a, b, 1)| (visible normals,
@@ -318,7 +319,7 @@ class _Layout(eqx.Module):
             parts.append(n[:, :2] / nz)
         return jnp.concatenate(parts, -1)
 
-    def bounds(self, max_shininess, dtype):
+    def bounds(self, max_shininess, dtype, max_reflectance=jnp.inf):
         lo, hi = [], []
         for name, k in self.sizes:
             if name == "normals":
@@ -326,7 +327,7 @@ class _Layout(eqx.Module):
                 hi += [jnp.inf] * k
             else:
                 lo += [0.0] * k
-                hi += [max_shininess if name == "shininess" else jnp.inf] * k
+                hi += [max_shininess if name == "shininess" else max_reflectance] * k
         return jnp.asarray(lo, dtype), jnp.asarray(hi, dtype)
 
 
@@ -337,6 +338,7 @@ class _Config(eqx.Module):
     ftol: float = eqx.field(static=True)
     xtol: float = eqx.field(static=True)
     max_shininess: float = eqx.field(static=True)
+    max_reflectance: float = eqx.field(static=True, default=float("inf"))
 
 
 def _residual(cfg, theta, obs, sw, fixed, point, table):
@@ -548,7 +550,7 @@ def _stderr(cfg, out, obs):
     """Standard errors of theta (P,) from sigma^2 (J^T J)^-1 over the non-held parameters."""
     j, r, th = out["j"], out["r"], out["theta"]
     dt = th.dtype
-    lo, hi = cfg.layout.bounds(cfg.max_shininess, dt)
+    lo, hi = cfg.layout.bounds(cfg.max_shininess, dt, cfg.max_reflectance)
     g = j.T @ r
     held = ((th <= lo) & (g >= 0)) | ((th >= hi) & (g <= 0))
     h = j.T @ j
@@ -565,7 +567,7 @@ def _stderr(cfg, out, obs):
 
 
 def _solve_chunk(cfg, theta0, obs, sw, fixed, points, table):
-    lo, hi = cfg.layout.bounds(cfg.max_shininess, theta0.dtype)
+    lo, hi = cfg.layout.bounds(cfg.max_shininess, theta0.dtype, cfg.max_reflectance)
 
     def one(t0, o, w, f, p):
         out = _lm_texel(cfg, t0, o, w, f, p, table, lo, hi)
@@ -707,7 +709,8 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
                camera: Camera | None = None, points=None, shadow_threshold: float = 0.02,
                drop_brightest: int = 1, refine_start: int = 2, max_steps: int = 200,
                ftol: float = 1e-10,
-               xtol: float = 1e-10, max_shininess: float = 1e4, chunk_size: int = 16384,
+               xtol: float = 1e-10, max_shininess: float = 1e4,
+               max_reflectance: float = 1.0, chunk_size: int = 16384,
                mesh: Mesh | None = None, progress: bool = True) -> TexelMaps:
     """Per-texel kd, ks, shininess (and normals) from K images under K known lights.
 
@@ -736,6 +739,9 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
             the solver does not settle in the shallow minima of a low shininess.
         max_steps, ftol, xtol: the per-texel solver's limits (see the module docstring).
         max_shininess: upper bound of the shininess.
+        max_reflectance: upper bound of kd and ks (1: physical reflectances under lights of
+            intensity 1; raise it when the lights are dimmer than the images' scale). It keeps a
+            texel whose highlight is too weak to tell ks from s (ks c^s) from running off.
         chunk_size: texels per compiled solve; the working memory is that of one chunk.
         mesh: a `jax.sharding.Mesh`: each chunk is split across its devices along its first
             axis (results equal to the unsharded ones).
@@ -786,7 +792,8 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
     chunk = min(int(chunk_size), bucket)
     chunk = -(-chunk // n_dev) * n_dev
     cfg = _Config(layout=layout, model=model, max_steps=int(max_steps),
-                  ftol=float(ftol), xtol=float(xtol), max_shininess=float(max_shininess))
+                  ftol=float(ftol), xtol=float(xtol), max_shininess=float(max_shininess),
+                  max_reflectance=float(max_reflectance))
     if mesh is not None:
         if not isinstance(mesh, Mesh):
             raise TypeError(f"`mesh` must be a jax.sharding.Mesh, got {type(mesh).__name__}")
