@@ -25,13 +25,16 @@ import json
 import os
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# Compile times are part of the figures: no persistent compilation cache in this process.
+os.environ.setdefault("DIFFSHADE_COMPILATION_CACHE", "0")
 
-import diffshade as ds
-from diffshade.raster.gbuffer import sphere_gbuffer
-from diffshade.shading.lighting import _shade_reference
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import diffshade as ds  # noqa: E402
+from diffshade.raster.gbuffer import sphere_gbuffer  # noqa: E402
+from diffshade.shading.lighting import _shade_reference  # noqa: E402
 
 
 def scene(dtype=jnp.float32):
