@@ -190,9 +190,13 @@ def test_paths_without_the_closed_form_backward_are_exact_too(case):
         kw["back_material"] = ds.Material(ambient=0.3, diffuse=(0.1, 0.9, 0.2), shininess=3.0)
     else:  # more lights of one type than the kernel unrolls: lax.scan, plain autodiff
         lights = [ds.PointLight(position=rng.normal(size=(10, 3)) + 2.0, specular=0.5)]
-    g = lambda fn: jax.grad(lambda lg, m, p, n: jnp.sum(fn(p, n, lg, m, **kw)), (0, 1, 2, 3))(
-        lights, material, points, normals)
-    assert_trees_close(g(ds.shade), g(_shade_reference))
+    back = kw.pop("back_material", None)
+    g = lambda fn: jax.grad(lambda lg, m, p, n, b: jnp.sum(fn(p, n, lg, m, back_material=b, **kw)),
+                            (0, 1, 2, 3, 4))(lights, material, points, normals, back)
+    got, want = g(ds.shade), g(_shade_reference)
+    assert_trees_close(got, want)
+    if back is not None:
+        assert float(jnp.abs(got[4].diffuse).max()) > 0
 
 
 @functools.partial(jax.jit, static_argnames=("model", "local_viewer", "two_sided"))

@@ -446,7 +446,7 @@ def _backward(cfg, active, args, ct):
 # ----------------------------------------------------------------------------------------------
 # The differentiable kernel
 
-_GROUPS = ("lights", "mat", "ga", "eye", "points", "normals")
+_GROUPS = ("lights", "mat", "back", "ga", "eye", "points", "normals")
 
 
 def _is_zero(t):
