@@ -482,7 +482,7 @@ def _linear_start(layout, model, obs, sw, points, normals, kd_f, ks_f, s_f, tabl
 # Stage 3: projected Levenberg-Marquardt per texel
 
 
-def _lm_texel(cfg, theta0, obs, sw, fixed, point, table, lo, hi):
+def _lm_texel(cfg, theta0, obs, sw, fixed, point, table, lo, hi, steps0, limit):
     dt = theta0.dtype
     eps = float(jnp.finfo(dt).eps)
     ftol = max(cfg.ftol, 4 * eps)
@@ -500,8 +500,9 @@ def _lm_texel(cfg, theta0, obs, sw, fixed, point, table, lo, hi):
     r0 = r_fn(theta0)
     state0 = dict(theta=theta0, r=r0, j=jac(theta0), loss=loss_of(r0),
                   lam=jnp.asarray(1e-3, dt), nu=jnp.asarray(2.0, dt),
-                  done=loss_of(r0) <= floor, reason=jnp.where(loss_of(r0) <= floor, 1, 0),
-                  steps=jnp.asarray(0, jnp.int32))
+                  done=(loss_of(r0) <= floor) | (steps0 >= limit),
+                  reason=jnp.where(loss_of(r0) <= floor, 1, 0),
+                  steps=jnp.asarray(steps0, jnp.int32))
 
     def body(s):
         th, r, j, loss, lam = s["theta"], s["r"], s["j"], s["loss"], s["lam"]
@@ -536,7 +537,7 @@ def _lm_texel(cfg, theta0, obs, sw, fixed, point, table, lo, hi):
         steps = s["steps"] + 1
         reason = jnp.select([stop_floor, stop_ftol, stop_xtol, stop_damp, ~jnp.isfinite(loss)],
                             [1, 2, 3, 4, 5], 0)
-        done = (reason > 0) | (steps >= cfg.max_steps)
+        done = (reason > 0) | (steps >= limit)
         keep = lambda new, old: jnp.where(accept, new, old)
         return dict(theta=keep(th_new, th), r=keep(r_new, r), j=j_new,
                     loss=keep(loss_new, loss), lam=lam_new, nu=nu_new, done=done,
@@ -566,15 +567,17 @@ def _stderr(cfg, out, obs):
     return jnp.sqrt(jnp.maximum(var, 0.0)), cov
 
 
-def _solve_chunk(cfg, theta0, obs, sw, fixed, points, table):
+def _solve_chunk(cfg, theta0, obs, sw, fixed, points, table, steps0, limit):
+    """Solve every texel of a chunk from `theta0`, its step count going from `steps0` up to at
+    most `limit` (a run-time value: later rounds reuse the compiled solve)."""
     lo, hi = cfg.layout.bounds(cfg.max_shininess, theta0.dtype, cfg.max_reflectance)
 
-    def one(t0, o, w, f, p):
-        out = _lm_texel(cfg, t0, o, w, f, p, table, lo, hi)
+    def one(t0, o, w, f, p, s0):
+        out = _lm_texel(cfg, t0, o, w, f, p, table, lo, hi, s0, limit)
         se, cov = _stderr(cfg, out, o)
         kd, ks, s, n = cfg.layout.unpack(out["theta"], f)
         res = dict(diffuse=kd, specular=ks, shininess=s, normals=n, loss=out["loss"],
-                   steps=out["steps"], reason=out["reason"])
+                   steps=out["steps"], reason=out["reason"], theta=out["theta"])
         sl = cfg.layout.slices()
         z3 = jnp.zeros(3, se.dtype)
         res["diffuse_stderr"] = se[sl["diffuse"]] if cfg.layout.diffuse else z3
@@ -596,7 +599,7 @@ def _solve_chunk(cfg, theta0, obs, sw, fixed, points, table):
             res["normal_stderr"] = z3[0]
         return res
 
-    return jax.vmap(one)(theta0, obs, sw, fixed, points)
+    return jax.vmap(one)(theta0, obs, sw, fixed, points, steps0)
 
 
 _solve_chunk_jit = eqx.filter_jit(_solve_chunk)
@@ -605,10 +608,10 @@ _solve_chunk_jit = eqx.filter_jit(_solve_chunk)
 def _sharded_solver(cfg, mesh, axis):
     spec = P(axis)
 
-    def f(theta0, obs, sw, fixed, points, table):
-        return _solve_chunk(cfg, theta0, obs, sw, fixed, points, table)
+    def f(theta0, obs, sw, fixed, points, table, steps0, limit):
+        return _solve_chunk(cfg, theta0, obs, sw, fixed, points, table, steps0, limit)
 
-    sm = jax.shard_map(f, mesh=mesh, in_specs=(spec, spec, spec, spec, spec, P()),
+    sm = jax.shard_map(f, mesh=mesh, in_specs=(spec, spec, spec, spec, spec, P(), spec, P()),
                        out_specs=spec, check_vma=False)
     return jax.jit(sm)
 
@@ -711,6 +714,7 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
                ftol: float = 1e-10,
                xtol: float = 1e-10, max_shininess: float = 1e4,
                max_reflectance: float = 1.0, chunk_size: int = 16384,
+               round_steps: int = 16,
                mesh: Mesh | None = None, progress: bool = True) -> TexelMaps:
     """Per-texel kd, ks, shininess (and normals) from K images under K known lights.
 
@@ -743,6 +747,9 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
             intensity 1; raise it when the lights are dimmer than the images' scale). It keeps a
             texel whose highlight is too weak to tell ks from s (ks c^s) from running off.
         chunk_size: texels per compiled solve; the working memory is that of one chunk.
+        round_steps: with several chunks, the step limit of the first round; the texels still
+            going are then packed into full chunks and continued with the limit doubling, up
+            to `max_steps` (a chunk's loop runs until its slowest texel stops).
         mesh: a `jax.sharding.Mesh`: each chunk is split across its devices along its first
             axis (results equal to the unsharded ones).
         progress: print one line per chunk.
@@ -791,7 +798,7 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
     bucket = 1 << max(6, (max(n_tex, 1) - 1).bit_length())
     chunk = min(int(chunk_size), bucket)
     chunk = -(-chunk // n_dev) * n_dev
-    cfg = _Config(layout=layout, model=model, max_steps=int(max_steps),
+    cfg = _Config(layout=layout, model=model, max_steps=0,
                   ftol=float(ftol), xtol=float(xtol), max_shininess=float(max_shininess),
                   max_reflectance=float(max_reflectance))
     if mesh is not None:
@@ -817,7 +824,31 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
                        np.int32 if nm in ("steps", "reason") else dtype) for nm in names}
     wood_n = np.full((h * w, 3), np.nan, dtype)
     wood_kd = np.full((h * w, 3), np.nan, dtype)
+    theta_all = np.zeros((h * w, layout.size), dtype)
+    fixed_all = np.zeros((h * w, 10), dtype)
     n_chunks = -(-n_tex // chunk) if n_tex else 0
+    # one chunk: no rounds (a later round would run a chunk of the same size again)
+    first = int(max_steps) if n_chunks <= 1 else min(int(max_steps), max(1, int(round_steps)))
+
+    def run(sel, theta0, fixed, steps0, limit):
+        """Solve the texels `sel` (padded to the chunk) and store their results."""
+        pad = chunk - sel.size
+        sel_p = np.concatenate([sel, np.full(pad, sel[-1])]) if pad else sel
+        padp = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a
+        args = (jnp.asarray(padp(np.asarray(theta0))), jnp.asarray(obs_all[sel_p]),
+                jnp.asarray(sw_all[sel_p]), jnp.asarray(padp(np.asarray(fixed))),
+                jnp.asarray(pts_all[sel_p]))
+        s0 = jnp.asarray(padp(np.asarray(steps0, np.int32)))
+        if sharding is not None:
+            args = tuple(jax.device_put(a, sharding) for a in args)
+            s0 = jax.device_put(s0, sharding)
+        res = solver(*args, table, s0, jnp.asarray(limit, jnp.int32))
+        res = jax.tree_util.tree_map(np.asarray, res)
+        for nm in names:
+            out[nm][sel] = res[nm][:sel.size]
+        theta_all[sel] = res["theta"][:sel.size]
+        return res
+
     for c in range(n_chunks):
         t_c = time.perf_counter()
         sel = idx[c * chunk:(c + 1) * chunk]
@@ -847,21 +878,32 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
             s_s = s_f
         if layout.grey:
             ks_s = jnp.broadcast_to(jnp.mean(ks_s, -1, keepdims=True), ks_s.shape)
-        theta0 = layout.pack(kd_s, ks_s, s_s, n_s)
-        fixed = jnp.concatenate([kd_s, ks_s, s_s[:, None], n_s], -1)
-        args = (theta0, obs, swc, fixed, pc)
-        if sharding is not None:
-            args = tuple(jax.device_put(a, sharding) for a in args)
-        res = solver(*args, table)
-        res = jax.tree_util.tree_map(np.asarray, res)
-        for nm in names:
-            out[nm][sel] = res[nm][:sel.size]
+        theta0 = layout.pack(kd_s, ks_s, s_s, n_s)[:sel.size]
+        fixed = jnp.concatenate([kd_s, ks_s, s_s[:, None], n_s], -1)[:sel.size]
+        fixed_all[sel] = np.asarray(fixed)
+        res = run(sel, theta0, fixed, np.zeros(sel.size, np.int32), first)
         if progress:
-            conv = np.mean(np.asarray([REASONS[i] != "max_steps" for i in
-                                       res["reason"][:sel.size]]))
+            done = np.mean(res["reason"][:sel.size] > 0)
             print(f"  fit_texels chunk {c + 1}/{n_chunks}: {sel.size} texels, "
-                  f"{time.perf_counter() - t_c:.2f} s, converged {100 * conv:.1f}%, "
-                  f"median loss {np.median(res['loss'][:sel.size]):.3e}", flush=True)
+                  f"{time.perf_counter() - t_c:.2f} s, {100 * done:.1f}% done in {first} "
+                  f"steps, median loss {np.median(res['loss'][:sel.size]):.3e}", flush=True)
+    # Later rounds: the texels still going, packed into full chunks, step limit doubling. A
+    # vmapped loop runs until its slowest texel stops, so the slow few no longer hold up a whole
+    # chunk each.
+    limit = first
+    while limit < int(max_steps) and n_tex:
+        limit = min(int(max_steps), 2 * limit)
+        going = idx[(out["reason"][idx] == 0) & (out["steps"][idx] < limit)
+                    & np.isfinite(out["loss"][idx])]
+        if going.size == 0:
+            break
+        t_c = time.perf_counter()
+        for c0 in range(0, going.size, chunk):
+            sel = going[c0:c0 + chunk]
+            run(sel, theta_all[sel], fixed_all[sel], out["steps"][sel], limit)
+        if progress:
+            print(f"  fit_texels: {going.size} texels continued to {limit} steps, "
+                  f"{time.perf_counter() - t_c:.2f} s", flush=True)
     converged = np.zeros(h * w, bool)
     converged[idx] = (out["reason"][idx] > 0) & (out["reason"][idx] < 5) & np.isfinite(
         out["loss"][idx])
