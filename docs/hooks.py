@@ -45,6 +45,7 @@ Every writer is atomic: a temporary file in the target folder, then a rename. Im
 }
 
 LINK = re.compile(r"(?<!!)\[([^\]]+)\]\((?!https?://|#)([^)]+)\)")   # links, not images
+IMAGE = re.compile(r"!\[([^\]]*)\]\((?!https?://|docs/img/)([^)]+)\)")
 
 
 def _public_names():
@@ -79,8 +80,10 @@ def unplaced_names() -> list[str]:
 
 def front_page() -> str:
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    # links to files outside docs/ become plain text; images move from docs/img/ to img/
+    # links to files outside docs/ become plain text, and so do images outside docs/img/;
+    # images move from docs/img/ to img/
     text = LINK.sub(lambda m: f"{m.group(1)} (`{m.group(2)}`)", text)
+    text = IMAGE.sub(lambda m: f"{m.group(1)} (`{m.group(2)}`)", text)
     return text.replace("](docs/img/", "](img/")
 
 
