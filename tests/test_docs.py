@@ -23,6 +23,7 @@ def _mkdocs():
 
 
 def test_every_public_name_has_an_api_page():
+    _mkdocs()                                         # docs/hooks.py imports mkdocs
     sys.path.insert(0, str(ROOT / "docs"))
     try:
         import hooks
