@@ -282,7 +282,8 @@ def _backward(cfg, active, args, ct):
     ga = args["ga"]
     dtype = ct.dtype
     n_out = math.prod(cfg.out_shape)
-    g = _channels(ct)
+    # The cotangent's channels as contiguous planes, split once rather than in every consumer.
+    g = _materialize(_channels(ct))
     want_p = active["points"] or (cfg.local_viewer and active["eye"])
     want_n = active["normals"]
     # Per-point cotangents of n (after the flip), v and p, accumulated over the lights.
