@@ -182,18 +182,19 @@ def _cell_keys(vol, level, mask, tie_joins: bool = False):
     0 also marks cells touching a non-finite sample and, with ``mask``, cells whose far corner
     (offset (1, 1, 1)) is False (scikit-image's rule: one corner per cell).
     """
-    cshape = tuple(n - 1 for n in vol.shape)
+    cshape = tuple(n - 1 for n in vol.shape[:3])
+    full = cshape + tuple(vol.shape[3:])  # trailing axes: a batch of volumes
     pos = vol > level
     ok = jnp.isfinite(vol)
     g = vol - level
-    case = jnp.zeros(cshape, jnp.uint16)
-    valid = jnp.ones(cshape, bool)
+    case = jnp.zeros(full, jnp.uint16)
+    valid = jnp.ones(full, bool)
     for c in range(8):
         case = case | (_corner(pos, c, cshape).astype(jnp.uint16) << c)
         valid = valid & _corner(ok, c, cshape)
     if mask is not None:
         valid = valid & _corner(mask, 7, cshape)
-    word = jnp.zeros(cshape, jnp.uint16)
+    word = jnp.zeros(full, jnp.uint16)
     for a in range(3):
         u, v = [d for d in range(3) if d != a]
         # faces normal to axis a, for every grid plane along a: canonical corner order
@@ -250,6 +251,122 @@ def _host_arrays(vol, level, mask, tie_joins=False):
 
 
 _host_arrays_jit = jax.jit(_host_arrays, static_argnums=(3,))
+
+# host path: blocks of _B^3 cells are screened by the min and max of their (_B + 1)^3 samples
+# on the host; only the windows of blocks that can hold a crossing are classified by XLA
+_B = 8
+_DENSE_FRACTION = 0.25  # above this fraction of active blocks, classify all cells
+
+
+def _window_arrays(win, level, mwin, tie_joins=False):
+    """keys and edge codes (B, B, B, nb) of windows (B+1, B+1, B+1, nb) (windows last: the
+    arithmetic vectorizes over them).
+
+    The same arithmetic as `_host_arrays` on each window: cell (l0, l1, l2) of a window has
+    its corner 0 at window sample (l0, l1, l2); the code of window point p has bit ``a`` set
+    when the edge from p to p + e_a is crossed.
+    """
+    keys = _cell_keys(win, level, mwin, tie_joins)
+    pos = win > level
+    ok = jnp.isfinite(win)
+    base = (slice(0, _B),) * 3
+    p0, o0 = pos[base], ok[base]
+    code = jnp.zeros(p0.shape, jnp.uint8)
+    for a in range(3):
+        hi = [slice(0, _B)] * 3
+        hi[a] = slice(1, _B + 1)
+        hi = tuple(hi)
+        crossed = (p0 != pos[hi]) & o0 & ok[hi]
+        code = code | (crossed.astype(jnp.uint8) << a)
+    return keys, code
+
+
+_window_arrays_jit = jax.jit(_window_arrays, static_argnums=(3,))
+
+
+def _bucket(n: int) -> int:
+    """Padded block count (few distinct sizes, so few compilations): powers of 2 up to 64,
+    then steps of a quarter octave."""
+    if n <= 64:
+        return 1 << max(n - 1, 0).bit_length()
+    q = 1 << (n.bit_length() - 3)
+    return -(-n // q) * q
+
+
+def _block_extrema(vol):
+    """Min and max over the (B+1)^3 samples of each block of B^3 cells (NaN where a NaN is),
+    an upper bound on them: the 2 x 2 x 2 neighbourhood of B^3 sample blocks."""
+    nb = [-(-n // _B) for n in vol.shape]
+    padw = [(0, b * _B - n) for b, n in zip(nb, vol.shape, strict=True)]
+    v = np.pad(vol, padw, mode="edge") if any(w[1] for w in padw) else vol
+    out = []
+    for red in (np.min, np.max):
+        r = red(v.reshape(nb[0], _B, -1), axis=1).reshape(nb[0], nb[1], _B, -1)
+        r = red(r, axis=2).reshape(nb[0], nb[1], nb[2], _B)
+        r = red(r, axis=3)
+        f = np.minimum if red is np.min else np.maximum
+        for a in range(3):
+            nxt = [slice(None)] * 3
+            nxt[a] = slice(1, None)
+            last = [slice(None)] * 3
+            last[a] = slice(-1, None)
+            r = f(r, np.concatenate([r[tuple(nxt)], r[tuple(last)]], axis=a))
+        out.append(r)
+    return out
+
+
+def _screened_arrays(vol, lev32, mask, tie_joins):
+    """Active cells (C-order flat indices into the (M-1, N-1, P-1) cells) and their keys, the
+    (M N P,) uint8 edge codes (see `_host_arrays`), the crossed points and the all-finite flag,
+    classifying only the blocks whose samples straddle the level (or hold a NaN)."""
+    shape = vol.shape
+    c1, c2 = shape[1] - 1, shape[2] - 1
+    mn, mx = _block_extrema(vol)
+    finite = bool(np.isfinite(mn).all() and np.isfinite(mx).all())
+    blocks = np.argwhere(~((mn > lev32) | (mx <= lev32)))  # NaN blocks are kept
+    nb = blocks.shape[0]
+    if nb > _DENSE_FRACTION * mn.size:
+        # most blocks hold a crossing: classifying every cell at once is cheaper
+        out = _host_arrays_jit(jax.device_put(_aligned(vol, np.dtype(np.float32))), lev32,
+                               None if mask is None else jnp.asarray(mask), tie_joins)
+        keys, active, code, crossed, _ = (np.asarray(x) for x in out)
+        cells = np.flatnonzero(active)
+        return cells, keys.reshape(-1)[cells], code.reshape(-1), np.flatnonzero(crossed), finite
+    codef = np.zeros(vol.size, np.uint8)
+    if nb == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), codef, np.zeros(0, np.int64), finite
+    nbp = _bucket(nb)
+    r = np.arange(_B + 1)
+    ix, ok = [], []
+    for d in range(3):
+        i = np.full((_B + 1, nbp), shape[d] - 1, np.int64)
+        i[:, :nb] = np.minimum(blocks[:, d] * _B + r[:, None], shape[d] - 1)
+        ok_d = np.zeros((_B + 1, nbp), bool)
+        ok_d[:, :nb] = blocks[:, d] * _B + r[:, None] < shape[d]
+        ix.append(i)
+        ok.append(ok_d)
+    sel = (ix[0][:, None, None], ix[1][None, :, None], ix[2][None, None, :])
+    inside = ok[0][:, None, None] & ok[1][None, :, None] & ok[2][None, None, :]
+    win = np.where(inside, vol[sel], np.float32(np.nan))  # (B+1, B+1, B+1, nbp)
+    mwin = None if mask is None else mask[sel] & inside
+    kb, cb = (np.asarray(x).reshape(-1) for x in
+              _window_arrays_jit(win, lev32, mwin, tie_joins))
+
+    def place(nz, n1, n2):
+        loc = nz // nbp
+        blk = blocks[nz - loc * nbp]
+        return (((blk[:, 0] * _B + (loc >> 6)) * n1 + blk[:, 1] * _B + ((loc >> 3) & 7)) * n2
+                + blk[:, 2] * _B + (loc & 7))
+
+    # C order: sort (flat index, key) pairs packed in one int64 (keys < 2^14, codes < 2^3)
+    nz = np.flatnonzero(kb)
+    enc = np.sort((place(nz, c1, c2) << 14) | kb[nz])
+    cells, k = enc >> 14, enc & 16383
+    nz = np.flatnonzero(cb)
+    enc = np.sort((place(nz, shape[1], shape[2]) << 3) | cb[nz])
+    pts = enc >> 3
+    codef[pts] = enc & 7
+    return cells, k, codef, pts, finite
 
 _EDGE_LO = _t.CORNER_OFFSETS[_t.EDGE_CORNERS[:, 0]]  # (12, 3) offset of each edge's low corner
 _EDGE_AXIS = _t.EDGE_AXIS
@@ -514,13 +631,10 @@ def marching_cubes(
             m = m[::st, ::st, ::st]
         if min(vol.shape) < 2:
             raise NoSurfaceError("No surface found at the given iso value.")
-    vol = _aligned(vol, np.dtype(np.float32))
-    # device_put of a 64-byte aligned C array aliases it on the CPU (no copy)
-    out = _host_arrays_jit(jax.device_put(vol), np.float32(lev),
-                           None if m is None else jnp.asarray(m), method == "lewiner")
-    keys, active, code, crossed, finite = (np.asarray(x) for x in out)
+    cells, k, codef, pts, finite = _screened_arrays(vol, np.float32(lev), m,
+                                                    method == "lewiner")
     verts, faces, normals, values = _mesh_from_arrays(
-        vol, lev, keys, active, code, crossed, bool(finite), method, compat, st,
+        vol, lev, cells, k, codef, pts, finite, method, compat, st,
         gradient_direction, sp, m is not None)
     if faces.shape[0] == 0:
         raise NoSurfaceError(f"No surface found at the given iso value ({lev}).")
@@ -620,17 +734,16 @@ def _corner_descents(g):
     return out
 
 
-def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method, compat, st,
+def _mesh_from_arrays(vol, lev, cells, k, codef, pts, all_finite, method, compat, st,
                       gradient_direction, sp, masked):
     n0, n1, n2 = vol.shape
     strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
-    c1, c2 = keys.shape[1], keys.shape[2]
+    c1, c2 = n1 - 1, n2 - 1
     tb = _flat_table(method)
-    cells = np.flatnonzero(active)
     if cells.size == 0:
         return (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32),
                 np.zeros((0, 3), np.float32), np.zeros((0,), np.float32))
-    k = keys.reshape(-1)[cells].astype(np.int64)
+    k = k.astype(np.int64)
     i = cells // (c1 * c2)
     r = cells - i * (c1 * c2)
     j = r // c2
@@ -654,8 +767,6 @@ def _mesh_from_arrays(vol, lev, keys, active, code, crossed, all_finite, method,
     tri = tb.tri_flat[np.repeat(tb.row_start[row] - first, nt) + np.arange(ntot)]  # (T, 3)
 
     # vertices, numbered by (grid point, axis) over the crossed grid edges
-    codef = code.reshape(-1)
-    pts = np.flatnonzero(crossed)
     pcode = codef[pts]
     pfirst = np.cumsum(_POPCOUNT[pcode]) - _POPCOUNT[pcode]
     vmap = np.empty(codef.size, dtype=np.int64)  # only read where written (page faults only)
