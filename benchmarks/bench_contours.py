@@ -28,6 +28,7 @@ import numpy as np
 import skimage.measure
 
 import diffshade.iso as dc
+from diffshade.timing import median_ms
 
 
 def cassini(n: int, dtype=np.float64) -> np.ndarray:
@@ -48,14 +49,7 @@ def noise(n: int, seed: int = 0, dtype=np.float64) -> np.ndarray:
 
 
 def timeit(fn, reps: int, warm: int = 1) -> float:
-    for _ in range(warm):
-        fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
+    return median_ms(fn, reps, warmup=warm)
 
 
 def bench_find(name, f, reps):

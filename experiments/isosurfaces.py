@@ -33,6 +33,7 @@ from skimage.measure import mesh_surface_area  # noqa: E402
 
 from diffshade.io import save_figure, save_json  # noqa: E402
 from diffshade.iso.cubes import marching_cubes  # noqa: E402
+from diffshade.timing import median_ms  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 R_SPHERE = 0.7
@@ -97,16 +98,6 @@ def enclosed_volume(verts, faces):
     """Divergence theorem; the "ascent" winding points outwards for fields positive inside."""
     p = verts[faces]
     return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
-
-
-def median_ms(fn, reps=3):
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts) * 1e3)
 
 
 # ------------------------------------------------------------------------------------------

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import time
 from pathlib import Path
 
@@ -43,6 +42,7 @@ import diffshade as ds  # noqa: E402
 from diffshade.io import save_figure, save_json  # noqa: E402
 from diffshade.iso import find_contours_multi  # noqa: E402
 from diffshade.shading.terrain import sun_direction, terrain_normals  # noqa: E402
+from diffshade.timing import median_ms  # noqa: E402
 
 
 def load_dem():
@@ -52,16 +52,6 @@ def load_dem():
     dx = float(d["dx"]) * 111320.0 * np.cos(lat)  # metres per column
     dy = float(d["dy"]) * 110574.0  # metres per row
     return z, dx, dy
-
-
-def median_ms(fn, reps=5):
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
 
 
 def lambert(normals, direction, ambient=0.0, diffuse=1.0):
