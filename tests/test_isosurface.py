@@ -433,6 +433,30 @@ def test_mask_limits_the_cells():
     assert mesh_surface_area(v, f) == pytest.approx(mesh_surface_area(v0, f0[keep]), rel=1e-12)
 
 
+@pytest.mark.parametrize("shape", [(40, 37, 50), (17, 9, 26)])
+def test_block_screening_equals_dense_classification(shape, monkeypatch):
+    """The host path classifies only the windows of 8^3 blocks whose samples straddle the
+    level (or hold a NaN); its output is bit-identical to classifying every cell, also with
+    blocks cut by the far border, NaN samples, a mask, both methods and step_size."""
+    import diffshade.iso.cubes as cubes
+
+    rng = np.random.default_rng(3)
+    g = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float32) for n in shape], indexing="ij"))
+    c = np.array(shape, np.float32)[:, None, None, None] * 0.8
+    v = (np.sqrt(((g - c) ** 2).sum(0)) - min(shape) * 0.5).astype(np.float32)
+    v2 = v.copy()
+    v2[rng.random(shape) < 0.01] = np.nan
+    runs = [(v, {}), (v2, {}), (v, {"mask": rng.random(shape) < 0.8}),
+            (v, {"method": "lorensen", "compat": True}), (v, {"step_size": 3})]
+    for vol, kw in runs:
+        monkeypatch.setattr(cubes, "_DENSE_FRACTION", 2.0)
+        a = marching_cubes(vol, 0.0, **kw)
+        monkeypatch.setattr(cubes, "_DENSE_FRACTION", -1.0)
+        b = marching_cubes(vol, 0.0, **kw)
+        for x, y in zip(a, b, strict=True):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
 def test_empty_result_raises_as_skimage():
     for call in (sk_marching_cubes, marching_cubes):
         with pytest.raises(RuntimeError, match="No surface"):

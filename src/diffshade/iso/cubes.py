@@ -315,6 +315,11 @@ def _block_extrema(vol):
     return out
 
 
+def _windows(a):
+    """(W0, W1, W2, B+1, B+1, B+1) view of the sample windows of the blocks inside ``a``."""
+    return np.lib.stride_tricks.sliding_window_view(a, (_B + 1,) * 3)[::_B, ::_B, ::_B]
+
+
 def _screened_arrays(vol, lev32, mask, tie_joins):
     """Active cells (C-order flat indices into the (M-1, N-1, P-1) cells) and their keys, the
     (M N P,) uint8 edge codes (see `_host_arrays`), the crossed points and the all-finite flag,
@@ -336,19 +341,30 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
     if nb == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), codef, np.zeros(0, np.int64), finite
     nbp = _bucket(nb)
-    r = np.arange(_B + 1)
-    ix, ok = [], []
-    for d in range(3):
-        i = np.full((_B + 1, nbp), shape[d] - 1, np.int64)
-        i[:, :nb] = np.minimum(blocks[:, d] * _B + r[:, None], shape[d] - 1)
-        ok_d = np.zeros((_B + 1, nbp), bool)
-        ok_d[:, :nb] = blocks[:, d] * _B + r[:, None] < shape[d]
-        ix.append(i)
-        ok.append(ok_d)
-    sel = (ix[0][:, None, None], ix[1][None, :, None], ix[2][None, None, :])
-    inside = ok[0][:, None, None] & ok[1][None, :, None] & ok[2][None, None, :]
-    win = np.where(inside, vol[sel], np.float32(np.nan))  # (B+1, B+1, B+1, nbp)
-    mwin = None if mask is None else mask[sel] & inside
+    # windows of blocks inside the volume: copied from a strided view; the others (at the far
+    # border) gathered with clipped indices, NaN (and mask False) outside
+    inner = (blocks * _B + _B + 1 <= np.asarray(shape)).all(1)
+    blocks = np.concatenate([blocks[inner], blocks[~inner]])
+    ni = int(inner.sum())
+    win = np.full((_B + 1,) * 3 + (nbp,), np.float32(np.nan), np.float32)
+    mwin = None if mask is None else np.zeros((_B + 1,) * 3 + (nbp,), bool)
+    bi = tuple(blocks[:ni, d] for d in range(3))
+    if ni:
+        win[..., :ni] = _windows(vol)[bi].transpose(1, 2, 3, 0)
+        if mask is not None:
+            mwin[..., :ni] = _windows(mask)[bi].transpose(1, 2, 3, 0)
+    if ni < nb:
+        r = np.arange(_B + 1)
+        ix, ok = [], []
+        for d in range(3):
+            i = blocks[ni:, d] * _B + r[:, None]  # (B+1, n)
+            ok.append(i < shape[d])
+            ix.append(np.minimum(i, shape[d] - 1))
+        sel = (ix[0][:, None, None], ix[1][None, :, None], ix[2][None, None, :])
+        inside = ok[0][:, None, None] & ok[1][None, :, None] & ok[2][None, None, :]
+        win[..., ni:nb] = np.where(inside, vol[sel], np.float32(np.nan))
+        if mask is not None:
+            mwin[..., ni:nb] = mask[sel] & inside
     kb, cb = (np.asarray(x).reshape(-1) for x in
               _window_arrays_jit(win, lev32, mwin, tie_joins))
 
