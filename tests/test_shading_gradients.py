@@ -10,6 +10,7 @@ material field, the global ambient, the eye, points and normals.
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -271,3 +272,25 @@ def test_gradients_at_degenerate_points_match_the_reference(scene, model, local_
     # Exponents up to 500 and attenuation 1/kc = 1000 next to a light amplify rounding: the two
     # compilations differ by up to ~2e-9 relative here (1e-10 in the tests above).
     assert_trees_close(total(got), total(want), rtol=1e-8)
+
+
+def test_some_leaves_only_and_linear_transpose_of_linearize():
+    # Fitting differentiates a few leaves (the rest are constants) and optimistix transposes
+    # jax.linearize's function; both must run the closed-form backward.
+    lights, material, points, normals = small_scene()
+    rng = np.random.default_rng(5)
+    weights = jnp.asarray(rng.uniform(0.5, 1.5, (3, 3)))
+
+    def loss(fn):
+        def f(kd, pos):
+            m = eqx.tree_at(lambda m: m.diffuse, material, kd)
+            lg = [eqx.tree_at(lambda x: x.position, lights[0], pos), lights[1]]
+            return jnp.sum(weights * fn(points, normals, lg, m, local_viewer=True))
+        return f
+
+    x = (material.diffuse, lights[0].position)
+    assert_trees_close(jax.jit(jax.grad(loss(ds.shade), (0, 1)))(*x),
+                       jax.grad(loss(_shade_reference), (0, 1))(*x))
+    _, lin = jax.linearize(loss(ds.shade), *x)
+    got = jax.linear_transpose(lin, *x)(1.0)
+    assert_trees_close(got, jax.grad(loss(_shade_reference), (0, 1))(*x))

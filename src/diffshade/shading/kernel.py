@@ -454,12 +454,6 @@ def _is_zero(t):
     return isinstance(t, SymbolicZero)
 
 
-def _instantiate(tangent, primal):
-    return jax.tree_util.tree_map(
-        lambda t, p: jnp.zeros(jnp.shape(p), jnp.result_type(p)) if _is_zero(t) else t,
-        tangent, primal, is_leaf=_is_zero)
-
-
 def _under_differentiation(args) -> bool:
     """True when the primals carry tangents of an outer derivative (second order).
 
@@ -488,12 +482,23 @@ def _kernel_jvp(cfg, primals, tangents):
         _is_zero(t) for t in jax.tree_util.tree_leaves(targs[g], is_leaf=_is_zero)))
     if not groups:
         return out, jnp.zeros_like(out)
-    lin = {g: _instantiate(targs[g], args[g]) for g in groups}
+    # Only the non-zero tangent leaves are linear inputs (zeros of the other leaves are built
+    # inside the linear function: an instantiated zero passed in would not be transposable).
+    psub = {g: args[g] for g in groups}
+    p_leaves, treedef = jax.tree_util.tree_flatten(psub)
+    t_leaves = treedef.flatten_up_to({g: targs[g] for g in groups})
+    active_idx = [i for i, t in enumerate(t_leaves) if not _is_zero(t)]
+    shapes = [(jnp.shape(x), jnp.result_type(x)) for x in p_leaves]
 
     def tangent(res, lin):
-        sub = {g: res[g] for g in lin}
-        return jax.jvp(lambda s: _forward(cfg, {**res, **s}), (sub,), (lin,))[1]
+        full = [jnp.zeros(shp, dt) for shp, dt in shapes]
+        for i, t in zip(active_idx, lin, strict=True):
+            full[i] = t
+        tan = jax.tree_util.tree_unflatten(treedef, full)
+        sub = {g: res[g] for g in groups}
+        return jax.jvp(lambda s: _forward(cfg, {**res, **s}), (sub,), (tan,))[1]
 
+    lin = [t_leaves[i] for i in active_idx]
     if not (_HAS_LINEAR_CALL_BATCHING and _closed_form_backward_applies(cfg, args)
             and not _under_differentiation(args)):
         return out, tangent(args, lin)
@@ -502,7 +507,7 @@ def _kernel_jvp(cfg, primals, tangents):
     def transpose(res, ct):
         full = _backward(cfg, active, res, ct)
         cts = {}
-        for g in lin:
+        for g in groups:
             if g == "lights":
                 cts[g] = tuple({k: full["lights"][i][k].astype(res["lights"][i][k].dtype)
                                 for k in res["lights"][i]} for i in range(len(res["lights"])))
@@ -510,7 +515,8 @@ def _kernel_jvp(cfg, primals, tangents):
                 cts[g] = {k: full["mat"][k].astype(res["mat"][k].dtype) for k in res["mat"]}
             else:
                 cts[g] = full[g].astype(res[g].dtype)
-        return cts
+        flat = treedef.flatten_up_to(cts)
+        return [flat[i] for i in active_idx]
 
     return out, linear_call(tangent, transpose, args, lin)
 
