@@ -267,6 +267,14 @@ def _window_arrays(win, level, mwin, tie_joins=False):
     when the edge from p to p + e_a is crossed.
     """
     keys = _cell_keys(win, level, mwin, tie_joins)
+    # scikit-image's corner range of each cell (see `_mesh_from_arrays`), float32
+    g = win - level
+    cshape = (_B,) * 3
+    gmax = gmin = jnp.zeros(g[:_B, :_B, :_B].shape, g.dtype)
+    for c in range(8):
+        gc = _corner(g, c, cshape)
+        gmax = jnp.maximum(gmax, gc)
+        gmin = jnp.minimum(gmin, gc)
     pos = win > level
     ok = jnp.isfinite(win)
     base = (slice(0, _B),) * 3
@@ -278,7 +286,7 @@ def _window_arrays(win, level, mwin, tie_joins=False):
         hi = tuple(hi)
         crossed = (p0 != pos[hi]) & o0 & ok[hi]
         code = code | (crossed.astype(jnp.uint8) << a)
-    return keys, code
+    return keys, code, gmax - gmin
 
 
 _window_arrays_jit = jax.jit(_window_arrays, static_argnums=(3,))
@@ -336,10 +344,12 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
                                None if mask is None else jnp.asarray(mask), tie_joins)
         keys, active, code, crossed, _ = (np.asarray(x) for x in out)
         cells = np.flatnonzero(active)
-        return cells, keys.reshape(-1)[cells], code.reshape(-1), np.flatnonzero(crossed), finite
+        return (cells, keys.reshape(-1)[cells], code.reshape(-1), np.flatnonzero(crossed),
+                finite, None)
     codef = np.zeros(vol.size, np.uint8)
     if nb == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), codef, np.zeros(0, np.int64), finite
+        return (np.zeros(0, np.int64), np.zeros(0, np.int64), codef, np.zeros(0, np.int64),
+                finite, None)
     nbp = _bucket(nb)
     # windows of blocks inside the volume: copied from a strided view; the others (at the far
     # border) gathered with clipped indices, NaN (and mask False) outside
@@ -365,8 +375,8 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
         win[..., ni:nb] = np.where(inside, vol[sel], np.float32(np.nan))
         if mask is not None:
             mwin[..., ni:nb] = mask[sel] & inside
-    kb, cb = (np.asarray(x).reshape(-1) for x in
-              _window_arrays_jit(win, lev32, mwin, tie_joins))
+    kb, cb, rb = (np.asarray(x).reshape(-1) for x in
+                  _window_arrays_jit(win, lev32, mwin, tie_joins))
 
     def place(nz, n1, n2):
         loc = nz // nbp
@@ -374,15 +384,18 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
         return (((blk[:, 0] * _B + (loc >> 6)) * n1 + blk[:, 1] * _B + ((loc >> 3) & 7)) * n2
                 + blk[:, 2] * _B + (loc & 7))
 
-    # C order: sort (flat index, key) pairs packed in one int64 (keys < 2^14, codes < 2^3)
+    # C order: sort (flat index, position) pairs packed in one int64 (codes < 2^3)
     nz = np.flatnonzero(kb)
-    enc = np.sort((place(nz, c1, c2) << 14) | kb[nz])
-    cells, k = enc >> 14, enc & 16383
+    m = max(nz.size, 1)
+    enc = np.sort(place(nz, c1, c2) * m + np.arange(nz.size))
+    cells = enc // m
+    at = nz[enc - cells * m]
+    k, rng_c = kb[at], rb[at]
     nz = np.flatnonzero(cb)
     enc = np.sort((place(nz, shape[1], shape[2]) << 3) | cb[nz])
     pts = enc >> 3
     codef[pts] = enc & 7
-    return cells, k, codef, pts, finite
+    return cells, k, codef, pts, finite, rng_c
 
 _EDGE_LO = _t.CORNER_OFFSETS[_t.EDGE_CORNERS[:, 0]]  # (12, 3) offset of each edge's low corner
 _EDGE_AXIS = _t.EDGE_AXIS
@@ -647,11 +660,11 @@ def marching_cubes(
             m = m[::st, ::st, ::st]
         if min(vol.shape) < 2:
             raise NoSurfaceError("No surface found at the given iso value.")
-    cells, k, codef, pts, finite = _screened_arrays(vol, np.float32(lev), m,
-                                                    method == "lewiner")
+    cells, k, codef, pts, finite, rng_c = _screened_arrays(vol, np.float32(lev), m,
+                                                           method == "lewiner")
     verts, faces, normals, values = _mesh_from_arrays(
         vol, lev, cells, k, codef, pts, finite, method, compat, st,
-        gradient_direction, sp, m is not None)
+        gradient_direction, sp, m is not None, rng_c)
     if faces.shape[0] == 0:
         raise NoSurfaceError(f"No surface found at the given iso value ({lev}).")
     if not allow_degenerate:
@@ -751,7 +764,7 @@ def _corner_descents(g):
 
 
 def _mesh_from_arrays(vol, lev, cells, k, codef, pts, all_finite, method, compat, st,
-                      gradient_direction, sp, masked):
+                      gradient_direction, sp, masked, rng_c=None):
     n0, n1, n2 = vol.shape
     strides = np.array([n1 * n2, n2, 1], dtype=np.int64)
     c1, c2 = n1 - 1, n2 - 1
@@ -785,7 +798,8 @@ def _mesh_from_arrays(vol, lev, cells, k, codef, pts, all_finite, method, compat
     # vertices, numbered by (grid point, axis) over the crossed grid edges
     pcode = codef[pts]
     pfirst = np.cumsum(_POPCOUNT[pcode]) - _POPCOUNT[pcode]
-    vmap = np.empty(codef.size, dtype=np.int64)  # only read where written (page faults only)
+    # only read where written (page faults only); int32 unless the ids need more
+    vmap = np.empty(codef.size, dtype=np.int32 if pts.size * 3 < 2**31 else np.int64)
     vmap[pts] = pfirst
     bits = np.unpackbits(pcode[:, None], axis=1, count=3, bitorder="little")  # (P, 3) 0/1
     flat_bits = np.flatnonzero(bits.reshape(-1).view(np.bool_))
@@ -863,14 +877,15 @@ def _mesh_from_arrays(vol, lev, cells, k, codef, pts, all_finite, method, compat
 
     # values (scikit-image's): largest corner range of the cells using each vertex
     # (corner values of every active cell, float32: the ranges are float32 in scikit-image)
-    gmax = np.zeros(cells.size, np.float32)
-    gmin = np.zeros(cells.size, np.float32)
-    lev32 = np.float32(lev)
-    for c in range(8):
-        gc8 = vf[cbase + corner_lin[c]] - lev32
-        np.maximum(gmax, gc8, out=gmax)
-        np.minimum(gmin, gc8, out=gmin)
-    rng_c = gmax - gmin
+    if rng_c is None:
+        gmax = np.zeros(cells.size, np.float32)
+        gmin = np.zeros(cells.size, np.float32)
+        lev32 = np.float32(lev)
+        for c in range(8):
+            gc8 = vf[cbase + corner_lin[c]] - lev32
+            np.maximum(gmax, gc8, out=gmax)
+            np.minimum(gmin, gc8, out=gmin)
+        rng_c = gmax - gmin
     rng_t = rng_c[cell_of]
     values = np.zeros(verts.shape[0], np.float32)
     for col in range(3):
