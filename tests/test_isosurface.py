@@ -433,17 +433,19 @@ def test_mask_limits_the_cells():
     assert mesh_surface_area(v, f) == pytest.approx(mesh_surface_area(v0, f0[keep]), rel=1e-12)
 
 
-@pytest.mark.parametrize("shape", [(40, 37, 50), (17, 9, 26)])
-def test_block_screening_equals_dense_classification(shape, monkeypatch):
+@pytest.mark.parametrize("shape, centre, radius",
+                         [((40, 37, 50), 0.8, 0.5), ((17, 9, 26), 0.8, 0.5),
+                          ((41, 41, 41), 0.5, 0.3)])
+def test_block_screening_equals_dense_classification(shape, centre, radius, monkeypatch):
     """The host path classifies only the windows of 8^3 blocks whose samples straddle the
     level (or hold a NaN); its output is bit-identical to classifying every cell, also with
-    blocks cut by the far border, NaN samples, a mask, both methods and step_size."""
+    blocks cut by the far border or not, NaN samples, a mask, both methods and step_size."""
     import diffshade.iso.cubes as cubes
 
     rng = np.random.default_rng(3)
     g = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float32) for n in shape], indexing="ij"))
-    c = np.array(shape, np.float32)[:, None, None, None] * 0.8
-    v = (np.sqrt(((g - c) ** 2).sum(0)) - min(shape) * 0.5).astype(np.float32)
+    c = np.array(shape, np.float32)[:, None, None, None] * centre
+    v = (np.sqrt(((g - c) ** 2).sum(0)) - min(shape) * radius).astype(np.float32)
     v2 = v.copy()
     v2[rng.random(shape) < 0.01] = np.nan
     runs = [(v, {}), (v2, {}), (v, {"mask": rng.random(shape) < 0.8}),

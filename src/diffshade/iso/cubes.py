@@ -324,8 +324,11 @@ def _block_extrema(vol):
 
 
 def _windows(a):
-    """(W0, W1, W2, B+1, B+1, B+1) view of the sample windows of the blocks inside ``a``."""
-    return np.lib.stride_tricks.sliding_window_view(a, (_B + 1,) * 3)[::_B, ::_B, ::_B]
+    """(B+1, B+1, B+1, W0, W1, W2) view of the sample windows of the blocks inside ``a``
+    (window axes first: indexing the blocks then copies straight into the windows-last
+    layout)."""
+    w = np.lib.stride_tricks.sliding_window_view(a, (_B + 1,) * 3)[::_B, ::_B, ::_B]
+    return w.transpose(3, 4, 5, 0, 1, 2)
 
 
 def _screened_arrays(vol, lev32, mask, tie_joins):
@@ -356,13 +359,19 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
     inner = (blocks * _B + _B + 1 <= np.asarray(shape)).all(1)
     blocks = np.concatenate([blocks[inner], blocks[~inner]])
     ni = int(inner.sum())
-    win = np.full((_B + 1,) * 3 + (nbp,), np.float32(np.nan), np.float32)
-    mwin = None if mask is None else np.zeros((_B + 1,) * 3 + (nbp,), bool)
-    bi = tuple(blocks[:ni, d] for d in range(3))
-    if ni:
-        win[..., :ni] = _windows(vol)[bi].transpose(1, 2, 3, 0)
+    if ni == nb:
+        # all inside: one copy; the padding repeats the last window, its output is dropped
+        bi = tuple(blocks[np.minimum(np.arange(nbp), nb - 1)].T)
+        win = _windows(vol)[(Ellipsis,) + bi]
+        mwin = None if mask is None else _windows(mask)[(Ellipsis,) + bi]
+    else:
+        win = np.full((_B + 1,) * 3 + (nbp,), np.float32(np.nan), np.float32)
+        mwin = None if mask is None else np.zeros((_B + 1,) * 3 + (nbp,), bool)
+        bi = tuple(blocks[:ni, d] for d in range(3))
+    if 0 < ni < nb:
+        win[..., :ni] = _windows(vol)[(Ellipsis,) + bi]
         if mask is not None:
-            mwin[..., :ni] = _windows(mask)[bi].transpose(1, 2, 3, 0)
+            mwin[..., :ni] = _windows(mask)[(Ellipsis,) + bi]
     if ni < nb:
         r = np.arange(_B + 1)
         ix, ok = [], []
@@ -378,6 +387,10 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
     kb, cb, rb = (np.asarray(x).reshape(-1) for x in
                   _window_arrays_jit(win, lev32, mwin, tie_joins))
 
+    def nonzero(x):
+        nz = np.flatnonzero(x)
+        return nz[nz % nbp < nb] if nbp > nb else nz
+
     def place(nz, n1, n2):
         loc = nz // nbp
         blk = blocks[nz - loc * nbp]
@@ -385,13 +398,13 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
                 + blk[:, 2] * _B + (loc & 7))
 
     # C order: sort (flat index, position) pairs packed in one int64 (codes < 2^3)
-    nz = np.flatnonzero(kb)
+    nz = nonzero(kb)
     m = max(nz.size, 1)
     enc = np.sort(place(nz, c1, c2) * m + np.arange(nz.size))
     cells = enc // m
     at = nz[enc - cells * m]
     k, rng_c = kb[at], rb[at]
-    nz = np.flatnonzero(cb)
+    nz = nonzero(cb)
     enc = np.sort((place(nz, shape[1], shape[2]) << 3) | cb[nz])
     pts = enc >> 3
     codef[pts] = enc & 7
