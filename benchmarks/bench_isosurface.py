@@ -54,17 +54,35 @@ def volumes(n):
     return {"sphere": sphere, "noise": noise}
 
 
+def interleaved(fns, reps):
+    """Medians (ms) of wall and CPU time (time.process_time, steadier on a loaded machine) of
+    each function, the functions called in turn in each repetition after one warm-up call."""
+    for fn in fns:
+        fn()
+    wall = [[] for _ in fns]
+    cpu = [[] for _ in fns]
+    for _ in range(reps):
+        for i, fn in enumerate(fns):
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            wall[i].append(time.perf_counter() - t0)
+            cpu[i].append(time.process_time() - c0)
+    return ([float(np.median(w)) * 1e3 for w in wall], [float(np.median(c)) * 1e3 for c in cpu])
+
+
 def speed(sizes, reps):
-    print(f"{'case':<14}{'method':<10}{'skimage':>10}{'diffshade':>11}{'ratio':>8}{'faces':>10}")
+    print(f"{'case':<14}{'method':<10}{'skimage':>10}{'diffshade':>11}{'ratio':>8}"
+          f"{'CPU skimage':>13}{'CPU diffshade':>15}{'CPU ratio':>11}{'faces':>10}")
     for n in sizes:
         for name, vol in volumes(n).items():
             for method in ("lewiner", "lorensen"):
-                sk, _ = timeit(lambda: sk_mc(vol, 0.0, method=method), reps)
-                ds, _ = timeit(lambda: iso.marching_cubes(vol, 0.0, method=method), reps)
+                (sk, ds), (csk, cds) = interleaved(
+                    [lambda: sk_mc(vol, 0.0, method=method),
+                     lambda: iso.marching_cubes(vol, 0.0, method=method)], reps)
                 nf = len(iso.marching_cubes(vol, 0.0, method=method)[1])
                 print(f"{name + f' {n}^3':<14}{method:<10}{sk:>10.1f}{ds:>11.1f}"
-                      f"{ds / sk:>8.2f}{nf:>10d}")
-    print("(ratio = diffshade / skimage, same run)")
+                      f"{ds / sk:>8.2f}{csk:>13.1f}{cds:>15.1f}{cds / csk:>11.2f}{nf:>10d}")
+    print("(ms, medians; ratio = diffshade / skimage, interleaved in the same run)")
 
 
 def static(n, reps):
