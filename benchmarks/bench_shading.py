@@ -8,8 +8,8 @@ machine slows all of them alike:
 * a hand-fused JAX version of the same equation for this scene only (x, y, z planes, jit);
 * `diffshade.shade` forward (jit);
 * value_and_grad of an MSE loss against a target image with respect to every light and material
-  leaf (reverse mode, the closed-form backward), and the same through plain autodiff of the
-  equation (`lighting._shade_reference`) for comparison;
+  leaf (reverse mode through the kernel), and the same through the reference form of the
+  equation (`lighting._shade_reference`, a lax.scan over lights) for comparison;
 * one JVP with respect to every light and material leaf (forward mode, as fitting uses);
 * compile times of the forward and of value_and_grad.
 
@@ -238,7 +238,7 @@ def main():
     rows = [("NumPy (H, W, 3)", "numpy_hw3"), ("NumPy x/y/z planes", "numpy_planes"),
             ("hand-fused JAX", "hand_fused"), ("diffshade forward", "forward"),
             ("diffshade value_and_grad", "value_and_grad"),
-            ("plain autodiff value_and_grad", "value_and_grad_autodiff"),
+            ("reference-form value_and_grad", "value_and_grad_autodiff"),
             ("diffshade jvp", "jvp")]
     for label, key in rows:
         print(f"  {label:30s} {t[key]:8.2f} ms   {t[key] / f:6.2f}x the forward   "

@@ -1,4 +1,4 @@
-"""Derivatives of shade(): the closed-form backward pass (reverse mode) and the JVP (forward mode).
+"""Derivatives of shade() (reverse and forward mode) through its kernel.
 
 References: float64 central finite differences of shade itself; JAX's plain autodiff of the
 reference implementation (`lighting._shade_reference`: the same equation written with jnp
@@ -103,9 +103,6 @@ def check_against_reference(params, kw, weights=None):
 def test_reverse_and_forward_mode_match_autodiff_of_the_reference(kw):
     rng = np.random.default_rng(0)
     params = scene(rng)
-    # The closed-form backward is what reverse mode runs (linear_call carries it).
-    f = weighted(ds.shade, 1.0, **kw)
-    assert "linear_call" in str(jax.make_jaxpr(jax.grad(f, (0, 1)))(*params))
     check_against_reference(params, kw, jnp.asarray(rng.uniform(0.5, 1.5, (N, 3))))
 
 
@@ -166,20 +163,20 @@ def test_jit_vmap_jvp_vjp_compose():
     r = lambda m, lg, p: _shade_reference(p, normals[: len(p)], lg, m, **kw)
     args = (material, lights, points)
     both = lambda transform: [jax.jit(transform(fn))(*args) for fn in (f, r)]
-    # jacfwd is vmap over jvp, jacrev vmap over the pullback (the closed-form backward).
+    # jacfwd is vmap over jvp, jacrev vmap over the pullback.
     assert_trees_close(*both(lambda fn: jax.jacfwd(fn, (0, 1))))
     assert_trees_close(*both(lambda fn: jax.jacrev(fn, (0, 1))))
     # vmap of grad over points: per-point gradients of the material and the lights.
     loss = lambda fn: (lambda m, lg, p: jnp.sum(fn(m, lg, p[None]) ** 2))
     assert_trees_close(*both(lambda fn: jax.vmap(jax.grad(loss(fn), (0, 1)),
                                                  in_axes=(None, None, 0))))
-    # Second order goes through the exact JVP (plain autodiff of it).
+    # Second order.
     assert_trees_close(*both(lambda fn: lambda m, lg, p: jax.hessian(
         lambda m: loss(fn)(m, lg, p[:1]))(m)))
 
 
 @pytest.mark.parametrize("case", ["per-point material", "back material", "many lights"])
-def test_paths_without_the_closed_form_backward_are_exact_too(case):
+def test_per_point_materials_back_materials_and_many_lights_are_exact(case):
     lights, material, points, normals = small_scene()
     rng = np.random.default_rng(3)
     kw = dict(model="phong", local_viewer=True, eye=(0.0, 0.0, 3.0), two_sided=True)
@@ -276,7 +273,7 @@ def test_gradients_at_degenerate_points_match_the_reference(scene, model, local_
 
 def test_some_leaves_only_and_linear_transpose_of_linearize():
     # Fitting differentiates a few leaves (the rest are constants) and optimistix transposes
-    # jax.linearize's function; both must run the closed-form backward.
+    # jax.linearize's function.
     lights, material, points, normals = small_scene()
     rng = np.random.default_rng(5)
     weights = jnp.asarray(rng.uniform(0.5, 1.5, (3, 3)))

@@ -20,10 +20,10 @@ edge has an optional smooth band (`SpotLight.softness`).
 
 Speed. Vectors are handled as three separate component arrays: XLA fuses the whole equation into one
 loop over points, whereas (..., 3) arrays reduced over their short last axis are not fused.
-`shade` evaluates the equation through diffshade.shading.kernel, which also carries its closed-form
-derivatives (a custom JVP and a hand-written backward pass); the functions below are the equation's
-pieces for direct use, and `_shade_reference` is the whole equation differentiated by plain autodiff
-(the reference of the derivative tests).
+`shade` evaluates the equation through diffshade.shading.kernel (one pass over all lights and
+both faces); the functions below are the equation's pieces for direct use, and `_shade_reference`
+is the whole equation written with them and a lax.scan over lights (the reference of the
+derivative tests).
 """
 
 from __future__ import annotations
@@ -308,7 +308,7 @@ def shade(
     Returns:
         Unclamped linear RGB, shape broadcast(points, normals)[:-1] + (3,). The opacity is
         `material.alpha`. Differentiable with respect to every float leaf of the inputs, in
-        forward and reverse mode (closed-form derivatives, see diffshade.shading.kernel).
+        forward and reverse mode, to any order (JAX's autodiff of diffshade.shading.kernel).
     """
     return _shade(points, normals, lights, material, model=model, global_ambient=global_ambient,
                   local_viewer=local_viewer, two_sided=two_sided, eye=eye,
@@ -371,7 +371,7 @@ _MATERIAL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess")
 
 def _shade_unrolled(points, normals, groups, material, *, model, global_ambient, local_viewer,
                     two_sided, eye, facing, back_material):
-    """shade() through the kernel: every light unrolled, closed-form derivatives."""
+    """shade() through the kernel: every light unrolled."""
     kinds, lights = [], []
     for group in groups:
         kind = _KINDS[type(group)]
