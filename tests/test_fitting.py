@@ -171,9 +171,6 @@ def test_mask_ignores_pixels():
     assert rel_err(r.params[1].diffuse, TRUE_MAT.diffuse) <= 1e-4
 
 
-@pytest.mark.xfail(reason="reverse mode through the shading kernel's custom_jvp fails inside "
-                          "optimistix's loops (jax.linear_transpose of its linearization raises "
-                          "AssertionError); forward-mode fits are unaffected", strict=False)
 @pytest.mark.parametrize("solver", [optx.BFGS(rtol=1e-6, atol=1e-8),
                                     optx.OptaxMinimiser(optax.adam(0.05), rtol=1e-6, atol=1e-8)])
 def test_minimisers_run_on_the_same_problem(solver):
