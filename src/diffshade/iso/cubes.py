@@ -69,9 +69,12 @@ differences accumulated over the faces, in index space; see `marching_cubes`).
 Two entry points:
 
 * `marching_cubes`: the convenience call, returning ``(verts, faces, normals, values)`` NumPy
-  arrays; the cells are classified by one jit-compiled XLA kernel, the crossed cells are compacted
-  and the vertices deduplicated with NumPy on the host (faster on the CPU than XLA's
-  ``nonzero(size=)``; see ``benchmarks/bench_isosurface.py``);
+  arrays; blocks of 8^3 cells are screened by the min and max of their samples, the sample
+  windows of the blocks that can hold a crossing are classified by one jit-compiled XLA kernel
+  (windows on the last axis, so that it vectorizes over them; every cell at once when most
+  blocks are active), and the crossed cells are put in C order and the vertices deduplicated
+  with NumPy on the host (faster on the CPU than XLA's ``nonzero(size=)``; see
+  ``benchmarks/bench_isosurface.py``);
 * `marching_cubes_static`: fixed-capacity triangle soup for use under `jax.jit` and `jax.grad`:
   vertex positions are differentiable with respect to the volume and the level; with
   `surface_area` and `signed_volume` on its result.
@@ -307,12 +310,21 @@ def _block_extrema(vol):
     nb = [-(-n // _B) for n in vol.shape]
     padw = [(0, b * _B - n) for b, n in zip(nb, vol.shape, strict=True)]
     v = np.pad(vol, padw, mode="edge") if any(w[1] for w in padw) else vol
+    # first along axis 0, one slab of B planes at a time (read once for both, from the cache)
+    first = [np.empty((nb[0],) + v.shape[1:], v.dtype) for _ in range(2)]
+    for b in range(nb[0]):
+        slab = v[b * _B:(b + 1) * _B]
+        np.min(slab, axis=0, out=first[0][b])
+        np.max(slab, axis=0, out=first[1][b])
     out = []
-    for red in (np.min, np.max):
-        r = red(v.reshape(nb[0], _B, -1), axis=1).reshape(nb[0], nb[1], _B, -1)
-        r = red(r, axis=2).reshape(nb[0], nb[1], nb[2], _B)
-        r = red(r, axis=3)
+    for red, r in zip((np.min, np.max), first, strict=True):
+        r = r.reshape(nb[0], nb[1], _B, -1)
+        r = red(r, axis=2)
         f = np.minimum if red is np.min else np.maximum
+        last_axis = r[..., 0::_B].copy()  # strided slices: a short last axis reduces slowly
+        for i in range(1, _B):
+            f(last_axis, r[..., i::_B], out=last_axis)
+        r = last_axis
         for a in range(3):
             nxt = [slice(None)] * 3
             nxt[a] = slice(1, None)
