@@ -106,6 +106,14 @@ def _bounds(options, y, dtype):
     return lo, hi
 
 
+def _scale_floor(colsq, dtype):
+    """Marquardt's scaling D^2, floored at eps * max(D^2): a parameter with a (numerically) zero
+    Jacobian column, e.g. a hard spotlight cutoff, gets a finite scale and a zero step instead
+    of a 0 / 0 in the scaled normal equations."""
+    eps = jnp.finfo(dtype).eps
+    return jnp.maximum(colsq, jnp.maximum(eps * jnp.max(colsq), jnp.finfo(dtype).tiny ** 0.5))
+
+
 def _damped_step(G, g, d2, lam, solve, fixed):
     """argmin of the model g.d + 0.5 d^T G d + 0.5 lam ||D d||^2 over the components where
     `solve`, the others held at `fixed` (scaled normal equations, solved by Cholesky)."""
@@ -157,7 +165,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         r, lin = _linearize(fn, y, args)
         G, g, colsq = _jacobian_factors(lin, r, n, dtype)
         f = 0.5 * jnp.sum(r * r)
-        d2 = jnp.maximum(colsq, jnp.finfo(dtype).tiny)
+        d2 = _scale_floor(colsq, dtype)
         k = int(options.get("history_size", 0))
         return _State(f=f, G=G, g=g, d2=d2,
                       lam=jnp.asarray(self.lambda0, dtype), nu=jnp.asarray(2.0, dtype),
@@ -214,7 +222,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
         def on_accept():
             G, gg, colsq = _jacobian_factors(lin, r_t, n, dtype)
-            return G, gg, jnp.maximum(state.d2, colsq)
+            return G, gg, _scale_floor(jnp.maximum(state.d2, colsq), dtype)
 
         def on_reject():
             return state.G, state.g, state.d2

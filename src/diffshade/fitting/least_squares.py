@@ -440,7 +440,7 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         huber_delta: float = 0.1, bounded_colours: bool = False, max_steps: int = 100,
         rtol: float = 1e-8, atol: float = 1e-8, progress: bool | Callable[[dict], None] = True,
         starts: int | PyTree | None = None, key=None, screen: int | None = None,
-        spread: float = 1.0, checked: bool = True, uncertainty: bool = True) -> FitResult:
+        spread: float = 1.0, checked: bool = False, uncertainty: bool = True) -> FitResult:
     """Fit the parameters that `free` selects so that the render matches `target`.
 
     Two call forms:
@@ -479,8 +479,11 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         screen: with an int `starts`, first draw `screen` candidates, evaluate their losses
             (vmapped renders, cheap) and solve from the `starts` best.
         spread: width of the drawn starts around params0 where a leaf has no finite box.
-        checked: check every free leaf at each residual evaluation (equinox.error_if: finite and
-            in its domain), raising with the leaf's name; the starting point is always checked.
+        checked: also check every free leaf at each residual evaluation inside the solve
+            (equinox.error_if: finite and in its domain), raising with the leaf's name. Off by
+            default: a solver's trial point can overflow (a huge Levenberg-Marquardt step on a
+            flat direction), and such a point is rejected by the solver, not an error. The
+            starting point is always checked, on the host.
         uncertainty: compute `covariance`, `stderr` and `identifiability` at the solution (one
             Jacobian).
 
