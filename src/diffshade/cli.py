@@ -21,6 +21,8 @@ from pathlib import Path
 
 import click
 
+from .raster.renderer import SHADINGS
+
 __all__ = ["main", "cli", "fit_scene"]
 
 _CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
@@ -161,7 +163,7 @@ def demo(out, only):
 @click.argument("scene", metavar="SCENE")
 @click.option("-o", "--output", default=None, metavar="PNG",
               help="Image to write (default: SCENE with .png).")
-@click.option("--shading", type=click.Choice(["flat", "gouraud", "phong"]), default=None,
+@click.option("--shading", type=click.Choice(list(SHADINGS)), default=None,
               help="Override the scene's shading.")
 @click.option("--x64/--no-x64", default=False, show_default=True,
               help="Render in float64.")
