@@ -29,19 +29,7 @@ from skimage.measure import mesh_surface_area
 
 from diffshade.iso import cube_table as T
 from diffshade.iso import cubes as iso
-
-
-def timeit(fn, reps):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    med = float(np.median(ts))
-    return med * 1e3, max(first - med, 0.0) * 1e3
+from diffshade.timing import median_ms
 
 
 def volumes(n):
@@ -89,7 +77,7 @@ def static(n, reps):
     print(f"{'n':<6}{'method':<10}{'forward':>10}{'value_and_grad':>16}{'skimage':>10}")
     vol = volumes(n)["sphere"]
     vj = jnp.asarray(vol)
-    sk, _ = timeit(lambda: sk_mc(vol, 0.0), reps)
+    sk = median_ms(lambda: sk_mc(vol, 0.0), reps)
     for method in ("lewiner", "asymptotic"):
         cap = int(len(iso.marching_cubes(vol, 0.0, method=method)[1]) * 1.01) + 16
 
@@ -99,8 +87,8 @@ def static(n, reps):
 
         fwd = jax.jit(area)
         vg = jax.jit(jax.value_and_grad(area))
-        f_ms, _ = timeit(lambda: fwd(vj), reps)
-        g_ms, _ = timeit(lambda: vg(vj), reps)
+        f_ms = median_ms(lambda: fwd(vj), reps)
+        g_ms = median_ms(lambda: vg(vj), reps)
         print(f"{n:<6}{method:<10}{f_ms:>10.1f}{g_ms:>16.1f}{sk:>10.1f}")
 
 
