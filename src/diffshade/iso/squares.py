@@ -220,6 +220,16 @@ def segment_table() -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def _slot_lengths(seg):
+    """Length of each slot's segment of `Segments` or `SparseSegments`, 0 for empty slots."""
+    dr = seg.end_row - seg.start_row
+    dc = seg.end_col - seg.start_col
+    sq = dr * dr + dc * dc
+    pos = seg.valid & (sq > 0)
+    # double where: sqrt'(0) is infinite
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
 class Segments(eqx.Module):
     """Static-shape output of :func:`marching_squares`: up to two segments per cell.
 
@@ -261,12 +271,7 @@ class Segments(eqx.Module):
 
     def lengths(self) -> Float[Array, "*batch rows cols 2"]:
         """Euclidean length of every slot's segment, 0 for empty slots; finite gradients."""
-        dr = self.end_row - self.start_row
-        dc = self.end_col - self.start_col
-        sq = dr * dr + dc * dc
-        pos = self.valid & (sq > 0)
-        # double where: sqrt'(0) is infinite
-        return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+        return _slot_lengths(self)
 
     def total_length(self) -> Float[Array, "*batch"]:
         """Total contour length per level (sum over cells and slots)."""
@@ -648,11 +653,7 @@ class SparseSegments(eqx.Module):
 
     def lengths(self) -> Float[Array, "*batch K"]:
         """Euclidean length of every slot's segment, 0 for empty slots; finite gradients."""
-        dr = self.end_row - self.start_row
-        dc = self.end_col - self.start_col
-        sq = dr * dr + dc * dc
-        pos = self.valid & (sq > 0)
-        return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+        return _slot_lengths(self)
 
     def total_length(self) -> Float[Array, "*batch"]:
         """Total length of the segments held (all of them unless ``overflow``)."""
