@@ -53,6 +53,7 @@ from .io import to_uint8 as to_uint8
 from .iso import CompactSegments as CompactSegments
 from .iso import Segments as Segments
 from .iso import SparseSegments as SparseSegments
+from .iso import SparseTriangles as SparseTriangles
 from .iso import Triangles as IsoTriangles  # noqa: F401
 from .iso import compact_segments as compact_segments
 from .iso import find_contours as find_contours
