@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint docs clean system-deps
+.PHONY: demo test bench bench-quick lint docs clean system-deps
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -26,8 +26,13 @@ test: $(STAMP) system-deps
 docs: $(STAMP)
 	$(VENV)/bin/mkdocs build --strict
 
-# Each benchmark times diffshade and its peers in the same run and prints ratios.
+# Each benchmark times diffshade and its peers in the same run and prints ratios. `bench` runs
+# every row of the README's table (about 20 minutes; logs in results/benchmarks/), `bench-quick`
+# a smaller version of each.
 bench: $(STAMP)
+	bash benchmarks/table.sh $(PY)
+
+bench-quick: $(STAMP)
 	$(PY) benchmarks/bench_shading.py
 	$(PY) benchmarks/bench_render.py --quick
 	$(PY) benchmarks/bench_contours.py --quick
