@@ -34,7 +34,6 @@ import subprocess
 import sys
 import tempfile
 import textwrap
-import time
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +43,7 @@ import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry import Mesh, tetra_sphere
 from diffshade.raster import rasterize, render, shade_fragments
+from diffshade.timing import interleaved_wall_cpu_ms
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
 try:
@@ -82,19 +82,9 @@ def sphere(level=LEVEL):
 
 
 def interleaved(fns, repeats, warmup=2):
-    """{name: (wall ms, CPU ms)} medians; the functions run in turn, `repeats` rounds."""
-    for fn in fns.values():
-        for _ in range(warmup):
-            jax.block_until_ready(fn())
-    wall = {k: [] for k in fns}
-    cpu = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            jax.block_until_ready(fn())
-            wall[k].append(time.perf_counter() - t0)
-            cpu[k].append(time.process_time() - c0)
-    return {k: (float(np.median(wall[k]) * 1e3), float(np.median(cpu[k]) * 1e3)) for k in fns}
+    """{name: (wall ms, CPU ms)} medians; the functions run in turn, `repeats` rounds, after
+    `warmup` calls of each (`diffshade.timing.interleaved_wall_cpu_ms`)."""
+    return interleaved_wall_cpu_ms(fns, reps=repeats, warmup=warmup)
 
 
 class Llvmpipe:

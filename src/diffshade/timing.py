@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import jax
 
-__all__ = ["median_ms", "first_and_median_ms", "interleaved_ms"]
+__all__ = ["median_ms", "first_and_median_ms", "interleaved_ms", "interleaved_wall_cpu_ms"]
 
 
 def _run(fn: Callable[[], object]) -> float:
@@ -51,3 +51,24 @@ def interleaved_ms(fns: dict[str, Callable[[], object]], reps: int = 5,
         for name, fn in fns.items():
             times[name].append(_run(fn))
     return {name: statistics.median(ts) * 1e3 for name, ts in times.items()}
+
+
+def interleaved_wall_cpu_ms(fns: dict[str, Callable[[], object]], reps: int = 5,
+                            warmup: int = 1) -> dict[str, tuple[float, float]]:
+    """`interleaved_ms` with CPU time as well: {name: (median wall ms, median CPU ms)}. CPU time
+    is `time.process_time` (every thread of this process, so work that a library runs on its
+    own threads in this process counts too); on a loaded machine it is the steadier figure."""
+    if reps < 1:
+        raise ValueError(f"`reps` must be >= 1, got {reps}")
+    for fn in fns.values():
+        for _ in range(warmup):
+            _run(fn)
+    wall: dict[str, list[float]] = {name: [] for name in fns}
+    cpu: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(reps):
+        for name, fn in fns.items():
+            c0 = time.process_time()
+            wall[name].append(_run(fn))
+            cpu[name].append(time.process_time() - c0)
+    return {name: (statistics.median(wall[name]) * 1e3, statistics.median(cpu[name]) * 1e3)
+            for name in fns}
