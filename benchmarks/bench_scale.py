@@ -33,18 +33,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.realpath(__file__)))
 
 
 def median_time(fn, repeat=3):
-    fn()
-    out = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return float(np.median(out))
-
-
-def _block(x):
-    import jax
-    return jax.block_until_ready(x)
+    """Median seconds of `fn()` over `repeat` calls after one warm-up call (the result waited
+    for: `diffshade.timing.median_ms`)."""
+    from diffshade.timing import median_ms
+    return median_ms(fn, reps=repeat, warmup=1) / 1e3
 
 
 # ----------------------------------------------------------------------------------------------
@@ -108,43 +100,34 @@ def bench_render_memory(sizes_untiled, sizes_tiled, tile, subdiv):
 
 
 _DEVICE_CHILD = textwrap.dedent('''
-    import json, time
+    import json, sys
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from jax.sharding import Mesh
     import diffshade as ds
-    from diffshade.raster.gbuffer import sphere_gbuffer
-    G = sphere_gbuffer(32, 32)
-    light = ds.PointLight(position=(2.0, 2.0, 1.0), ambient=0.2, specular=1.0)
-    def render(params):
-        lights, material = params
-        rgb = ds.shade(G.points, G.normals, lights, material, local_viewer=True)
-        return jnp.where(G.mask[..., None], rgb, 0.0)
-    free = lambda p: (p[1].diffuse, p[1].shininess)
-    rng = np.random.default_rng(0)
-    b = 16
-    kd, s = rng.uniform(0.1, 0.9, (b, 3)), rng.uniform(5, 40, b)
-    targets = np.stack([np.asarray(render(([light], ds.Material(diffuse=kd[i], specular=0.5,
-                                                                  shininess=s[i]))))
-                        for i in range(b)]).astype(np.float32)
-    p0 = ([light], ds.Material(diffuse=0.5, specular=0.5, shininess=15.0))
+    from diffshade.fitting._demo_cases import gbuffer_batch_case
+    from diffshade.timing import first_and_median_ms
+    size, b = int(sys.argv[1]), int(sys.argv[2])
+    case = gbuffer_batch_case(size)
+    _, _, targets = case.targets(np.random.default_rng(0), b)
+    targets = targets.astype(np.float32)
     rows = []
     for n in (1, 2, 4, 8):
         mesh = Mesh(np.array(jax.devices()[:n]), ("batch",))
-        run = lambda: ds.fit_batch(render, p0, targets, free=free, mesh=mesh)
-        t = time.perf_counter(); run(); first = time.perf_counter() - t
-        times = []
-        for _ in range(3):
-            t = time.perf_counter(); r = run(); times.append(time.perf_counter() - t)
-        rows.append(dict(devices=n, batch=b, seconds=float(np.median(times)), first=first,
+        run = lambda: ds.fit_batch(case.render, case.p0, targets, free=case.free, mesh=mesh)
+        first, med = first_and_median_ms(run, reps=3)
+        r = run()
+        rows.append(dict(devices=n, batch=b, seconds=med / 1e3, first=first / 1e3,
                          converged=int(r.converged.sum())))
     print("RESULT" + json.dumps(rows))
 ''')
 
 
-def bench_devices():
-    return _child(_DEVICE_CHILD, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=8"})
+def bench_devices(size=32, batch=16):
+    """fit_batch of `batch` problems on a `size`^2 G-buffer (`diffshade.fitting._demo_cases`,
+    the problem tests/test_sharding.py checks) over 1, 2, 4 and 8 simulated CPU devices."""
+    return _child(_DEVICE_CHILD, (size, batch),
+                  env={"XLA_FLAGS": "--xla_force_host_platform_device_count=8"})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -159,7 +142,7 @@ def bench_triangles(size, subdivs):
         cam = ds.Camera.look_at((0.3, 0.4, 3.0), width=size, height=size, fov_y=40.0)
         scene = ds.Scene(mesh, [ds.PointLight(position=(2.0, 2.0, 3.0), specular=1.0)],
                          ds.Material(specular=0.5, shininess=20.0), cam, shading="phong")
-        sec = median_time(lambda s=scene: _block(ds.render(s)))
+        sec = median_time(lambda s=scene: ds.render(s))
         rows.append(dict(faces=int(mesh.n_faces), size=size, seconds=sec))
         print(f"  render {size}^2, {mesh.n_faces} faces: {1e3 * sec:.1f} ms", flush=True)
     return rows
@@ -173,37 +156,31 @@ def bench_lights(size, counts):
     for k in counts:
         lights = [ds.PointLight(position=(np.cos(i), np.sin(i), 1.0), specular=1.0)
                   for i in range(k)]
-        sec = median_time(lambda ls=lights: _block(ds.shade(g.points, g.normals, ls, mat)))
+        sec = median_time(lambda ls=lights: ds.shade(g.points, g.normals, ls, mat))
         rows.append(dict(lights=k, size=size, seconds=sec))
         print(f"  shade {size}^2, {k} lights: {1e3 * sec:.2f} ms", flush=True)
     return rows
 
 
-def bench_batch(sizes):
-    import jax.numpy as jnp
-
+def bench_batch(sizes, size=32):
+    """fit_batch against a Python loop of `solve` on the same targets (the shared problem of
+    `diffshade.fitting._demo_cases`), one generator drawing the batches in turn; the two timed
+    in alternation (`diffshade.timing.interleaved_ms`: one warm-up call each, median of 2)."""
     import diffshade as ds
-    g = ds.sphere_gbuffer(32, 32)
-    light = ds.PointLight(position=(2.0, 2.0, 1.0), ambient=0.2, specular=1.0)
+    from diffshade.fitting._demo_cases import gbuffer_batch_case
+    from diffshade.timing import interleaved_ms
 
-    def render(params):
-        lights, material = params
-        rgb = ds.shade(g.points, g.normals, lights, material, local_viewer=True)
-        return jnp.where(g.mask[..., None], rgb, 0.0)
-
-    def free(p):
-        return (p[1].diffuse, p[1].shininess)
-
+    case = gbuffer_batch_case(size)
+    render, free, p0 = case.render, case.free, case.p0
     rng = np.random.default_rng(0)
-    p0 = ([light], ds.Material(diffuse=0.5, specular=0.5, shininess=15.0))
     rows = []
     for b in sizes:
-        kd, s = rng.uniform(0.1, 0.9, (b, 3)), rng.uniform(5, 40, b)
-        targets = np.stack([np.asarray(render(([light], ds.Material(
-            diffuse=kd[i], specular=0.5, shininess=s[i])))) for i in range(b)])
-        sec = median_time(lambda t=targets: ds.fit_batch(render, p0, t, free=free), repeat=2)
-        loop = median_time(lambda t=targets: [_block(ds.solve(render, p0, t[i], free=free))
-                                              for i in range(len(t))], repeat=1)
+        _, _, targets = case.targets(rng, b)
+        ms = interleaved_ms({
+            "batch": lambda t=targets: ds.fit_batch(render, p0, t, free=free),
+            "loop": lambda t=targets: [ds.solve(render, p0, t[i], free=free)
+                                       for i in range(len(t))]}, reps=2)
+        sec, loop = ms["batch"] / 1e3, ms["loop"] / 1e3
         rows.append(dict(batch=b, seconds=sec, loop_seconds=loop))
         print(f"  fit_batch B={b}: {sec:.3f} s (loop of solve: {loop:.3f} s)", flush=True)
     return rows
@@ -249,7 +226,8 @@ def bench_texels(sizes, chunk):
 
 def bench_texel_solvers(n):
     """The per-texel solver against optimistix's LevenbergMarquardt vmapped over the same
-    residuals (no bounds), from the same starts."""
+    residuals (no bounds), from the same starts; after a first (compiling) call of each, one
+    call of each in alternation (`diffshade.timing.interleaved_ms`)."""
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -257,11 +235,11 @@ def bench_texel_solvers(n):
 
     import diffshade as ds
     from diffshade.fitting import texels as T
+    from diffshade.timing import first_and_median_ms, interleaved_ms
 
     imgs, lights = _texel_problem(n)
-    r = ds.fit_texels(imgs, lights, progress=False, chunk_size=n * n)
-    own = median_time(lambda: ds.fit_texels(imgs, lights, progress=False, chunk_size=n * n),
-                      repeat=1)
+    own_call = lambda: ds.fit_texels(imgs, lights, progress=False, chunk_size=n * n)
+    r = own_call()  # compiles; its Woodham starts seed the optimistix solve below
     layout = T._Layout(diffuse=True, specular=True, shininess=True, normals=True, grey=False)
     cfg = T._Config(layout=layout, model="blinn", max_steps=200, ftol=1e-10, xtol=1e-10,
                     max_shininess=1e4)
@@ -285,10 +263,10 @@ def bench_texel_solvers(n):
             return sol.value, sol.stats["num_steps"]
         return jax.vmap(one)(theta0, obs, sw, fixed, pts)
 
-    t = time.perf_counter()
-    _block(optx_solve(theta0, obs, sw, fixed, pts))
-    optx_first = time.perf_counter() - t
-    optx_time = median_time(lambda: _block(optx_solve(theta0, obs, sw, fixed, pts)), repeat=1)
+    optx_call = lambda: optx_solve(theta0, obs, sw, fixed, pts)
+    optx_first = first_and_median_ms(optx_call, reps=1)[0] / 1e3  # compiles, then a warm call
+    ms = interleaved_ms({"own": own_call, "optx": optx_call}, reps=1, warmup=0)  # both warm
+    own, optx_time = ms["own"] / 1e3, ms["optx"] / 1e3
     out = dict(texels=n * n, own_seconds=own, optx_seconds=optx_time,
                optx_first_call_seconds=optx_first)
     print(f"  texel solver {n}^2: own projected LM {own:.2f} s (with starts), optimistix LM "

@@ -18,25 +18,15 @@ SCRIPT = textwrap.dedent('''
     import numpy as np
     from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
     import diffshade as ds
-    from diffshade.raster.gbuffer import sphere_gbuffer
+    from diffshade.fitting._demo_cases import gbuffer_batch_case
 
     out = {"devices": len(jax.devices())}
     mesh = Mesh(np.array(jax.devices()), ("batch",))
 
     # fit_batch: 6 problems over 8 devices (padded), shared start
-    G = sphere_gbuffer(12, 12, center=(0.0, 0.0, -3.0))
-    light = ds.PointLight(position=(2.0, 2.0, 1.0), ambient=0.2, specular=1.0)
-    def render(params):
-        lights, material = params
-        rgb = ds.shade(G.points, G.normals, lights, material, local_viewer=True)
-        return jnp.where(G.mask[..., None], rgb, 0.0)
-    free = lambda p: (p[1].diffuse, p[1].shininess)
-    rng = np.random.default_rng(0)
-    kd, s = rng.uniform(0.1, 0.9, (6, 3)), rng.uniform(5, 40, 6)
-    targets = np.stack([np.asarray(render(([light], ds.Material(diffuse=kd[i], specular=0.5,
-                                                                  shininess=s[i]))))
-                        for i in range(6)])
-    p0 = ([light], ds.Material(diffuse=0.5, specular=0.5, shininess=15.0))
+    case = gbuffer_batch_case(12)
+    render, free, p0 = case.render, case.free, case.p0
+    kd, s, targets = case.targets(np.random.default_rng(0), 6)
     plain = ds.fit_batch(render, p0, targets, free=free)
     sharded = ds.fit_batch(render, p0, targets, free=free, mesh=mesh)
     out["batch_devices"] = sharded.devices
