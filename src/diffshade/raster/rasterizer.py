@@ -608,6 +608,7 @@ def rasterize(
     capacity: int | None = None,
     offset: tuple[int, int] | Int[ArrayLike, "2"] | None = None,
     shape: tuple[int, int] | None = None,
+    on_overflow: str = "raise",
 ) -> Fragments:
     """Rasterize `mesh` with a z-buffer (see the module docstring for every rule).
 
@@ -628,6 +629,11 @@ def rasterize(
         shape: (rows, cols) of the region (static); default the rest of the frame from `offset`
             (required when `offset` is traced). The region may extend past the frame's right and
             bottom edges: those pixels are empty.
+        on_overflow: what a traced call does when the frame needs more slots than `capacity`:
+            "raise" (default: a runtime error) or "flag" (no check: the slots past `capacity`
+            are not drawn, and `n_chunks > capacity` tells the caller, who must not use such
+            fragments as they are; a fit turns them into a rejected step). Concrete calls
+            always count their slots and never overflow.
 
     Returns:
         `Fragments` with (rows, cols) images, row 0 at the top: (height, width) by default. A
@@ -640,6 +646,8 @@ def rasterize(
         chunk = _check_size(chunk, "chunk")
     if capacity is not None:
         capacity = _check_size(capacity, "capacity")
+    if on_overflow not in ("raise", "flag"):
+        raise ValueError(f"`on_overflow` must be 'raise' or 'flag', got {on_overflow!r}")
     offset, rows, cols = _check_window(offset, shape, width, height)
     verts, faces = _padded_mesh(mesh.vertices, mesh.faces)
     kw = dict(width=width, height=height, cull_backfaces=bool(cull_backfaces), rows=rows,
@@ -663,6 +671,8 @@ def rasterize(
             "beforehand"
         )
     frags = _raster(verts, faces, mvp, offset, chunk=chunk or 8, capacity=capacity, **kw)
+    if on_overflow == "flag":
+        return frags
     return eqx.error_if(frags, frags.n_chunks > capacity,
                         "rasterize: the frame needs more chunk slots than `capacity`; "
                         "raise `capacity` (see diffshade.raster.count_chunks)")
