@@ -5,7 +5,9 @@ median of repeated runs after warm-up, the timings interleaved round by round so
 machine slows all of them alike:
 
 * NumPy on (H, W, 3) arrays (dot products as `.sum(-1)`), and NumPy on x, y, z planes;
-* a hand-fused JAX version of the same equation for this scene only (x, y, z planes, jit);
+* a hand-fused JAX version of the same equation for this scene only (x, y, z planes, jit), fed
+  with the (H, W, 3) arrays and, as the layout floor, with inputs already stored as (3, H, W)
+  planes (no deinterleaving pass);
 * `diffshade.shade` forward (jit);
 * value_and_grad of an MSE loss against a target image with respect to every light and material
   leaf (reverse mode: autodiff of the kernel; the kernel's closed-form backward,
@@ -115,9 +117,21 @@ def numpy_shade_hw3(p, n, spot, point, mat, ga=0.2):
 
 
 def hand_fused(points, normals, spot, point, mat, ga=0.2):
-    """The same equation in JAX for this scene only: x, y, z planes, exp(s log x) powers."""
-    p = tuple(points[..., i] for i in range(3))
-    nx, ny, nz = (normals[..., i] for i in range(3))
+    """The same equation in JAX for this scene only: x, y, z planes, exp(s log x) powers.
+
+    `points` and `normals` are (H, W, 3) arrays, as diffshade.shade takes them.
+    """
+    return hand_fused_planes(tuple(points[..., i] for i in range(3)),
+                             tuple(normals[..., i] for i in range(3)), spot, point, mat, ga)
+
+
+def hand_fused_planes(p, normals, spot, point, mat, ga=0.2):
+    """`hand_fused` on inputs already stored as x, y, z planes: `p`, `normals` of shape (3, H, W).
+
+    No deinterleaving pass: the layout floor of the equation as XLA compiles it here.
+    """
+    p = tuple(p[i] for i in range(3))
+    nx, ny, nz = (normals[i] for i in range(3))
     inv = jax.lax.rsqrt(nx * nx + ny * ny + nz * nz)
     n = (nx * inv, ny * inv, nz * inv)
     iv = jax.lax.rsqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2])
@@ -194,6 +208,8 @@ def main():
     tangent = jax.tree_util.tree_map(jnp.ones_like, (lights, mat))
     jvp = jax.jit(lambda lg, m: jax.jvp(forward, (lg, m), tangent))
     fused = jax.jit(lambda lg, m: hand_fused(points, normals, lg[0], lg[1], m))
+    p_planes, n_planes = jnp.moveaxis(points, -1, 0), jnp.moveaxis(normals, -1, 0)
+    fused_planes = jax.jit(lambda lg, m, p, n: hand_fused_planes(p, n, lg[0], lg[1], m))
     comp["value_and_grad"] = compile_s(vg, lights, mat)
     comp["value_and_grad_autodiff"] = compile_s(vg_ref, lights, mat)
     comp["jvp"] = compile_s(jvp, lights, mat)
@@ -215,7 +231,9 @@ def main():
     ref = numpy_shade_hw3(p_hw3, n_hw3, spot_np, point_np, mat_np)
     got = np.asarray(forward(lights, mat))
     errs = {"max_abs_diff_vs_numpy": float(np.max(np.abs(got - ref))),
-            "max_abs_diff_hand_fused": float(np.max(np.abs(np.asarray(fused(lights, mat)) - ref)))}
+            "max_abs_diff_hand_fused": float(np.max(np.abs(np.asarray(fused(lights, mat)) - ref))),
+            "max_abs_diff_hand_fused_planes": float(np.max(np.abs(np.asarray(
+                fused_planes(lights, mat, p_planes, n_planes)) - ref)))}
     (_, g1), (_, g2) = vg(lights, mat), vg_ref(lights, mat)
     errs["max_rel_diff_grad_vs_autodiff"] = max(
         float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-30))
@@ -226,6 +244,7 @@ def main():
         "numpy_hw3": lambda: numpy_shade_hw3(p_hw3, n_hw3, spot_np, point_np, mat_np),
         "numpy_planes": lambda: numpy_shade(p_np, n_np, spot_np, point_np, mat_np),
         "hand_fused": lambda: block(fused(lights, mat)),
+        "hand_fused_planes": lambda: block(fused_planes(lights, mat, p_planes, n_planes)),
         "forward": lambda: block(forward(lights, mat)),
         "value_and_grad": lambda: block(vg(lights, mat)),
         "value_and_grad_autodiff": lambda: block(vg_ref(lights, mat)),
@@ -241,6 +260,7 @@ def main():
            "ms": t, "compile_s": comp, **errs,
            "forward_speedup_vs_numpy_hw3": t["numpy_hw3"] / t["forward"],
            "forward_over_hand_fused": t["forward"] / t["hand_fused"],
+           "forward_over_hand_fused_planes": t["forward"] / t["hand_fused_planes"],
            "forward_over_bandwidth_floor": t["forward"] / floor_ms,
            "value_and_grad_over_forward": t["value_and_grad"] / t["forward"],
            "autodiff_value_and_grad_over_forward": t["value_and_grad_autodiff"] / t["forward"],
@@ -252,7 +272,9 @@ def main():
     print(f"shading {n}x{n}, spot + point light, Blinn-Phong, local viewer, float32, "
           f"{res['device']}, load average {res['load_average_1min']:.1f} on {res['cpus']} CPUs")
     rows = [("NumPy (H, W, 3)", "numpy_hw3"), ("NumPy x/y/z planes", "numpy_planes"),
-            ("hand-fused JAX", "hand_fused"), ("diffshade forward", "forward"),
+            ("hand-fused JAX", "hand_fused"),
+            ("hand-fused JAX, planes input", "hand_fused_planes"),
+            ("diffshade forward", "forward"),
             ("diffshade value_and_grad", "value_and_grad"),
             ("reference-form value_and_grad", "value_and_grad_autodiff"),
             ("diffshade jvp", "jvp"),

@@ -113,21 +113,36 @@ def spot_constants(cutoff, softness):
 # Forward pass
 
 
-def _geometry(cfg, args):
-    """Per-point quantities shared by all lights: unit normal (flipped on back faces), viewer."""
-    p = tuple(args["points"][..., i] for i in range(3))
-    n_raw = tuple(args["normals"][..., i] for i in range(3))
+def _deinterleave(x):
+    """The x, y, z planes of x (shape (..., 3)), computed once behind a fusion boundary.
+
+    Read straight from the interleaved array, every fusion of the kernel would re-read x with a
+    stride of 3, which XLA's CPU backend does not vectorize; contiguous planes are read by
+    vector loads. The conditional's two branches are the same transpose (`pred` only keeps XLA
+    from folding it). Small arrays (a single broadcast normal) are split in place.
+    """
+    planes = lambda a: tuple(a[..., i] for i in range(3))
+    if x.ndim < 2 or x.size == 0:
+        return planes(x)
+    return lax.cond(jnp.isfinite(x.reshape(-1)[0]), planes, planes, x)
+
+
+def _geometry(cfg, args, p, n_raw):
+    """Per-point quantities shared by all lights: unit normal (flipped on back faces), viewer.
+
+    `p` and `n_raw` are the points and the (unnormalized) normals as tuples of x, y, z planes.
+    """
     n, n_inv, _ = _unit(n_raw)
     if cfg.local_viewer:
         eye = args["eye"]
         v, v_inv, _ = _unit(tuple(eye[i] - p[i] for i in range(3)))
     else:
-        dtype = args["points"].dtype
+        dtype = p[0].dtype
         v, v_inv = tuple(jnp.asarray(c, dtype) for c in (0.0, 0.0, 1.0)), None
     facing = sign = None
     if cfg.two_sided:
         facing = args["facing"] if cfg.has_facing else (_dot(n, v) >= 0)
-        sign = jnp.where(facing, 1.0, -1.0).astype(args["points"].dtype)
+        sign = jnp.where(facing, 1.0, -1.0).astype(p[0].dtype)
         n_side = tuple(c * sign for c in n)
     else:
         n_side = n
@@ -184,7 +199,7 @@ def _light_terms(kind, light, geo, model, shininess):
 
 
 def _forward(cfg, args):
-    geo = _geometry(cfg, args)
+    geo = _geometry(cfg, args, _deinterleave(args["points"]), _deinterleave(args["normals"]))
     mat = _select_material(cfg, args, geo)
     ka, kd, ks, em = (_channels(mat[k]) for k in ("ambient", "diffuse", "specular", "emission"))
     ga = args["ga"]
@@ -279,20 +294,20 @@ def _tie(x):
 
 
 def _block_backward(cfg, active, args, ct, pred):
-    """Cotangents from the colour cotangent `ct` (n, 3) of one block of n points.
+    """Cotangents from the colour cotangent `ct` (a tuple of 3 planes (n,)) of a block of n points.
 
     Returns (sums, per_point): the reductions over the block (a dict shaped like the light,
     material, global-ambient and eye leaves) and the per-point cotangents of points and normals
     (None where not active).
     """
     n = cfg.out_shape[0]
-    dtype = ct.dtype
-    geo = _materialize(_geometry(cfg, args), pred, n)
+    dtype = ct[0].dtype
+    geo = _materialize(_geometry(cfg, args, args["points"], args["normals"]), pred, n)
     mat = args["mat"]
     ka, kd, ks = (mat[k] for k in ("ambient", "diffuse", "specular"))
     shin = mat["shininess"]
     flat = lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n,))
-    g = _materialize(tuple(flat(c) for c in _channels(ct)), pred, n)
+    g = _materialize(tuple(flat(c) for c in ct), pred, n)
     want_p = active["points"] or (cfg.local_viewer and active["eye"])
     gn = [0.0, 0.0, 0.0]  # per-point cotangents of n (after the flip), v and p
     gv = [0.0, 0.0, 0.0]
@@ -425,11 +440,11 @@ def _backward(cfg, active, args, ct):
     consts = {k: args[k] for k in ("lights", "mat", "back", "ga", "eye")}
 
     def block(x):
-        unplane = lambda y: jnp.stack([y[i] for i in range(y.shape[0])], axis=-1)
-        bargs = dict(consts, points=unplane(x["points"]), normals=unplane(x["normals"]),
+        split = lambda y: tuple(y[i] for i in range(3))
+        bargs = dict(consts, points=split(x["points"]), normals=split(x["normals"]),
                      facing=x["facing"][0] if cfg.has_facing else None)
         pred = jnp.isfinite(x["points"][0, 0])
-        return _block_backward(bcfg, active, bargs, unplane(x["ct"]), pred)
+        return _block_backward(bcfg, active, bargs, split(x["ct"]), pred)
 
     def body(carry, x):
         red, per_point = jax.checkpoint(block, prevent_cse=False)(x)
