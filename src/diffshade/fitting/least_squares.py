@@ -27,6 +27,7 @@ free, only their product (ka*Ia, kd*Id, ks*Is per channel) is determined by the 
 
 from __future__ import annotations
 
+import contextlib
 import time
 import warnings
 from collections.abc import Callable
@@ -55,7 +56,7 @@ from .domains import (
     to_constrained,
     to_unconstrained,
 )
-from .scene_problem import UserRender, scene_render_fn
+from .scene_problem import SceneRender, SlotWatch, UserRender, scene_render_fn
 
 __all__ = ["FitResult", "StartResults", "fit", "solve", "free_leaf_domains"]
 
@@ -356,14 +357,17 @@ def _run(problem, solver, y0, args, options, max_steps):
                               max_steps=max_steps, throw=False)
 
 
-def _split_call(first, second, third, free):
+def _split_call(first, second, third, free, capacity=None):
     if isinstance(first, Scene):
         if third is not None:
             raise TypeError("fit(scene, target, free=...) takes the scene as the starting point "
                             "and no separate params0")
         scene, target = first, second
-        render_fn, extra, once = scene_render_fn(scene, target, free)
+        render_fn, extra, once = scene_render_fn(scene, target, free, capacity)
         return render_fn, extra, scene, target, once
+    if capacity is not None:
+        raise ValueError("`capacity` applies to fit(scene, target, ...) with a mesh scene; a "
+                         "render_fn sizes its own rasterization (rasterize(..., capacity=))")
     if third is None:
         raise TypeError("fit(render_fn, params0, target, free=...) needs a target (or call "
                         "fit(scene, target, free=...))")
@@ -375,7 +379,7 @@ def solve(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=
           huber_delta: float = 0.1, bounded_colours: bool = False, max_steps: int = 100,
           rtol: float = 1e-8, atol: float = 1e-8, checked: bool = False,
           return_solution: bool = False, jacobian: str = "auto",
-          linear_solver: str = "cholesky"):
+          linear_solver: str = "cholesky", capacity: int | None = None):
     """The fitted parameters only: pure, jit- and vmap-able, and differentiable with respect to
     `target` (and the fixed parameters) through the implicit function theorem (bound-aware).
 
@@ -390,9 +394,12 @@ def solve(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=
     runs B starts (a pytree with leading B). Inside the vmapped while loop every lane runs until
     the last one stops.
 
-    `jacobian` and `linear_solver` configure the default solver, as in `fit`.
+    `jacobian` and `linear_solver` configure the default solver, and `capacity` the
+    rasterization of a scene whose free leaves move coverage, as in `fit`. A scene traced by
+    the caller (e.g. `jax.vmap` over scenes) with free geometry or camera leaves needs
+    `capacity`: its slots cannot be counted on the host.
     """
-    core, extra, params0, target, _ = _split_call(render_fn, params0, target, free)
+    core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
     solver = _default_solver(solver, rtol, atol, jacobian, linear_solver)
     s = _setup(core, extra, params0, target, free, mask, weights, loss, huber_delta,
                bounded_colours, bounds, solver, checked)
@@ -475,7 +482,8 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         rtol: float = 1e-8, atol: float = 1e-8, progress: bool | Callable[[dict], None] = True,
         starts: int | PyTree | None = None, key=None, screen: int | None = None,
         spread: float = 1.0, checked: bool = False, uncertainty: bool = True,
-        jacobian: str = "auto", linear_solver: str = "cholesky") -> FitResult:
+        jacobian: str = "auto", linear_solver: str = "cholesky",
+        capacity: int | None = None) -> FitResult:
     """Fit the parameters that `free` selects so that the render matches `target`.
 
     Two call forms:
@@ -484,6 +492,9 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
       `diffshade.Scene`; `target` is RGB (H, W, 3) or RGBA (H, W, 4) (that many channels of
       `render(scene)` are compared); `result.params` is the fitted Scene. When no free leaf
       changes coverage the scene is rasterized once and only shading runs inside the solve.
+      Free geometry or camera leaves of a mesh scene (vertices, `camera.model_view`, ...)
+      rasterize at every evaluation, with fixed coverage per evaluation: silhouettes are
+      piecewise constant, so the fit sees only the shading's gradients (see `capacity`).
     * `fit(render_fn, params0, target, free=...)`: any traceable `render_fn(params) -> image`
       for custom pipelines; `params0` any pytree of diffshade parameters.
 
@@ -531,12 +542,20 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
             is fixed at the start). See `BoundedLevenbergMarquardt` and
             `benchmarks/bench_fit.py --step` for their costs. With `solver=` both must stay at
             their defaults.
+        capacity: (triangle, tile) chunk slots of the rasterization inside the solve of a mesh
+            scene whose free leaves move coverage. Default: twice the start scene's count
+            (counted on the host), rounded up. A trial point that needs more slots renders as
+            NaN: the default solver rejects it and shortens the step (other solvers may not
+            recover from a NaN), and `message` and a `RuntimeWarning` say how many there were
+            and how many slots they needed. It must hold the start's slots. Only for
+            `fit(scene, ...)` (and `solve`); unused when the scene is rasterized once.
 
     Returns:
         A `FitResult`. Non-convergence (step limit, non-finite loss) is reported in
-        `result`/`converged`/`message` and as a `RuntimeWarning`, never as an exception.
+        `result`/`converged`/`message` and as a `RuntimeWarning`, never as an exception; so are
+        trial points of a scene fit that needed more than `capacity` chunk slots (rejected).
     """
-    core, extra, params0, target, _ = _split_call(render_fn, params0, target, free)
+    core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
     solver = _default_solver(solver, rtol, atol, jacobian, linear_solver)
     setup = _setup(core, extra, params0, target, free, mask, weights, loss, huber_delta,
                    bounded_colours, bounds, solver, checked)
@@ -544,6 +563,10 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     bounded = setup.bounded
     dtype = jax.tree_util.tree_leaves(setup.y0)[0].dtype
     start_results = None
+    # a scene fit that rasterizes inside the solve: count its trial points beyond the capacity
+    watch = contextlib.nullcontext()
+    if isinstance(core, SceneRender) and core.capacity is not None:
+        watch = SlotWatch(core.capacity)
 
     if starts is None:
         rows = []
@@ -564,8 +587,9 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         _RECORDERS.append(record)
         try:
             run_solver = _with_progress(solver) if progress else solver
-            sol = _run_jit(problem, run_solver, setup.y0, args, setup.options, max_steps)
-            jax.block_until_ready(sol.value)
+            with watch:
+                sol = _run_jit(problem, run_solver, setup.y0, args, setup.options, max_steps)
+                jax.block_until_ready(sol.value)
         finally:
             _RECORDERS.pop()
         seconds = time.perf_counter() - t
@@ -580,8 +604,9 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     else:
         t = time.perf_counter()
         y_starts, screened = _ms.make_starts(setup, starts, key, screen, spread, dtype)
-        sol = _run_batched(problem, solver, y_starts, args, setup.options, max_steps)
-        jax.block_until_ready(sol.value)
+        with watch:
+            sol = _run_batched(problem, solver, y_starts, args, setup.options, max_steps)
+            jax.block_until_ready(sol.value)
         seconds = time.perf_counter() - t
         if bounded:
             losses = np.asarray(sol.stats["loss"], dtype=float)
@@ -616,7 +641,10 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     if start_results is not None:
         message = (f"best of {len(start_results.loss)} starts ({int(start_results.converged.sum())}"
                    f" converged): start {start_results.best} {message}")
-    if not ok:
+    overflow = watch.message() if isinstance(watch, SlotWatch) else None
+    if overflow:
+        message = f"{message}; {overflow}"
+    if not ok or overflow:
         warnings.warn(f"fit: {message}", RuntimeWarning, stacklevel=2)
     cov = stderr = ident = None
     if uncertainty and np.isfinite(final):

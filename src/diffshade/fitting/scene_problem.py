@@ -3,31 +3,109 @@
 The render function of a scene fit is `render(scene, fragments=frags)[..., :C]`, where C is the
 target's channel count (3 for RGB, 4 for RGBA). When no free leaf can move a silhouette
 (`changes_coverage`: lights, materials, global ambient, background), the scene is rasterized
-once, here, and only shading runs inside the solve; otherwise every residual evaluation
-rasterizes (coverage is piecewise constant: the fit then sees only the shading's gradients).
+once, here, and only shading runs inside the solve.
+
+Otherwise (free geometry or camera leaves of a mesh scene) every residual evaluation
+rasterizes, under jit, so the number of (triangle, tile) chunk slots must be fixed beforehand:
+it is counted here, on the host, for the start scene, and the capacity is twice that count
+rounded up (`capacity=` overrides it). A trial point whose frame needs more slots than the
+capacity renders as NaN, which the default solver (`BoundedLevenbergMarquardt`) rejects like
+any other non-finite trial: it shortens the step and tries again, never draws a frame with
+triangles missing. Coverage is piecewise constant in these leaves: the fit sees only the
+shading's gradients (how the surface points under fixed pixels, their normals and the eye and
+light vectors move), not the silhouettes' motion.
 """
 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from .._validate import is_concrete
 from ..raster import scene as scene_module
 from ..raster.gbuffer import GBuffer
+from ..raster.rasterizer import _best_chunk, _round_capacity, count_chunks
 from ..raster.scene import Scene
 
-__all__ = ["SceneRender", "UserRender", "scene_render_fn"]
+__all__ = ["SceneRender", "UserRender", "SlotWatch", "scene_render_fn", "slot_capacity",
+           "check_capacity", "CAPACITY_HEADROOM"]
+
+CAPACITY_HEADROOM = 2   # capacity of a moving-coverage fit: this many times the start's slots
 
 
 class SceneRender(eqx.Module):
     """params (a Scene), fragments or None -> (H, W, channels) image. Hashable (static fields
-    only), so that compiled solves are reused across fits."""
+    only), so that compiled solves are reused across fits.
+
+    With `capacity` set (a fit whose free leaves move coverage) a traced call rasterizes with
+    that many chunk slots of side `chunk`, and a frame that needs more renders as NaN (a
+    rejected trial point) instead of raising.
+    """
 
     channels: int = eqx.field(static=True)
+    capacity: int | None = eqx.field(static=True, default=None)
+    chunk: int | None = eqx.field(static=True, default=None)
 
     def __call__(self, scene, fragments):
-        img = scene_module.render_scene(scene, fragments=fragments)
-        return img[..., : self.channels]
+        if fragments is not None or self.capacity is None or isinstance(scene.geometry,
+                                                                         GBuffer):
+            img = scene_module.render_scene(scene, fragments=fragments)
+            return img[..., : self.channels]
+        frags = scene_module.rasterize_scene(scene, capacity=self.capacity, chunk=self.chunk,
+                                             on_overflow="flag")
+        img = scene_module.render_scene(scene, fragments=frags)[..., : self.channels]
+        if isinstance(frags.n_chunks, jax.core.Tracer):
+            # concrete calls count their own slots and never overflow
+            img = jnp.where(frags.n_chunks > self.capacity, jnp.nan, img)
+            jax.debug.callback(_note_slots, frags.n_chunks)
+        return img
+
+
+# The slot counts of a solve's evaluations go to the `SlotWatch` of the fit that is running
+# (one module-level function, so that compiled solves are reused across fits).
+_WATCHES: list[SlotWatch] = []
+
+
+def _note_slots(n_chunks):
+    if _WATCHES:
+        _WATCHES[-1].note(np.asarray(n_chunks))
+
+
+class SlotWatch:
+    """Counts the evaluations of a running solve whose frame needed more than `capacity` chunk
+    slots (rendered as NaN, so rejected): `with SlotWatch(capacity) as w: ...`, then
+    `w.overflows` (how many) and `w.most` (the largest count seen)."""
+
+    def __init__(self, capacity: int):
+        self.capacity, self.overflows, self.most = int(capacity), 0, 0
+
+    def note(self, n_chunks: np.ndarray):
+        over = n_chunks[n_chunks > self.capacity]
+        if over.size:
+            self.overflows += int(over.size)
+            self.most = max(self.most, int(over.max()))
+
+    def __enter__(self):
+        _WATCHES.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            jax.effects_barrier()       # every callback of the solve has run
+        finally:
+            _WATCHES.remove(self)
+        return False
+
+    def message(self) -> str | None:
+        """A sentence for the fit's report, or None when nothing overflowed."""
+        if not self.overflows:
+            return None
+        return (f"{self.overflows} trial point(s) needed more than `capacity` = "
+                f"{self.capacity} chunk slots (up to {self.most}) and were rejected: the fit may "
+                f"have stopped short of them; pass capacity={self.most} or more to let it go "
+                f"there")
 
 
 class UserRender(eqx.Module):
@@ -40,10 +118,51 @@ class UserRender(eqx.Module):
         return self.fn(params)
 
 
-def scene_render_fn(scene: Scene, target, free):
-    """(render_fn, extra, rasterized_once) for a scene fit against `target` (H, W, 3 or 4)."""
+def _is_concrete_scene(scene: Scene) -> bool:
+    cam = scene.camera
+    return all(is_concrete(a) for a in (scene.geometry.vertices, scene.geometry.faces,
+                                        cam.model_view, cam.projection))
+
+
+def check_capacity(capacity):
+    """`capacity` as an int, or None; ValueError naming the argument otherwise."""
+    if capacity is None:
+        return None
+    if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer) or capacity < 1:
+        raise ValueError(f"`capacity` must be None or a positive integer number of chunk slots, "
+                         f"got {capacity!r}")
+    return int(capacity)
+
+
+def slot_capacity(scene: Scene, capacity: int | None = None,
+                  headroom: float = CAPACITY_HEADROOM) -> tuple[int, int]:
+    """(chunk, capacity) for rasterizing `scene` (a concrete mesh scene) under jit while its
+    geometry or camera moves: the tile side the rasterizer would pick for it and `headroom`
+    times its slot count, rounded up to the rasterizer's buckets; or the given `capacity`,
+    which must hold the start's slots."""
+    cam = scene.camera
+    counts = count_chunks(scene.geometry, model_view=cam.model_view, projection=cam.projection,
+                          width=cam.width, height=cam.height,
+                          cull_backfaces=scene.options.cull_backfaces)
+    chunk = _best_chunk(counts)
+    need = counts[chunk]
+    if capacity is None:
+        return chunk, _round_capacity(int(np.ceil(headroom * need)))
+    if capacity < need:
+        raise ValueError(f"`capacity` = {capacity} chunk slots is below the {need} that the start "
+                         f"scene needs (tiles of {chunk} pixels); leave it None for "
+                         f"{headroom:g}x the start's count")
+    return chunk, capacity
+
+
+def scene_render_fn(scene: Scene, target, free, capacity: int | None = None):
+    """(render_fn, extra, rasterized_once) for a scene fit against `target` (H, W, 3 or 4).
+
+    `capacity`: chunk slots of the rasterization inside the solve when a free leaf moves
+    coverage (default: `slot_capacity` of the start); required when the scene is traced."""
     if not isinstance(scene, Scene):
         raise TypeError(f"`scene` must be a diffshade Scene, got {type(scene).__name__}")
+    capacity = check_capacity(capacity)
     shape = np.shape(target)
     if len(shape) != 3 or shape[-1] not in (3, 4):
         raise ValueError(f"`target` of a scene fit must be RGB (H, W, 3) or RGBA (H, W, 4), got "
@@ -51,14 +170,26 @@ def scene_render_fn(scene: Scene, target, free):
     h, w = scene.size
     if shape[:2] != (h, w):
         raise ValueError(f"`target` is {shape[0]}x{shape[1]} but the scene renders {h}x{w}")
-    render_fn = SceneRender(int(shape[-1]))
+    channels = int(shape[-1])
     if isinstance(scene.geometry, GBuffer):
-        return render_fn, None, False
+        if capacity is not None:
+            raise ValueError("`capacity` applies to mesh scenes; a GBuffer scene is shaded "
+                             "directly, without rasterization")
+        return SceneRender(channels), None, False
     try:
         moves = scene_module.changes_coverage(scene, free)
     except Exception as err:
         raise ValueError(f"`free` must select leaves of the scene, e.g. lambda s: "
                          f"(s.material.diffuse, s.lights[0].position): {err}") from err
     if moves:
-        return render_fn, None, False
-    return render_fn, scene_module.rasterize_scene(scene), True
+        if _is_concrete_scene(scene):
+            chunk, capacity = slot_capacity(scene, capacity)
+        elif capacity is None:
+            raise ValueError("`capacity` (chunk slots of the rasterization inside the solve) "
+                             "must be given when the scene's geometry or camera is traced and "
+                             "free; size it with diffshade.raster.rasterizer.count_chunks on a "
+                             "concrete scene, with headroom for the moves")
+        else:
+            chunk = None
+        return SceneRender(channels, capacity, chunk), None, False
+    return SceneRender(channels), scene_module.rasterize_scene(scene, capacity=capacity), True

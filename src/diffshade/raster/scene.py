@@ -146,8 +146,15 @@ class Scene(eqx.Module):
         return Scene(**kw, **overrides)
 
 
-def rasterize_scene(scene: Scene) -> Fragments:
-    """Coverage of a mesh scene (`rasterize` with its camera and `cull_backfaces`)."""
+def rasterize_scene(scene: Scene, *, capacity: int | None = None, chunk: int | None = None,
+                    on_overflow: str = "raise") -> Fragments:
+    """Coverage of a mesh scene (`rasterize` with its camera and `cull_backfaces`).
+
+    `capacity` (chunk slots), `chunk` (tile side) and `on_overflow` are passed to `rasterize`:
+    they matter when the geometry or the camera is traced (e.g. inside a fit that moves them),
+    where the slots cannot be counted first; size `capacity` with
+    `diffshade.raster.rasterizer.count_chunks` on a concrete scene.
+    """
     if not isinstance(scene, Scene):
         raise TypeError(f"`scene` must be a diffshade Scene, got {type(scene).__name__}")
     if not isinstance(scene.geometry, Mesh):
@@ -156,7 +163,8 @@ def rasterize_scene(scene: Scene) -> Fragments:
     cam = scene.camera
     return rasterize(scene.geometry, model_view=cam.model_view, projection=cam.projection,
                      width=cam.width, height=cam.height,
-                     cull_backfaces=scene.options.cull_backfaces)
+                     cull_backfaces=scene.options.cull_backfaces, capacity=capacity, chunk=chunk,
+                     on_overflow=on_overflow)
 
 
 def _shade_gbuffer(scene: Scene) -> Float[Array, "H W 4"]:
