@@ -55,8 +55,14 @@ SHADINGS = [
 ]
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-@pytest.mark.parametrize("options", SHADINGS, ids=lambda o: "-".join(map(str, o.values())))
+# every shading mode in both dtypes; the flat-shading variant (last-vertex rule, clamped vertex
+# colours: index and clamp switches, the same in either dtype) in float32 only, since each case
+# compiles a whole-frame and a tile shader of its own
+GRID = [(jnp.float32, o) for o in SHADINGS] + [(jnp.float64, o) for o in SHADINGS if o is not SHADINGS[1]]
+
+
+@pytest.mark.parametrize(("dtype", "options"), GRID,
+                         ids=[f"{d.__name__}-" + "-".join(map(str, o.values())) for d, o in GRID])
 def test_tiled_frame_is_bit_identical_to_the_whole_frame(dtype, options):
     s = scene(dtype, **options)
     full = np.asarray(ds.render(s))
@@ -77,7 +83,7 @@ def test_tiled_frame_is_bit_identical_to_the_whole_frame(dtype, options):
 
 
 def test_another_tile_size():
-    s = scene(jnp.float32, shading="phong")
+    s = scene(jnp.float32, **SHADINGS[3])    # the whole frame of a case above: compiled once
     full = np.asarray(ds.render(s))
     assert np.array_equal(ds.render_tiled(s, tile=25), full)
 
@@ -144,29 +150,35 @@ def test_keyword_form_out_and_on_tile(tmp_path):
 
 
 def test_gbuffer_scene_tiles_are_slices():
-    g = ds.sphere_gbuffer(32, 48)            # 2 x 3 tiles of 16 (one shape: few eager compiles)
+    # 2 x 2 tiles of 16 (one tile shape; the G-buffer is shaded eagerly, which compiles anew
+    # for every tile, so few tiles); the G-buffer is built in one compiled call, not op by op
+    g = jax.jit(ds.sphere_gbuffer, static_argnums=(0, 1))(32, 32)
     s = ds.Scene(g, [ds.PointLight(position=(1.0, 1.0, 1.0))], ds.Material(specular=0.5,
                                                                           shininess=8.0))
     full = np.asarray(ds.render(s))
-    assert full.shape == (48, 32, 4)
+    assert full.shape == (32, 32, 4)
     assert np.array_equal(ds.render_tiled(s, tile=16), full)
     assert np.array_equal(np.asarray(ds.render(s, tile=16)), full)
 
 
 def test_under_a_trace_render_tile_renders_the_whole_frame():
-    s = scene(jnp.float64, shading="phong")
-    # jit: the tiled host loop cannot run; render(tile=) renders the whole frame (the same
-    # program as without `tile`), render_tiled raises
-    f_tiled = jax.jit(lambda m: ds.render(s.replace(material=m), tile=16))
-    f_whole = jax.jit(lambda m: ds.render(s.replace(material=m)))
-    assert np.array_equal(np.asarray(f_tiled(s.material)), np.asarray(f_whole(s.material)))
+    s = scene(jnp.float64, **SHADINGS[3])    # the whole frame of a case above: compiled once
+    # jit: the tiled host loop cannot run; render(tile=) renders the whole frame, render_tiled
+    # raises. Reference: the program of the untiled render, traced the same way (equal jaxprs
+    # are the same computation, bit for bit, without compiling both)
+    f_tiled = lambda m: ds.render(s.replace(material=m), tile=16)
+    f_whole = lambda m: ds.render(s.replace(material=m))
+    assert str(jax.make_jaxpr(f_tiled)(s.material)) == str(jax.make_jaxpr(f_whole)(s.material))
+    # and it runs: the eager whole-frame render's values (not its bits: jit fuses differently)
+    np.testing.assert_allclose(np.asarray(jax.jit(f_tiled)(s.material)),
+                               np.asarray(ds.render(s)), rtol=1e-12, atol=1e-14)
     with pytest.raises(TypeError, match="trace"):
         jax.jit(lambda m: ds.render_tiled(s.replace(material=m), tile=16))(s.material)
-    # grad: the same gradient as the untiled render (reference: that render's gradient)
+    # grad: the same program as the untiled render's gradient (reference: that gradient)
     loss = lambda m, **k: jnp.mean(ds.render(s.replace(material=m), **k)[..., :3])
-    g_tiled = jax.grad(lambda m: loss(m, tile=16))(s.material)
-    g_whole = jax.grad(loss)(s.material)
-    assert np.array_equal(np.asarray(g_tiled.diffuse), np.asarray(g_whole.diffuse))
+    g_tiled = jax.make_jaxpr(jax.grad(lambda m: loss(m, tile=16)))(s.material)
+    g_whole = jax.make_jaxpr(jax.grad(loss))(s.material)
+    assert str(g_tiled) == str(g_whole)
 
 
 @pytest.mark.parametrize("tile", [0, -3, 1.5, True, "16"])
