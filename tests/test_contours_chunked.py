@@ -44,8 +44,11 @@ def fields(rng, shape):
     return [(s, 0.0), (ties, 0.5), (ties, 0.0), (ints, 1.0), (holes, 0.1)]
 
 
-@pytest.mark.parametrize("fully_connected", ["low", "high"])
-@pytest.mark.parametrize("positive_orientation", ["low", "high"])
+# each saddle rule once and each orientation once: the orientation only reverses finished
+# polylines (after the stitching that the saddle rule shapes), so the other two pairings of the
+# 2 x 2 product run no code these two do not
+@pytest.mark.parametrize(("fully_connected", "positive_orientation"),
+                         [("low", "low"), ("high", "high")])
 def test_chunked_equals_unchunked(fully_connected, positive_orientation):
     rng = np.random.default_rng([20261215, fully_connected == "low", positive_orientation == "low"])
     n_cases = 0
@@ -182,13 +185,13 @@ def test_marching_squares_chunked_equals_unchunked():
     lv = np.array([-0.05, 0.0, 0.1])
     got = ds.marching_squares(jnp.asarray(f), lv, capacity="auto", chunk=16, mask=mask)
     assert got.valid.shape[0] == 3
-    for i, level in enumerate(lv):
+    got = {name: np.asarray(getattr(got, name)) for name in SLOTS}  # host arrays: no indexing
+    for i, level in enumerate(lv):                                   # ops to compile
         one = ds.marching_squares(jnp.asarray(f), level, capacity="auto", mask=mask)
-        v, v1 = np.asarray(got.valid[i]), np.asarray(one.valid)
-        assert int(got.total[i]) == int(one.total) == v.sum() == v1.sum()
+        v, v1 = got["valid"][i], np.asarray(one.valid)
+        assert int(got["total"][i]) == int(one.total) == v.sum() == v1.sum()
         for name in SLOTS[:6]:
-            assert np.array_equal(np.asarray(getattr(got, name)[i])[v],
-                                  np.asarray(getattr(one, name))[v1]), name
+            assert np.array_equal(got[name][i][v], np.asarray(getattr(one, name))[v1]), name
 
 
 def test_marching_squares_chunked_overflow():
@@ -218,8 +221,10 @@ def test_resegment_gradients():
     def unchunked(g, lv):  # reference: autodiff of the unchunked sparse form
         return ds.marching_squares(g, lv, capacity=K, mask=mask).total_length()
 
-    v1, (gf1, gl1) = jax.value_and_grad(chunked, argnums=(0, 1))(fj, level)
-    v0, (gf0, gl0) = jax.value_and_grad(unchunked, argnums=(0, 1))(fj, level)
+    # each value_and_grad compiled whole (eagerly, every primitive of the backward pass would
+    # compile on its own)
+    v1, (gf1, gl1) = jax.jit(jax.value_and_grad(chunked, argnums=(0, 1)))(fj, level)
+    v0, (gf0, gl0) = jax.jit(jax.value_and_grad(unchunked, argnums=(0, 1)))(fj, level)
     assert abs(float(v1 - v0)) <= 1e-12 * float(v0)
     assert float(v0) == float(segs.total_length())
     np.testing.assert_allclose(np.asarray(gf1), np.asarray(gf0), rtol=0, atol=1e-12)
