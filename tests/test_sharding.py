@@ -58,9 +58,14 @@ SCRIPT = textwrap.dedent('''
     for i in range(8):
         a, t = 2 * np.pi * i / 4 + 0.3 * (i >= 4), 0.35 if i < 4 else 0.9
         lights.append(ds.DirectionalLight(direction=(t * np.cos(a), t * np.sin(a), 1.0)))
-    imgs = np.stack([np.asarray(ds.shade(pts, n, lt, mat, global_ambient=0.0)) for lt in lights])
-    a = ds.fit_texels(imgs, lights, mask=mask, progress=False, chunk_size=64)
-    b = ds.fit_texels(imgs, lights, mask=mask, progress=False, chunk_size=64, mesh=mesh)
+    # one compiled shade for the 8 images (eagerly, each call would compile parts anew)
+    shade = jax.jit(lambda lt: ds.shade(pts, n, lt, mat, global_ambient=0.0))
+    imgs = np.stack([np.asarray(shade(lt)) for lt in lights])
+    # the start (Woodham, no refinement rounds) is computed unsharded in both calls; only the
+    # solver is split over the devices
+    kw = dict(mask=mask, progress=False, chunk_size=64, refine_start=0)
+    a = ds.fit_texels(imgs, lights, **kw)
+    b = ds.fit_texels(imgs, lights, **kw, mesh=mesh)
     m = mask
     diff = lambda k: float(np.max(np.abs(getattr(a, k)[m] - getattr(b, k)[m])))
     out["texels_diff"] = max(diff(k) for k in ("diffuse", "normals", "loss"))

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -42,6 +43,8 @@ class BatchCase:
             is ``([light], material)``.
         free: ``free(params) -> (material.diffuse, material.shininess)``, the fitted leaves.
         p0: the shared start ``([light], Material(diffuse=0.5, specular=0.5, shininess=15))``.
+        render_jit: ``jax.jit(render)``, which renders the targets (one compilation for every
+            draw; the eager `render` would compile some of its operations again on each call).
     """
 
     gbuffer: GBuffer
@@ -49,6 +52,7 @@ class BatchCase:
     render: Callable[[Any], jnp.ndarray]
     free: Callable[[Any], tuple]
     p0: tuple
+    render_jit: Callable[[Any], jnp.ndarray]
 
     def targets(self, rng: np.random.Generator, batch: int):
         """Draw ``batch`` problems from ``rng`` and render them.
@@ -64,7 +68,7 @@ class BatchCase:
         if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
             raise ValueError(f"`batch` must be a positive integer, got {batch!r}")
         kd, s = rng.uniform(0.1, 0.9, (batch, 3)), rng.uniform(5, 40, batch)
-        imgs = np.stack([np.asarray(self.render(([self.light], Material(
+        imgs = np.stack([np.asarray(self.render_jit(([self.light], Material(
             diffuse=kd[i], specular=0.5, shininess=s[i])))) for i in range(batch)])
         return kd, s, imgs
 
@@ -86,4 +90,5 @@ def gbuffer_batch_case(size: int) -> BatchCase:
         return (params[1].diffuse, params[1].shininess)
 
     p0 = ([light], Material(diffuse=0.5, specular=0.5, shininess=15.0))
-    return BatchCase(gbuffer=g, light=light, render=render, free=free, p0=p0)
+    return BatchCase(gbuffer=g, light=light, render=render, free=free, p0=p0,
+                     render_jit=jax.jit(render))
