@@ -115,7 +115,10 @@ def test_rasterized_regions_equal_the_whole_frame(dtype, offset, shape, chunk):
     assert (tid[inside[0]:] == -1).all() and (tid[:, inside[1]:] == -1).all()
     assert (np.asarray(part.depth)[inside[0]:] == 1.0).all()
     if dtype == jnp.float64:       # the default region is the rest of the frame from the offset
-        rest = ds.rasterize(s.geometry, offset=(r0, c0), **kw)
+        # (from this offset the rest is `shape` again: the region compiled above, at the corner)
+        r0, c0 = H - rows, W - cols
+        rest = ds.rasterize(s.geometry, offset=(r0, c0), chunk=chunk, **kw)
+        assert rest.depth.shape[:2] == (rows, cols)
         assert np.array_equal(np.asarray(rest.depth), np.asarray(full.depth)[r0:, c0:])
 
 
