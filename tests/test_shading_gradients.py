@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from jax.flatten_util import ravel_pytree
 
 import diffshade as ds
-from diffshade.shading import kernel
+from diffshade.shading import kernel, lighting
 from diffshade.shading.lighting import _shade_reference
 from test_lighting_properties import scenes
 
@@ -63,13 +63,18 @@ def weighted(shade_fn, weights, **kw):
 
 @functools.partial(jax.jit, static_argnames=("model", "local_viewer", "two_sided", "backward"))
 def derivatives(params, tangent, weights, *, model, local_viewer, two_sided, backward="autodiff"):
-    """Gradients of a weighted sum of the colours (shade and the reference) and shade's JVP."""
-    kw = dict(model=model, local_viewer=local_viewer, two_sided=two_sided)
-    f = weighted(ds.shade, weights, backward=backward, **kw)
-    r = weighted(_shade_reference, weights, **kw)
-    argnums = tuple(range(len(params)))
-    return (jax.grad(f, argnums)(*params), jax.grad(r, argnums)(*params),
-            jax.jvp(f, params, tangent)[1])
+    """Gradient of a weighted sum of shade's colours and its JVP along `tangent`."""
+    f = weighted(ds.shade, weights, backward=backward, model=model, local_viewer=local_viewer,
+                 two_sided=two_sided)
+    return jax.grad(f, tuple(range(len(params))))(*params), jax.jvp(f, params, tangent)[1]
+
+
+@functools.partial(jax.jit, static_argnames=("model", "local_viewer", "two_sided"))
+def reference_gradient(params, weights, *, model, local_viewer, two_sided):
+    """The same gradient through the reference; compiled once per option set for both backwards."""
+    r = weighted(_shade_reference, weights, model=model, local_viewer=local_viewer,
+                 two_sided=two_sided)
+    return jax.grad(r, tuple(range(len(params))))(*params)
 
 
 def assert_trees_close(got, want, rtol=1e-10):
@@ -95,7 +100,9 @@ IDS = ["blinn-infinite", "phong-local-two-sided", "phong-local-two-sided-closed-
 def check_against_reference(params, kw, weights=None):
     weights = jnp.ones((N, 3)) if weights is None else weights
     tangent = jax.tree_util.tree_map(lambda x: jnp.full_like(x, 0.3), params)
-    got, want, jvp_got = derivatives(params, tangent, weights, **kw)
+    got, jvp_got = derivatives(params, tangent, weights, **kw)
+    want = reference_gradient(params, weights, **{k: kw[k] for k in
+                                                  ("model", "local_viewer", "two_sided")})
     assert_trees_close(got, want)
     # Forward mode: the JVP along t equals <reference gradient, t>.
     dot = sum(jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(want),
@@ -160,28 +167,43 @@ def small_scene():
     return lights, material, points, normals
 
 
+def _composed(fn):
+    """jacfwd, jacrev, vmap of grad over points, and a Hessian of `fn`, in one compilation."""
+    # jacfwd is vmap over jvp, jacrev vmap over the pullback.
+    loss = lambda m, lg, p: jnp.sum(fn(m, lg, p[None]) ** 2)
+    return jax.jit(lambda m, lg, p: (
+        jax.jacfwd(fn, (0, 1))(m, lg, p),
+        jax.jacrev(fn, (0, 1))(m, lg, p),
+        # vmap of grad over points: per-point gradients of the material and the lights.
+        jax.vmap(jax.grad(loss, (0, 1)), in_axes=(None, None, 0))(m, lg, p),
+        # Second order.
+        jax.hessian(lambda m: loss(m, lg, p[:1]))(m)))
+
+
+COMPOSE_KW = dict(model="blinn", local_viewer=True, eye=(0.0, 0.0, 3.0))
+
+
+@functools.cache
+def composed_reference():
+    """The composed transforms of the reference (plain autodiff), computed once for both tests."""
+    lights, material, points, normals = small_scene()
+    r = lambda m, lg, p: _shade_reference(p, normals[: len(p)], lg, m, **COMPOSE_KW)
+    return _composed(r)(material, lights, points)
+
+
 @pytest.mark.parametrize("backward", ["autodiff", "closed_form"])
 def test_jit_vmap_jvp_vjp_compose(backward):
+    # Reference: the same transforms of JAX's plain autodiff of the reference form.
     lights, material, points, normals = small_scene()
-    kw = dict(model="blinn", local_viewer=True, eye=(0.0, 0.0, 3.0))
-    f = lambda m, lg, p: ds.shade(p, normals[: len(p)], lg, m, backward=backward, **kw)
-    r = lambda m, lg, p: _shade_reference(p, normals[: len(p)], lg, m, **kw)
-    args = (material, lights, points)
-    both = lambda transform: [jax.jit(transform(fn))(*args) for fn in (f, r)]
-    # jacfwd is vmap over jvp, jacrev vmap over the pullback.
-    assert_trees_close(*both(lambda fn: jax.jacfwd(fn, (0, 1))))
-    assert_trees_close(*both(lambda fn: jax.jacrev(fn, (0, 1))))
-    # vmap of grad over points: per-point gradients of the material and the lights.
-    loss = lambda fn: (lambda m, lg, p: jnp.sum(fn(m, lg, p[None]) ** 2))
-    assert_trees_close(*both(lambda fn: jax.vmap(jax.grad(loss(fn), (0, 1)),
-                                                 in_axes=(None, None, 0))))
-    # Second order.
-    assert_trees_close(*both(lambda fn: lambda m, lg, p: jax.hessian(
-        lambda m: loss(fn)(m, lg, p[:1]))(m)))
+    f = lambda m, lg, p: ds.shade(p, normals[: len(p)], lg, m, backward=backward, **COMPOSE_KW)
+    got = _composed(f)(material, lights, points)
+    for g, w in zip(got, composed_reference(), strict=True):
+        assert_trees_close(g, w)
 
 
-@pytest.mark.parametrize("case", ["per-point material", "back material", "many lights"])
-def test_per_point_materials_back_materials_and_many_lights_are_exact(case):
+@pytest.mark.parametrize("case", ["per-point material", "back material"])
+def test_per_point_materials_and_back_materials_are_exact(case):
+    # Reference: JAX's plain autodiff of the reference form (lighting._shade_reference).
     lights, material, points, normals = small_scene()
     rng = np.random.default_rng(3)
     kw = dict(model="phong", local_viewer=True, eye=(0.0, 0.0, 3.0), two_sided=True)
@@ -189,10 +211,8 @@ def test_per_point_materials_back_materials_and_many_lights_are_exact(case):
     if case == "per-point material":
         material = ds.Material(ambient=rng.uniform(0, 1, (3, 3)), diffuse=rng.uniform(0, 1, (3, 3)),
                                specular=0.5, shininess=rng.uniform(1, 30, 3))
-    elif case == "back material":
+    else:
         kw["back_material"] = ds.Material(ambient=0.3, diffuse=(0.1, 0.9, 0.2), shininess=3.0)
-    else:  # more lights of one type than the kernel unrolls: lax.scan, plain autodiff
-        lights = [ds.PointLight(position=rng.normal(size=(10, 3)) + 2.0, specular=0.5)]
     back = kw.pop("back_material", None)
     g = lambda fn: jax.grad(lambda lg, m, p, n, b: jnp.sum(fn(p, n, lg, m, back_material=b, **kw)),
                             (0, 1, 2, 3, 4))(lights, material, points, normals, back)
@@ -200,6 +220,35 @@ def test_per_point_materials_back_materials_and_many_lights_are_exact(case):
     assert_trees_close(got, want)
     if back is not None:
         assert float(jnp.abs(got[4].diffuse).max()) > 0
+
+
+def test_many_lights_match_the_sum_of_single_light_kernels():
+    # More lights of one type than the kernel unrolls go through lax.scan (as the reference form
+    # does, so the reference form is no check here). Reference: the kernel one light at a time
+    # (a lax.map over the lights); the colours are e + ka ga plus one term per light, so
+    # c(L lights) = sum_i c(light i) - (L - 1) (e + ka ga), and so are the gradients.
+    _, material, points, normals = small_scene()
+    rng = np.random.default_rng(3)
+    count = kernel.UNROLL_LIMIT + 2
+    lights = lighting._flatten_light(ds.PointLight(position=rng.normal(size=(count, 3)) + 2.0,
+                                                   specular=0.5, attenuation=(1.0, 0.1, 0.02)))
+    normals = normals.at[0].set(-normals[0])  # a back face
+    kw = dict(model="phong", local_viewer=True, eye=(0.0, 0.0, 3.0), two_sided=True,
+              global_ambient=0.2)
+    weights = jnp.asarray(rng.uniform(0.5, 1.5, (3, 3)))
+
+    def many(lg, m, p, n):
+        return jnp.sum(weights * ds.shade(p, n, lg, m, **kw))
+
+    def one_by_one(lg, m, p, n):
+        per_light = jax.lax.map(lambda one: ds.shade(p, n, one, m, **kw), lg)
+        constant = m.emission + m.ambient * 0.2
+        return jnp.sum(weights * (per_light.sum(0) - (count - 1) * constant))
+
+    args = (lights, material, points, normals)
+    got = jax.jit(jax.value_and_grad(many, (0, 1, 2, 3)))(*args)
+    want = jax.jit(jax.value_and_grad(one_by_one, (0, 1, 2, 3)))(*args)
+    assert_trees_close(got, want)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "local_viewer", "two_sided"))
