@@ -119,9 +119,9 @@ def test_overflowing_trial_points_are_rejected_not_nan():
     start = moved_scene(START, T_START)
     chunk, capacity = slot_capacity(start)
     assert slots(moved_scene(START, T_NEAR), chunk) > capacity
-    with pytest.warns(RuntimeWarning, match=r"needed more than `capacity` = (\d+) chunk slots"):
+    with pytest.warns(RuntimeWarning, match=f"of the {capacity} chunk slots of `capacity`"):
         r = ds.fit(start, target, free=FREE_MOVE, bounds=PIN, progress=False, uncertainty=False)
-    assert f"`capacity` = {capacity} chunk slots" in r.message
+    assert f"needs {slots(r.params, chunk)} of the {capacity} chunk slots" in r.message
     assert np.isfinite(r.loss) and np.all(np.isfinite(r.history))
     assert np.all(np.diff(r.history) <= 0)
     assert r.loss < 0.5 * float(jnp.sum((ds.render(start) - target) ** 2))

@@ -27,7 +27,6 @@ free, only their product (ka*Ia, kd*Id, ks*Is per channel) is determined by the 
 
 from __future__ import annotations
 
-import contextlib
 import time
 import warnings
 from collections.abc import Callable
@@ -56,7 +55,7 @@ from .domains import (
     to_constrained,
     to_unconstrained,
 )
-from .scene_problem import SceneRender, SlotWatch, UserRender, scene_render_fn
+from .scene_problem import SceneRender, UserRender, capacity_note, scene_render_fn
 
 __all__ = ["FitResult", "StartResults", "fit", "solve", "free_leaf_domains"]
 
@@ -545,15 +544,17 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         capacity: (triangle, tile) chunk slots of the rasterization inside the solve of a mesh
             scene whose free leaves move coverage. Default: twice the start scene's count
             (counted on the host), rounded up. A trial point that needs more slots renders as
-            NaN: the default solver rejects it and shortens the step (other solvers may not
-            recover from a NaN), and `message` and a `RuntimeWarning` say how many there were
-            and how many slots they needed. It must hold the start's slots. Only for
-            `fit(scene, ...)` (and `solve`); unused when the scene is rasterized once.
+            NaN: the default solver rejects it and shortens the step (so does
+            optx.LevenbergMarquardt; other solvers may not recover from a NaN). A fitted scene
+            that needs at least 95% of the capacity is reported in `message` and by a
+            `RuntimeWarning` (the fit may have stopped at the limit). It must hold the start's
+            slots. Only for `fit(scene, ...)` (and `solve`); unused when the scene is
+            rasterized once.
 
     Returns:
         A `FitResult`. Non-convergence (step limit, non-finite loss) is reported in
-        `result`/`converged`/`message` and as a `RuntimeWarning`, never as an exception; so are
-        trial points of a scene fit that needed more than `capacity` chunk slots (rejected).
+        `result`/`converged`/`message` and as a `RuntimeWarning`, never as an exception; so is
+        a scene fit that ends near its `capacity` of chunk slots.
     """
     core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
     solver = _default_solver(solver, rtol, atol, jacobian, linear_solver)
@@ -563,10 +564,6 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     bounded = setup.bounded
     dtype = jax.tree_util.tree_leaves(setup.y0)[0].dtype
     start_results = None
-    # a scene fit that rasterizes inside the solve: count its trial points beyond the capacity
-    watch = contextlib.nullcontext()
-    if isinstance(core, SceneRender) and core.capacity is not None:
-        watch = SlotWatch(core.capacity)
 
     if starts is None:
         rows = []
@@ -587,9 +584,8 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         _RECORDERS.append(record)
         try:
             run_solver = _with_progress(solver) if progress else solver
-            with watch:
-                sol = _run_jit(problem, run_solver, setup.y0, args, setup.options, max_steps)
-                jax.block_until_ready(sol.value)
+            sol = _run_jit(problem, run_solver, setup.y0, args, setup.options, max_steps)
+            jax.block_until_ready(sol.value)
         finally:
             _RECORDERS.pop()
         seconds = time.perf_counter() - t
@@ -604,9 +600,8 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     else:
         t = time.perf_counter()
         y_starts, screened = _ms.make_starts(setup, starts, key, screen, spread, dtype)
-        with watch:
-            sol = _run_batched(problem, solver, y_starts, args, setup.options, max_steps)
-            jax.block_until_ready(sol.value)
+        sol = _run_batched(problem, solver, y_starts, args, setup.options, max_steps)
+        jax.block_until_ready(sol.value)
         seconds = time.perf_counter() - t
         if bounded:
             losses = np.asarray(sol.stats["loss"], dtype=float)
@@ -641,7 +636,8 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     if start_results is not None:
         message = (f"best of {len(start_results.loss)} starts ({int(start_results.converged.sum())}"
                    f" converged): start {start_results.best} {message}")
-    overflow = watch.message() if isinstance(watch, SlotWatch) else None
+    # a scene fit that rasterizes inside the solve and ends near its slot capacity
+    overflow = capacity_note(core, params) if isinstance(core, SceneRender) else None
     if overflow:
         message = f"{message}; {overflow}"
     if not ok or overflow:

@@ -29,7 +29,7 @@ from ..raster.gbuffer import GBuffer
 from ..raster.rasterizer import _best_chunk, _round_capacity, count_chunks
 from ..raster.scene import Scene
 
-__all__ = ["SceneRender", "UserRender", "SlotWatch", "scene_render_fn", "slot_capacity",
+__all__ = ["SceneRender", "UserRender", "scene_render_fn", "slot_capacity", "capacity_note",
            "check_capacity", "CAPACITY_HEADROOM"]
 
 CAPACITY_HEADROOM = 2   # capacity of a moving-coverage fit: this many times the start's slots
@@ -59,53 +59,28 @@ class SceneRender(eqx.Module):
         if isinstance(frags.n_chunks, jax.core.Tracer):
             # concrete calls count their own slots and never overflow
             img = jnp.where(frags.n_chunks > self.capacity, jnp.nan, img)
-            jax.debug.callback(_note_slots, frags.n_chunks)
         return img
 
 
-# The slot counts of a solve's evaluations go to the `SlotWatch` of the fit that is running
-# (one module-level function, so that compiled solves are reused across fits).
-_WATCHES: list[SlotWatch] = []
-
-
-def _note_slots(n_chunks):
-    if _WATCHES:
-        _WATCHES[-1].note(np.asarray(n_chunks))
-
-
-class SlotWatch:
-    """Counts the evaluations of a running solve whose frame needed more than `capacity` chunk
-    slots (rendered as NaN, so rejected): `with SlotWatch(capacity) as w: ...`, then
-    `w.overflows` (how many) and `w.most` (the largest count seen)."""
-
-    def __init__(self, capacity: int):
-        self.capacity, self.overflows, self.most = int(capacity), 0, 0
-
-    def note(self, n_chunks: np.ndarray):
-        over = n_chunks[n_chunks > self.capacity]
-        if over.size:
-            self.overflows += int(over.size)
-            self.most = max(self.most, int(over.max()))
-
-    def __enter__(self):
-        _WATCHES.append(self)
-        return self
-
-    def __exit__(self, *exc):
-        try:
-            jax.effects_barrier()       # every callback of the solve has run
-        finally:
-            _WATCHES.remove(self)
-        return False
-
-    def message(self) -> str | None:
-        """A sentence for the fit's report, or None when nothing overflowed."""
-        if not self.overflows:
-            return None
-        return (f"{self.overflows} trial point(s) needed more than `capacity` = "
-                f"{self.capacity} chunk slots (up to {self.most}) and were rejected: the fit may "
-                f"have stopped short of them; pass capacity={self.most} or more to let it go "
-                f"there")
+def capacity_note(render: SceneRender, scene: Scene, near: float = 0.95) -> str | None:
+    """A sentence for a fit's report when the fitted `scene` needs at least `near` x the slot
+    capacity of `render`: trial points beyond the capacity were rendered as NaN and rejected,
+    so the fit may have stopped at that limit rather than at a minimum. None otherwise (also
+    for a traced scene). Checked on the host after the solve: a callback inside the solve
+    would keep its compiled program out of JAX's persistent cache."""
+    if render.capacity is None or isinstance(scene.geometry, GBuffer) or not _is_concrete_scene(
+            scene):
+        return None
+    cam = scene.camera
+    chunk = render.chunk or 8
+    need = count_chunks(scene.geometry, model_view=cam.model_view, projection=cam.projection,
+                        width=cam.width, height=cam.height,
+                        cull_backfaces=scene.options.cull_backfaces)[chunk]
+    if need < near * render.capacity:
+        return None
+    return (f"the fitted scene needs {need} of the {render.capacity} chunk slots of `capacity`: "
+            f"trial points beyond it are rejected, so the fit may have stopped at that limit; "
+            f"if so, pass a larger capacity= (e.g. {2 * render.capacity})")
 
 
 class UserRender(eqx.Module):
