@@ -11,9 +11,10 @@ it is counted here, on the host, for the start scene, and the capacity is twice 
 rounded up (`capacity=` overrides it). A trial point whose frame needs more slots than the
 capacity renders as NaN, which the default solver (`BoundedLevenbergMarquardt`) rejects like
 any other non-finite trial: it shortens the step and tries again, never draws a frame with
-triangles missing. Coverage is piecewise constant in these leaves: the fit sees only the
-shading's gradients (how the surface points under fixed pixels, their normals and the eye and
-light vectors move), not the silhouettes' motion.
+triangles missing; a fit that ends near the capacity says so (`capacity_note`). Coverage is
+piecewise constant in these leaves: the fit sees only the shading's gradients (how the surface
+points under fixed pixels, their normals and the eye and light vectors move), not the
+silhouettes' motion.
 """
 
 from __future__ import annotations

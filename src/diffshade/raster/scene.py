@@ -15,7 +15,9 @@ Geometry is either
 Coverage. Rasterization (which triangle covers which pixel) is piecewise constant in every
 parameter. `rasterize_scene(scene)` computes it once; `render(scene, fragments=frags)` then only
 shades, which is what a fit does when no free leaf changes coverage (lights, materials,
-background, global ambient): see `changes_coverage`.
+background, global ambient): see `changes_coverage`. A fit of geometry or camera leaves
+rasterizes at every evaluation, `rasterize_scene(scene, capacity=..., on_overflow="flag")`
+with a slot capacity counted from its start (`diffshade.fitting.scene_problem`).
 """
 
 from __future__ import annotations
