@@ -72,6 +72,7 @@ from .raster import Fragments as Fragments
 from .raster import GBuffer as GBuffer
 from .raster import RenderOptions as RenderOptions
 from .raster import Scene as Scene
+from .raster import count_chunks as count_chunks
 from .raster import lights_to_eye as lights_to_eye
 from .raster import rasterize as rasterize
 from .raster import rasterize_scene as rasterize_scene

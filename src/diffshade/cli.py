@@ -110,15 +110,8 @@ def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100):
 
     import diffshade as ds
 
-    from .raster.scene import changes_coverage
-
+    # Free geometry or camera leaves re-rasterize at every evaluation (fit's own slot capacity).
     target = jnp.asarray(target, scene.material.diffuse.dtype)[..., :3]
-    if isinstance(scene.geometry, ds.Mesh) and changes_coverage(scene, free):
-        # geometry or camera leaves are free: hold the start's coverage fixed (render's
-        # gradients ignore silhouettes anyway) and fit through the render-function form
-        frags = ds.rasterize_scene(scene)
-        return ds.fit(lambda s: ds.render(s, fragments=frags)[..., :3], scene, target,
-                      free=free, progress=progress, max_steps=max_steps)
     return ds.fit(scene, target, free=free, progress=progress, max_steps=max_steps)
 
 
@@ -242,8 +235,8 @@ def fit(target, scene, free_paths, output, max_steps):
     from .raster.scene import changes_coverage
 
     if changes_coverage(sc, free):
-        _echo("note: a free parameter moves geometry or camera; coverage is held fixed at the "
-              "start's (silhouettes give no gradient)")
+        _echo("note: a free parameter moves geometry or camera; every evaluation re-rasterizes, "
+              "and silhouettes give no gradient")
 
     import diffshade as ds
 

@@ -7,6 +7,7 @@ from .camera import Camera as Camera
 from .gbuffer import GBuffer as GBuffer
 from .gbuffer import sphere_gbuffer as sphere_gbuffer
 from .rasterizer import Fragments as Fragments
+from .rasterizer import count_chunks as count_chunks
 from .rasterizer import rasterize as rasterize
 from .renderer import RenderOptions as RenderOptions
 from .renderer import lights_to_eye as lights_to_eye

@@ -675,7 +675,7 @@ def rasterize(
         return frags
     return eqx.error_if(frags, frags.n_chunks > capacity,
                         "rasterize: the frame needs more chunk slots than `capacity`; "
-                        "raise `capacity` (see diffshade.raster.count_chunks)")
+                        "raise `capacity` (see diffshade.count_chunks)")
 
 
 def _raster_region(mesh: Mesh, mvp, offset, *, chunk: int, capacity: int, kw: dict) -> Fragments:
