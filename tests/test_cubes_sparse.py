@@ -24,7 +24,9 @@ from diffshade.iso.cubes import (
 )
 
 SHAPE = (11, 13, 10)  # not a multiple of the 4^3 blocks: border blocks are partial
-CAP = 3000
+# one capacity for every test below (compiled once per form and option set): above the 783 to
+# 1131 triangles of their fields, and what capacity="auto" gives for field(6) at 0.1
+CAP = 1280
 
 
 def field(seed, *, nan=0.0, ties=False, shape=SHAPE):
@@ -106,10 +108,13 @@ def test_sparse_equals_dense(method):
 
 
 def test_ascent_winding_and_to_numpy():
+    """Reference: the dense form's (descent) triangles with their corners in reverse order,
+    the documented meaning of "ascent"."""
     vol = field(4)
-    d = marching_cubes_static(vol, 0.1, max_triangles=CAP, gradient_direction="ascent")
+    d = marching_cubes_static(vol, 0.1, max_triangles=CAP)
     s = marching_cubes_static(vol, 0.1, capacity=CAP, gradient_direction="ascent")
-    assert canon(*held(s)) == canon(*held(d))
+    dv, dn = held(d)
+    assert canon(*held(s)) == canon(dv[:, ::-1], dn[:, ::-1]) != canon(dv, dn)
     arr = s.to_numpy()
     assert arr.shape == (int(s.count), 3, 3)
     np.testing.assert_array_equal(arr, held(s)[0])
@@ -117,16 +122,17 @@ def test_ascent_winding_and_to_numpy():
     np.testing.assert_array_equal(d.to_numpy(), held(d)[0])
     assert float(d.surface_area()) == float(surface_area(d))
     assert float(d.signed_volume()) == float(signed_volume(d)) != 0
+    assert abs(float(s.signed_volume()) + float(d.signed_volume())) < 1e-10
 
 
 def test_sparse_under_vmap():
-    """A batch of volumes: the sparse form's areas equal the dense form's, volume by volume."""
-    vols = np.stack([field(s, shape=(9, 8, 7)) for s in (10, 11)])
-    sa = jax.vmap(lambda v: marching_cubes_static(v, 0.1, capacity=600).surface_area())(vols)
-    da = jax.vmap(lambda v: marching_cubes_static(v, 0.1, max_triangles=600).surface_area())(
-        vols)
-    np.testing.assert_allclose(np.asarray(sa), np.asarray(da), rtol=0, atol=1e-10)
-    assert np.all(np.asarray(da) > 1)
+    """A batch of volumes: the sparse form's areas under vmap equal the dense form's, called
+    on each volume alone."""
+    vols = np.stack([field(s) for s in (10, 11)])
+    sa = jax.vmap(lambda v: marching_cubes_static(v, 0.1, capacity=CAP).surface_area())(vols)
+    da = [float(marching_cubes_static(v, 0.1, max_triangles=CAP).surface_area()) for v in vols]
+    np.testing.assert_allclose(np.asarray(sa), da, rtol=0, atol=1e-10)
+    assert min(da) > 1
 
 
 def test_overflow_is_flagged_and_never_silent():
@@ -154,7 +160,8 @@ def test_auto_capacity_and_empty_surface():
     vol = field(6)
     dense = marching_cubes_static(vol, 0.1, max_triangles=CAP)
     auto = marching_cubes_static(vol, 0.1, capacity="auto")
-    assert not bool(auto.overflow) and auto.capacity >= int(dense.count)
+    # a quarter octave above the count: 1131 -> 1280
+    assert not bool(auto.overflow) and int(dense.count) <= auto.capacity < 1.25 * int(dense.count)
     assert canon(*held(auto)) == canon(*held(dense))
     # a surface in one corner block only, and none at all
     small = np.full(SHAPE, -1.0)
@@ -173,9 +180,10 @@ def test_gradient_matches_finite_differences():
     samples nearest the level (steps small enough to keep the triangulation)."""
     vol = field(8)
     lev = 0.12
+    everywhere = np.ones(SHAPE, bool)  # the mask that keeps every cell (as no mask)
 
     def f(v, lv):
-        return _grad["capacity"](jnp.asarray(v), lv, "lewiner", None, capacity=CAP)
+        return _grad["capacity"](jnp.asarray(v), lv, "lewiner", everywhere, capacity=CAP)
 
     _, (gv, gl) = f(vol, lev)
     assert not bool(marching_cubes_static(vol, lev, capacity=CAP).overflow)
@@ -191,6 +199,25 @@ def test_gradient_matches_finite_differences():
         fd = (float(f(vol + e, lev)[0]) - float(f(vol - e, lev)[0])) / (2 * h)
         assert gv.reshape(-1)[i] == pytest.approx(fd, rel=1e-5, abs=1e-7)
     assert np.abs(gv).max() > 0
+
+
+def test_fewer_cell_slots_for_large_capacities():
+    """From a capacity of 8192 the geometry runs on 5/8 of the slots when the crossed cells fit
+    there, else on all of them: both give the dense form's triangles, area and volume.
+    Fields: a smooth one (4566 triangles, about 2 per cell: the 5120 slots) and isolated
+    maxima on every second sample (6859 cells of one triangle each: all 8192 slots)."""
+    shape = (20, 20, 20)
+    smooth = gaussian_filter(np.random.default_rng(3).standard_normal(shape), 2.0)
+    spikes = np.full(shape, -1.0)
+    spikes[::2, ::2, ::2] = 1.0
+    for vol, n in ((smooth, 4566), (spikes, 19**3)):
+        dense = marching_cubes_static(vol, 0.0, max_triangles=8192)
+        sparse = marching_cubes_static(vol, 0.0, capacity=8192)
+        assert int(dense.count) == int(sparse.count) == int(sparse.total) == n
+        assert not bool(dense.overflow) and not bool(sparse.overflow)
+        assert canon(*held(sparse)) == canon(*held(dense))
+        assert abs(float(sparse.surface_area()) - float(dense.surface_area())) < 1e-10
+        assert abs(float(sparse.signed_volume()) - float(dense.signed_volume())) < 1e-10
 
 
 @pytest.mark.parametrize("kwargs, match", [

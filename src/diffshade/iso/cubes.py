@@ -1502,11 +1502,12 @@ def _static_block_extrema(vs, B: int):
     return lo, hi
 
 
-def _chunk_topology(vflat, mflat, shape, nbs, tid, lv, info, tie_joins: bool, B: int):
-    """Classify the cells of the blocks ``tid`` (C,) (``>= n_blocks``: none).
+def _chunk_keys(vflat, mflat, shape, nbs, tid, lv, tie_joins: bool, B: int):
+    """Classify the cells of the blocks ``tid`` (C,) (``>= n_blocks``: none) by their key.
 
-    Returns, flat over C B^3 cells in (cell position in the block, block) order: the flat
-    C-order cell index, the table row (key * 2 + tunnel) and the number of triangles.
+    Returns the flat C-order cell index (B^3 C,) and key (B^3 C,) int32 (0: no triangle),
+    flat in (cell position in the block, block) order, and the blocks' sample windows
+    (B+1, B+1, B+1, C) and keys (B, B, B, C) for `_chunk_ntri`.
     """
     M, N, P = shape
     nb0, nb1, nb2 = nbs
@@ -1528,33 +1529,47 @@ def _chunk_topology(vflat, mflat, shape, nbs, tid, lv, info, tie_joins: bool, B:
     win = jnp.where(inside, vflat[flat], jnp.asarray(jnp.nan, vflat.dtype))
     mwin = None if mflat is None else (mflat[flat] & inside)
     k = _cell_keys(win, lv, mwin, tie_joins).astype(jnp.int32)  # (B, B, B, C)
-    inf = info[k]
-    nt = inf & 15
-    row = k * 2
-    if tie_joins:  # lewiner: the interior test
-        cshape = (B,) * 3
-        g = [_corner(win, c, cshape) - lv for c in range(8)]
-        tun = _interior_tunnel_lanes(g, (inf >> 8) & 3, ((inf >> 10) & 15) - 1,
-                                     (inf >> 14) & 1)
-        row = row + tun.astype(jnp.int32)
-        nt = jnp.where(tun, (inf >> 4) & 15, nt)
     loc = jnp.arange(B, dtype=jnp.int32)
     cell = (((b0[None, None, None, :] * B + loc[:, None, None, None]) * (N - 1)
              + b1[None, None, None, :] * B + loc[None, :, None, None]) * (P - 1)
             + b2[None, None, None, :] * B + loc[None, None, :, None])
-
     # flat in the (B, B, B, C) order of the arrays: a transpose to blocks first costs more
     # than the whole classification on the CPU
-    return cell.reshape(-1), row.reshape(-1), nt.reshape(-1)
+    return cell.reshape(-1), k.reshape(-1), win, k
 
 
-def _sparse_topology(vs, lv, mask, *, cap: int, tie_joins: bool, info, B: int, C: int,
-                     count_only: bool = False):
-    """Which cells and table rows carry the first ``cap`` triangles (integers, no gradient).
+def _row_and_ntri(g, key, info, tie_joins: bool):
+    """Table row (key * 2 + tunnel) and triangle count of cells of keys ``key`` (any shape)
+    whose corner values minus the level are ``g`` (8 arrays of that shape): the interior test
+    (lewiner) is evaluated here, on the cells given, not during the classification."""
+    inf = info[key]
+    nt = inf & 15
+    row = key * 2
+    if tie_joins:  # lewiner: the interior test
+        tun = _interior_tunnel_lanes(g, (inf >> 8) & 3, ((inf >> 10) & 15) - 1,
+                                     (inf >> 14) & 1)
+        row = row + tun.astype(jnp.int32)
+        nt = jnp.where(tun, (inf >> 4) & 15, nt)
+    return row, nt
 
-    Returns (cells (K, 3) int32 per cell slot: flat cell index, table row, first triangle
-    slot; tri_cell (K,) cell slot of each triangle slot; tri_j (K,) triangle number within
-    its cell; total triangles; total cells); with ``count_only`` just the total.
+
+def _chunk_ntri(win, k, lv, info, tie_joins: bool, B: int):
+    """Triangles per cell (B, B, B, C) of a classified chunk (`_chunk_keys`' window and keys)."""
+    cshape = (B,) * 3
+    g = [_corner(win, c, cshape) - lv for c in range(8)] if tie_joins else None
+    return _row_and_ntri(g, k, info, tie_joins)[1]
+
+
+def _sparse_cells(vs, lv, mask, *, cap: int, tie_joins: bool, info, B: int, C: int,
+                  count_only: bool = False):
+    """The first ``cap`` crossed cells (integers, no gradient): screening of the blocks by
+    their extrema, then a loop that classifies C blocks at a time and appends their crossed
+    cells.
+
+    Returns (ck (cap, 2) int32 [flat cell index, key] per cell slot, in the order documented
+    in `SparseTriangles`; ncell: crossed cells, also those past the capacity; tail: the
+    triangles of the cells past the capacity, counted only in a chunk that has such cells);
+    with ``count_only`` (cell count, triangle count).
     """
     shape = vs.shape
     mn, mx = _static_block_extrema(vs, B)
@@ -1571,44 +1586,64 @@ def _sparse_topology(vs, lv, mask, *, cap: int, tie_joins: bool, info, B: int, C
 
     def classify(k):
         tid = jax.lax.dynamic_slice(ids, (k * C,), (C,))
-        return _chunk_topology(vflat, mflat, shape, nbs, tid, lv, info, tie_joins, B)
+        return _chunk_keys(vflat, mflat, shape, nbs, tid, lv, tie_joins, B)
 
     if count_only:
         def body_count(state):
-            k, total = state
-            _, _, nt = classify(k)
-            return k + 1, total + jnp.sum(nt, dtype=jnp.int32)
+            k, ncell, total = state
+            _, key, win, k4 = classify(k)
+            nt = _chunk_ntri(win, k4, lv, info, tie_joins, B)
+            return (k + 1, ncell + jnp.sum(key > 0, dtype=jnp.int32),
+                    total + jnp.sum(nt, dtype=jnp.int32))
 
         return jax.lax.while_loop(lambda s: s[0] < n_steps, body_count,
-                                  (jnp.int32(0), jnp.int32(0)))[1]
+                                  (jnp.int32(0), jnp.int32(0), jnp.int32(0)))[1:]
 
     K = cap
+    # every cell's key at once: cheaper than gathering the blocks' sample windows (the
+    # windows are gathered only in a chunk whose cells overflow, for their interior tests)
+    # (indexed in 3-D: a flat view of it costs XLA a copy in another layout, 7x the keys)
+    keys = _cell_keys(vs, lv, mask, tie_joins)
+    cshape = tuple(n - 1 for n in shape)
+    loc = jnp.arange(B, dtype=jnp.int32)
+
+    def chunk_cells(k):  # flat cell index and key (B^3 C,) of the chunk's cells
+        tid = jax.lax.dynamic_slice(ids, (k * C,), (C,))
+        live = tid < n_blocks
+        bi = jnp.unravel_index(jnp.minimum(tid, n_blocks - 1), nbs)
+        ci = [b[None, :] * B + loc[:, None] for b in bi]  # (B, C) cell coordinates per axis
+        ok = [c < n for c, n in zip(ci, cshape, strict=True)]
+        inside = (ok[0][:, None, None, :] & ok[1][None, :, None, :] & ok[2][None, None, :, :]
+                  & live[None, None, None, :]).reshape(-1)
+        cell = ((ci[0][:, None, None, :] * cshape[1] + ci[1][None, :, None, :]) * cshape[2]
+                + ci[2][None, None, :, :]).reshape(-1)
+        cc = [jnp.minimum(c, n - 1) for c, n in zip(ci, cshape, strict=True)]
+        key = keys[cc[0][:, None, None, :], cc[1][None, :, None, :], cc[2][None, None, :, :]]
+        return jnp.where(inside, cell, 0), jnp.where(inside, key.reshape(-1).astype(jnp.int32), 0)
 
     def body(state):
-        k, tcur, ccur, out = state
-        cell, row, nt = classify(k)
-        has = nt > 0
+        k, ccur, tail, out = state
+        cell, key = chunk_cells(k)
+        has = key > 0
         nc = has.astype(jnp.int32)
-        ci = jnp.cumsum(nc, dtype=jnp.int32) - nc
-        ti = jnp.cumsum(nt, dtype=jnp.int32) - nt
+        at = ccur + jnp.cumsum(nc, dtype=jnp.int32) - nc
+        n = jnp.sum(nc, dtype=jnp.int32)
         # empty cells get distinct indices past the end (dropped), and so do the cells past
-        # the capacity (a cell's slot is never after its first triangle's)
-        cs = jnp.where(has, ccur + ci, K + jnp.arange(nt.size, dtype=jnp.int32))
-        rec = jnp.stack([cell, row, tcur + ti], axis=1)
-        out = out.at[cs].set(rec, mode="drop", unique_indices=True)
-        return (k + 1, tcur + jnp.sum(nt, dtype=jnp.int32), ccur + jnp.sum(nc, dtype=jnp.int32),
-                out)
+        # the capacity
+        cs = jnp.where(has, at, K + jnp.arange(key.size, dtype=jnp.int32))
+        out = out.at[cs].set(jnp.stack([cell, key], axis=1), mode="drop", unique_indices=True)
 
-    state = (jnp.int32(0), jnp.int32(0), jnp.int32(0), jnp.zeros((K, 3), jnp.int32))
-    _, total, ncell, out = jax.lax.while_loop(lambda s: s[0] < n_steps, body, state)
-    # each triangle slot belongs to the last cell that starts at or before it
-    slot = jnp.arange(K, dtype=jnp.int32)
-    held = slot < jnp.minimum(ncell, K)
-    first = jnp.full((K,), -1, jnp.int32).at[jnp.where(held, out[:, 2], K)].set(
-        slot, mode="drop", unique_indices=True)
-    tri_cell = jnp.maximum(jax.lax.cummax(first), 0)
-    start = jax.lax.cummax(jnp.where(first >= 0, slot, -1))
-    return out, tri_cell, slot - start, total, ncell
+        def past():  # triangles of the cells that found no slot (then the list overflows)
+            _, _, win, k4 = classify(k)
+            nt = _chunk_ntri(win, k4, lv, info, tie_joins, B).reshape(-1)
+            return jnp.sum(jnp.where(has & (at >= K), nt, 0), dtype=jnp.int32)
+
+        tail = tail + jax.lax.cond(ccur + n > K, past, lambda: jnp.int32(0))
+        return k + 1, ccur + n, tail, out
+
+    state = (jnp.int32(0), jnp.int32(0), jnp.int32(0), jnp.zeros((K, 2), jnp.int32))
+    _, ncell, tail, out = jax.lax.while_loop(lambda s: s[0] < n_steps, body, state)
+    return out, ncell, tail
 
 
 # stencil of a cell, positions in the 4^3 window of samples at offsets -1 .. 2 from its corner
@@ -1622,21 +1657,22 @@ _OUTER = [[_window_pos([(c >> e) & 1 if e != d else (2 if (c >> d) & 1 else -1)
                         for e in range(3)]) for c in range(8)] for d in range(3)]
 _WIN = [_window_pos(_t.CORNER_OFFSETS[c]) for c in range(8)] + [o for r in _OUTER for o in r]
 _WIN_ROW = {p: i for i, p in enumerate(_WIN)}  # the 32 stencil samples, gathered as rows
+_WIN_OFF = np.asarray(_WIN, np.int64) - 1  # (32, 3) their offsets from the cell's corner 0
 
 
-def _sparse_geometry(vol, level, spacing, cells, tri_cell, tri_j, total, ncell, *,
-                     ascent: bool, method: str, tris, center) -> SparseTriangles:
-    """Vertices and normals of the listed triangles (differentiable w.r.t. ``vol``, ``level``
-    and ``spacing``): one gather of each cell's 4^3 window of samples (its transpose: one
-    scatter-add into the volume), the cells' 12 edge points and centre, then one gather per
-    triangle corner."""
+def _sparse_geometry(vol, level, spacing, ck, ncell, tail, *, kc: int, ascent: bool,
+                     method: str, tables) -> SparseTriangles:
+    """Triangles of the first ``kc`` cell slots of ``ck`` (``kc >= min(ncell, K)``), in K
+    triangle slots (differentiable w.r.t. ``vol``, ``level`` and ``spacing``): one gather of
+    each cell's 32-sample stencil (its transpose: one scatter-add into the volume), the
+    interior test and the triangle count per cell, the cells' 12 edge points and centre,
+    then one gather per triangle corner."""
+    tris, center, info = tables
     M, N, P = vol.shape
     dt = vol.dtype
-    K = cells.shape[0]
-    cell, row = cells[:, 0], cells[:, 1]
-    cell_ok = jnp.arange(K) < jnp.minimum(ncell, K)
-    count = jnp.minimum(total, K).astype(jnp.int32)
-    valid = jnp.arange(K) < count
+    K = ck.shape[0]
+    cell, key = ck[:kc, 0], ck[:kc, 1]
+    cell_ok = jnp.arange(kc) < jnp.minimum(ncell, K)
     cf = jnp.where(cell_ok, cell, 0)
     nc12 = (N - 1) * (P - 1)
     i0 = cf // nc12
@@ -1644,22 +1680,47 @@ def _sparse_geometry(vol, level, spacing, cells, tri_cell, tri_j, total, ncell, 
     i1 = rr // (P - 1)
     i2 = rr - i1 * (P - 1)
     cidx = [i0, i1, i2]
-    # samples outside the volume read as NaN (the one-sided differences there); one gather of
-    # the 4^3 window's samples around every cell, slots last (the arithmetic vectorizes)
-    vp = jnp.pad(vol, 1, constant_values=np.nan).reshape(-1)
-    sp_ = (N + 2) * (P + 2), P + 2
-    base = (i0 + 1) * sp_[0] + (i1 + 1) * sp_[1] + (i2 + 1)
-    off = jnp.asarray([(p[0] - 1) * sp_[0] + (p[1] - 1) * sp_[1] + (p[2] - 1) for p in _WIN],
-                      jnp.int32)
-    raw = vp[off[:, None] + base[None, :]]  # (32, K)
-    fin = jnp.isfinite(raw)
+    # one gather of the 32 stencil samples of every cell from the volume, slots last (the
+    # arithmetic vectorizes); samples outside the volume read as NaN (the one-sided
+    # differences there): their index is the cell's corner 0, masked (a padded copy of the
+    # volume would be fused into the gather by XLA and recomputed per sample, 3x slower)
+    base = (i0 * N + i1) * P + i2
+    off = jnp.asarray(_WIN_OFF[:, 0] * (N * P) + _WIN_OFF[:, 1] * P + _WIN_OFF[:, 2], jnp.int32)
+    inside = None
+    for d, (i, n) in enumerate(zip(cidx, (M, N, P), strict=True)):
+        for o, edge in ((-1, 0), (2, n - 2)):
+            rows = _WIN_OFF[:, d] == o
+            out_d = jnp.asarray(rows)[:, None] & (i == edge)[None, :]
+            inside = ~out_d if inside is None else inside & ~out_d
+    raw = vol.reshape(-1)[jnp.where(inside, off[:, None] + base[None, :], base[None, :])]
+    # materialized once (else XLA fuses the gather into each of its many consumers)
+    raw = jax.lax.optimization_barrier(raw)
+    fin = inside & jnp.isfinite(raw)  # (32, kc)
     wz = jnp.where(fin, raw, jnp.zeros((), dt))  # double where: NaN never reaches arithmetic
 
     def at(p):
         return wz[_WIN_ROW[p]]
 
     corner = [_window_pos(_t.CORNER_OFFSETS[c]) for c in range(8)]
-    f = [at(corner[c]) for c in range(8)]  # (K,) each
+    f = [at(corner[c]) for c in range(8)]  # (kc,) each
+    # the table row and the triangle count: the classification's arithmetic on the same
+    # samples (a crossed cell's corners are finite), so the same interior-test decisions
+    lv = jax.lax.stop_gradient(level)
+    g0 = [jax.lax.stop_gradient(x) - lv for x in f] if method == "lewiner" else None
+    row, nt = _row_and_ntri(g0, key, info, method == "lewiner")
+    nt = jnp.where(cell_ok, nt, 0)
+    tfirst = jnp.cumsum(nt, dtype=jnp.int32) - nt
+    total = jnp.sum(nt, dtype=jnp.int32) + tail
+    count = jnp.minimum(total, K).astype(jnp.int32)
+    slot = jnp.arange(K, dtype=jnp.int32)
+    valid = slot < count
+    # each triangle slot belongs to the last cell that starts at or before it
+    first = jnp.full((K,), -1, jnp.int32).at[
+        jnp.where(cell_ok, tfirst, K + jnp.arange(kc, dtype=jnp.int32))].set(
+        jnp.arange(kc, dtype=jnp.int32), mode="drop", unique_indices=True)
+    tri_cell = jnp.maximum(jax.lax.cummax(first), 0)
+    tri_j = slot - jax.lax.cummax(jnp.where(first >= 0, slot, -1))
+
     # index-space gradient at the 8 corners (as `_point_gradient`: central where both
     # neighbours are finite, else one-sided; the neighbour inside the cell always is)
     G = []
@@ -1717,7 +1778,7 @@ def _sparse_geometry(vol, level, spacing, cells, tri_cell, tri_j, total, ncell, 
     cn_ok = cn2 > 0
     cinv = jnp.where(cn_ok, 1 / jnp.sqrt(jnp.where(cn_ok, cn2, 1)), 0)
     cn = [x * cinv for x in cn]
-    # (13 * 3, K) rows: vertex e's coordinate d in row 3 e + d
+    # (13 * 3, kc) rows: vertex e's coordinate d in row 3 e + d
     P_ = jnp.stack([x for p in pos + [cpos] for x in p]).reshape(-1)
     N_ = jnp.stack([x for n in nrm + [cn] for x in n]).reshape(-1)
 
@@ -1726,30 +1787,49 @@ def _sparse_geometry(vol, level, spacing, cells, tri_cell, tri_j, total, ncell, 
     edges = jnp.where(valid[:, None], edges, 0)
     if ascent:
         edges = edges[:, ::-1]
-    src = (edges[:, :, None] * 3 + jnp.arange(3, dtype=jnp.int32)) * K + tc[:, None, None]
+    src = (edges[:, :, None] * 3 + jnp.arange(3, dtype=jnp.int32)) * kc + tc[:, None, None]
     vpos = jnp.where(valid[:, None, None], P_[src], 0)  # (K, 3, 3)
     vnrm = jnp.where(valid[:, None, None], N_[src], 0)
-    return SparseTriangles(vpos, vnrm, valid, count, total > K, total.astype(jnp.int32),
+    return SparseTriangles(vpos, vnrm, valid, count, total > K, total,
                            jnp.where(valid, cell[tc], -1))
 
 
-@functools.partial(jax.jit, static_argnames=("cap", "ascent", "method", "B", "C"))
+_LADDER_MIN = 1 << 13  # capacities from which the geometry runs on fewer cell slots than K
+_LADDER = (5 / 8,)  # ... namely the first of these fractions of K
+# that holds the crossed cells (a cell has 1 to 12 triangles, about 2 on smooth surfaces)
+
+
+def _cell_ladder(K: int, ladder_min: int = _LADDER_MIN) -> tuple[int, ...]:
+    """Cell-slot counts of the geometry variants for capacity K, ascending, the last K."""
+    if K < ladder_min:
+        return (K,)
+    return tuple(sorted({-(-K * int(f * 8) // 8) for f in _LADDER} | {K}))
+
+
+@functools.partial(jax.jit,
+                   static_argnames=("cap", "ascent", "method", "B", "C", "ladder_min"))
 def _sparse_impl(vol, level, spacing, mask, *, cap: int, ascent: bool, method: str,
-                 B: int = _SB, C: int = _SC) -> SparseTriangles:
-    tris, center, info = _static_table(method)
-    vs = jax.lax.stop_gradient(vol)
-    lv = jax.lax.stop_gradient(level)
-    cells, tri_cell, tri_j, total, ncell = _sparse_topology(
-        vs, lv, mask, cap=cap, tie_joins=method == "lewiner", info=info, B=B, C=C)
-    return _sparse_geometry(vol, level, spacing, cells, tri_cell, tri_j, total, ncell,
-                            ascent=ascent, method=method, tris=tris, center=center)
+                 B: int = _SB, C: int = _SC, ladder_min: int = _LADDER_MIN) -> SparseTriangles:
+    tables = _static_table(method)
+    ck, ncell, tail = _sparse_cells(
+        jax.lax.stop_gradient(vol), jax.lax.stop_gradient(level), mask, cap=cap,
+        tie_joins=method == "lewiner", info=tables[2], B=B, C=C)
+    sizes = _cell_ladder(cap, ladder_min)
+    branches = [functools.partial(_sparse_geometry, kc=kc, ascent=ascent, method=method,
+                                  tables=tables) for kc in sizes]
+    if len(branches) == 1:
+        return branches[0](vol, level, spacing, ck, ncell, tail)
+    # the smallest variant that holds the listed cells
+    i = jnp.sum(jnp.asarray(sizes, jnp.int32) < jnp.minimum(ncell, cap), dtype=jnp.int32)
+    return jax.lax.switch(i, branches, vol, level, spacing, ck, ncell, tail)
 
 
 @functools.partial(jax.jit, static_argnames=("method", "B", "C"))
 def _sparse_count(vol, level, mask, *, method: str, B: int = _SB, C: int = _SC):
-    """Number of triangles of the surface (the sparse path's screening and classification)."""
-    return _sparse_topology(vol, level, mask, cap=0, tie_joins=method == "lewiner",
-                            info=_static_table(method)[2], B=B, C=C, count_only=True)
+    """(crossed cells, triangles) of the surface (the sparse path's screening and
+    classification)."""
+    return _sparse_cells(vol, level, mask, cap=0, tie_joins=method == "lewiner",
+                         info=_static_table(method)[2], B=B, C=C, count_only=True)
 
 
 def _positive_int(x) -> bool:
@@ -1769,7 +1849,7 @@ def _marching_cubes_sparse(vol, level, spacing, mask, capacity, ascent: bool, me
             raise ValueError(
                 "capacity='auto' counts the triangles on the host and cannot run on traced "
                 "values (inside jax.jit, grad or vmap); pass an int capacity there")
-        capacity = _auto_capacity(int(_sparse_count(vol, level, mask, method=method)))
+        capacity = _auto_capacity(int(_sparse_count(vol, level, mask, method=method)[1]))
     out = _sparse_impl(vol, level, spacing, mask, cap=int(capacity), ascent=ascent,
                        method=method)
     if not _is_traced(out.overflow) and bool(out.overflow):
