@@ -79,9 +79,10 @@ Two entry points:
   vertex positions are differentiable with respect to the volume and the level; with
   `surface_area` and `signed_volume` on its result. Dense (``max_triangles=T``: every cell
   classified, compacted over the whole volume) or sparse (``capacity=K``: 4^3 blocks screened
-  by their min and max in one pass, only the crossed blocks classified, in a loop over 256
-  blocks at a time, and the geometry evaluated only for the listed cells, from one gather of
-  each cell's 32-sample stencil, whose transpose is one scatter-add into the volume).
+  by their min and max in one pass, the crossed cells of the crossed blocks listed in a loop
+  over 256 blocks at a time, and the interior tests and the geometry evaluated only for the
+  listed cells, from one gather of each cell's 32-sample stencil, whose transpose is one
+  scatter-add into the volume).
 
 NaN samples: every cell touching a NaN (or an infinite value) emits nothing, so no output is ever
 NaN (scikit-image emits NaN vertices there); the surface stops at such cells and is open there.
@@ -1200,10 +1201,13 @@ def marching_cubes_static(
       with XLA's ``nonzero(size=)`` over the whole volume; `Triangles`, cells in C order and
       within a cell the table's order. For small volumes and `jax.vmap`.
     * sparse (``capacity=K``): blocks of 4^3 cells are screened by the min and max of their
-      samples in one pass, only the blocks whose range holds the level (or a NaN) are
-      classified (a loop over 256 blocks at a time), and the triangles are evaluated only
-      there; `SparseTriangles` with K slots, ``count``, ``total`` and ``overflow``. The work
-      grows with the blocks the surface passes through, not with the volume. A call outside
+      samples in one pass, the crossed cells of the blocks whose range holds the level (or a
+      NaN) are listed (a loop over 256 blocks at a time; the cells' keys, cheap, are
+      computed for the whole volume at once), and the interior tests and triangles are
+      evaluated only for the listed cells (on 5/8 of K cell slots when the cells fit there
+      and K >= 8192, else on K); `SparseTriangles` with K slots, ``count``, ``total`` and
+      ``overflow``. Beyond the keys, the work grows with the blocks the surface passes
+      through, not with the volume. A call outside
       `jax.jit` that overflows warns (`CapacityWarning`), and ``to_numpy()`` of an overflowed
       result raises. ``capacity="auto"`` counts the triangles first (a second pass; not on
       traced values) and rounds up to a quarter octave (few compilations).
