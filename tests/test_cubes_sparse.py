@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
+from diffshade.iso import cubes as iso
 from diffshade.iso.cubes import (
     CapacityWarning,
     SparseTriangles,
@@ -201,18 +202,19 @@ def test_gradient_matches_finite_differences():
     assert np.abs(gv).max() > 0
 
 
-def test_fewer_cell_slots_for_large_capacities():
-    """From a capacity of 8192 the geometry runs on 5/8 of the slots when the crossed cells fit
-    there, else on all of them: both give the dense form's triangles, area and volume.
-    Fields: a smooth one (4566 triangles, about 2 per cell: the 5120 slots) and isolated
-    maxima on every second sample (6859 cells of one triangle each: all 8192 slots)."""
-    shape = (20, 20, 20)
-    smooth = gaussian_filter(np.random.default_rng(3).standard_normal(shape), 2.0)
-    spikes = np.full(shape, -1.0)
+def test_fewer_cell_slots_when_the_cells_fit():
+    """The geometry runs on 5/8 of the K cell slots when the crossed cells fit there, else on
+    all K (public calls do so from K = 8192; here from 1024, the same code, so that the
+    dense reference at CAP is reused): both give the dense form's triangles, area, volume
+    and total. Fields: a smooth one (1104 triangles on about 550 cells: the 800 slots) and
+    isolated maxima on every second sample (1080 cells of one triangle each: all 1280)."""
+    spikes = np.full(SHAPE, -1.0)
     spikes[::2, ::2, ::2] = 1.0
-    for vol, n in ((smooth, 4566), (spikes, 19**3)):
-        dense = marching_cubes_static(vol, 0.0, max_triangles=8192)
-        sparse = marching_cubes_static(vol, 0.0, capacity=8192)
+    assert iso._cell_ladder(CAP, 1024) == (800, CAP)
+    for vol, lev, n in ((field(4), 0.1, 1104), (spikes, 0.0, 10 * 12 * 9)):
+        dense = marching_cubes_static(vol, lev, max_triangles=CAP)
+        sparse = iso._sparse_impl(jnp.asarray(vol), jnp.asarray(lev), jnp.ones(3), None,
+                                  cap=CAP, ascent=False, method="lewiner", ladder_min=1024)
         assert int(dense.count) == int(sparse.count) == int(sparse.total) == n
         assert not bool(dense.overflow) and not bool(sparse.overflow)
         assert canon(*held(sparse)) == canon(*held(dense))
