@@ -370,3 +370,28 @@ def test_backward_must_be_a_known_mode():
     lights, material, points, normals = small_scene()
     with pytest.raises(ValueError, match="`backward` must be one of"):
         ds.shade(points, normals, lights, material, backward="fast")
+
+
+def test_autodiff_over_padded_blocks_matches_the_reference(monkeypatch):
+    # Reference: JAX's plain autodiff of the reference form (lighting._shade_reference). The
+    # default backward differentiates the forward pass over blocks of points; a block of 5 splits
+    # the 12 points into three blocks, the last one padded, with an explicit front_facing mask
+    # (blocked like the points). Reverse mode, forward mode and the value.
+    monkeypatch.setattr(kernel, "FBLOCK", 5)
+    rng = np.random.default_rng(7)
+    params = scene(rng)
+    kw = dict(model="blinn", local_viewer=True, two_sided=True,
+              front_facing=jnp.asarray(rng.uniform(size=N) > 0.3))
+    weights = jnp.asarray(rng.uniform(0.5, 1.5, (N, 3)))
+    tangent = jax.tree_util.tree_map(lambda x: jnp.full_like(x, 0.3), params)
+    argnums = tuple(range(len(params)))
+    f = weighted(ds.shade, weights, **kw)
+    (value, got), jvp_got = jax.jit(lambda p, t: (jax.value_and_grad(f, argnums)(*p),
+                                                  jax.jvp(f, p, t)[1]))(params, tangent)
+    r = weighted(_shade_reference, weights, **kw)
+    want_value, want = jax.value_and_grad(r, argnums)(*params)
+    assert_trees_close(got, want)
+    np.testing.assert_allclose(value, want_value, rtol=1e-12)
+    dot = sum(jnp.vdot(a, b) for a, b in zip(jax.tree_util.tree_leaves(want),
+                                              jax.tree_util.tree_leaves(tangent), strict=True))
+    np.testing.assert_allclose(jvp_got, dot, rtol=1e-10, atol=1e-10)

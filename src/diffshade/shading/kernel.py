@@ -6,9 +6,21 @@ how XLA's CPU backend vectorizes best, and evaluates every light and both faces 
 surface in one pass (a back face is the front face with the normal flipped, so the side is chosen
 per point before the lights are summed rather than after).
 
+Layout. `shade` takes interleaved (..., 3) points and normals and returns (..., 3) colours. XLA
+splits the equation into a dozen or more loops (at every exp, log, divide and square root) and
+each would re-read interleaved inputs with a stride of 3, which its CPU backend does not
+vectorize; so points and normals are deinterleaved into planes once (`_deinterleave`) and the three
+colour planes interleaved once at the end (`_interleave`), both behind a conditional, a fusion
+boundary XLA keeps.
+
 Derivatives. By default they are JAX's autodiff of the forward pass (forward and reverse mode, any
-order). With `shade(..., backward="closed_form")` (`Config.closed_form`) the kernel is a
-`jax.custom_jvp` function whose tangent is the transpose (`jax.linear_transpose`) of a hand-written
+order), taken over blocks of `FBLOCK` points on frames larger than a block (`_forward_blocked`, a
+`lax.map` with a rematerialized body behind a `jax.custom_jvp`): the intermediates of a block stay
+in cache instead of a few dozen whole-frame arrays going through memory. The value alone is still
+the whole-frame pass, which XLA splits over both cores.
+
+With `shade(..., backward="closed_form")` (`Config.closed_form`) the kernel is a `jax.custom_jvp`
+function whose tangent is the transpose (`jax.linear_transpose`) of a hand-written
 backward pass, `_backward`: from the cotangent of the colours it forms, per point and per light,
 the partial derivatives of the three factors of the equation (att * spot, max(n.l, 0), the
 specular factor) in closed form, chains them through the attenuation, the spot factor, the Phong or
@@ -572,10 +584,77 @@ _kernel.defjvp(_kernel_jvp, symbolic_zeros=True)
 # ----------------------------------------------------------------------------------------------
 
 
+# ----------------------------------------------------------------------------------------------
+# Autodiff over blocks of points
+#
+# JAX's autodiff of the whole-frame forward pass stores (reverse mode) or carries (forward mode)
+# a few dozen per-point intermediates through memory. The derivatives of the default backward are
+# therefore those of the same forward pass run over blocks of `FBLOCK` points (a `lax.map`, its
+# body rematerialized, so that a block's intermediates stay in cache); the value alone is the
+# whole-frame pass, which is faster there since XLA splits every loop over both cores.
+
+# Points per block of the autodiff derivatives (larger frames only).
+FBLOCK = 8192
+
+
+def _forward_blocked(cfg, args):
+    """_forward over blocks of FBLOCK points (the last padded with copies of the last point)."""
+    count = math.prod(cfg.out_shape)
+    full = cfg.out_shape + (3,)
+    if (count <= FBLOCK or args["points"].shape != full or args["normals"].shape != full
+            or not _closed_form_applies(cfg, args)):
+        return _forward(cfg, args)
+    size = FBLOCK
+    blocks = -(-count // size)
+    pad = blocks * size - count
+
+    def blocked(x, comps):
+        x = jnp.reshape(x, (count,) + comps)
+        if pad:
+            x = jnp.pad(x, ((0, pad),) + ((0, 0),) * len(comps), mode="edge")
+        return jnp.reshape(x, (blocks, size) + comps)
+
+    xs = {"points": blocked(args["points"], (3,)), "normals": blocked(args["normals"], (3,))}
+    if cfg.has_facing:
+        xs["facing"] = blocked(args["facing"], ())
+    bcfg = cfg._replace(out_shape=(size,))
+    body = jax.checkpoint(lambda x: _forward(bcfg, {**args, **x}), prevent_cse=False)
+    out = jnp.reshape(lax.map(body, xs), (blocks * size, 3))
+    return jnp.reshape(out[:count] if pad else out, full)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _autodiff_kernel(cfg, args):
+    return _forward(cfg, args)
+
+
+def _autodiff_kernel_jvp(cfg, primals, tangents):
+    """JAX's JVP of the blocked forward pass, with respect to the leaves that have a tangent."""
+    (args,), (targs,) = primals, tangents
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    t_leaves = treedef.flatten_up_to(targs)
+    active = [i for i, t in enumerate(t_leaves) if not _is_zero(t)]
+    if not active:
+        out = _forward(cfg, args)
+        return out, jnp.zeros_like(out)
+
+    def f(*xs):
+        full = list(leaves)
+        for i, x in zip(active, xs, strict=True):
+            full[i] = x
+        return _forward_blocked(cfg, jax.tree_util.tree_unflatten(treedef, full))
+
+    return jax.jvp(f, tuple(leaves[i] for i in active), tuple(t_leaves[i] for i in active))
+
+
+_autodiff_kernel.defjvp(_autodiff_kernel_jvp, symbolic_zeros=True)
+
+
 def shade_kernel(cfg: Config, args: dict):
     """Evaluate the lighting equation; `args` as prepared by diffshade.shading.lighting.shade.
 
     With `cfg.closed_form` the derivatives go through the closed-form backward pass (see the
-    module docstring); otherwise they are JAX's autodiff of the forward pass.
+    module docstring); otherwise they are JAX's autodiff of the forward pass, run over blocks of
+    FBLOCK points on larger frames.
     """
-    return _kernel(cfg, args) if cfg.closed_form else _forward(cfg, args)
+    return _kernel(cfg, args) if cfg.closed_form else _autodiff_kernel(cfg, args)
