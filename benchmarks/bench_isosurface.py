@@ -6,7 +6,8 @@
    machines are shared: compare the ratios, not the absolute times.
 2. The static-shape variant `marching_cubes_static` (sphere and noise, 128^3; --quick: 64^3),
    sparse (capacity=K) and dense (max_triangles=K): forward (surface area) and value_and_grad
-   with respect to the volume, interleaved with skimage's marching_cubes (wall and CPU time).
+   with respect to the volume, and the sparse forward with capacity="auto" (host count, then
+   the call), interleaved with skimage's marching_cubes (wall and CPU time).
 3. Accuracy on random single cells of the ambiguous cases (MC33 4, 6, 7, 10, 12, 13): for each
    method, the area error against the trilinear interpolant's isosurface in the cell (sampled
    finely: marching cubes on a 48^3 grid of the interpolant), and how often the topology (the
@@ -95,6 +96,9 @@ def static(n, reps, dense=True):
             vg = jax.jit(jax.value_and_grad(area))
             fns += [lambda f=fwd: jax.block_until_ready(f(vj)),
                     lambda f=vg: jax.block_until_ready(f(vj))]
+        # capacity="auto": counts on the host first (a second pass), then the jitted call
+        fns.append(lambda: jax.block_until_ready(
+            iso.marching_cubes_static(vj, 0.0, capacity="auto").surface_area()))
         wall, cpu = interleaved(fns, reps)
         for i, form in enumerate(forms):
             f, g = wall[1 + 2 * i], wall[2 + 2 * i]
@@ -102,6 +106,10 @@ def static(n, reps, dense=True):
             print(f"{name + f' {n}^3':<14}{form:<8}{f:>9.1f}{g:>9.1f}{wall[0]:>9.1f}"
                   f"{f / wall[0]:>8.2f}{g / f:>8.2f}{cf:>9.1f}{cg:>8.1f}{cpu[0]:>8.1f}"
                   f"{cf / cpu[0]:>11.2f}{cg / cf:>11.2f}")
+        f, cf = wall[-1], cpu[-1]
+        print(f"{name + f' {n}^3':<14}{'auto':<8}{f:>9.1f}{'-':>9}{wall[0]:>9.1f}"
+              f"{f / wall[0]:>8.2f}{'-':>8}{cf:>9.1f}{'-':>8}{cpu[0]:>8.1f}{cf / cpu[0]:>11.2f}"
+              f"{'-':>11}")
     print("(ms, medians, lewiner, float32; ratios from the same interleaved run)")
 
 

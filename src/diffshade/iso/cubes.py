@@ -1723,7 +1723,7 @@ def _sparse_geometry(vol, level, spacing, ck, ncell, tail, *, kc: int, ascent: b
         jnp.where(cell_ok, tfirst, K + jnp.arange(kc, dtype=jnp.int32))].set(
         jnp.arange(kc, dtype=jnp.int32), mode="drop", unique_indices=True)
     tri_cell = jnp.maximum(jax.lax.cummax(first), 0)
-    tri_j = slot - jax.lax.cummax(jnp.where(first >= 0, slot, -1))
+    tri_j = slot - tfirst[tri_cell]
 
     # index-space gradient at the 8 corners (as `_point_gradient`: central where both
     # neighbours are finite, else one-sided; the neighbour inside the cell always is)
