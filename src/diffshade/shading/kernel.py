@@ -35,10 +35,15 @@ partials recomputes most of the equation once per partial. The backward pass the
 blocks of `BLOCK` points (a `lax.scan`, its body rematerialized so that nothing per point is
 stored between the passes): the per-point quantities of a block are computed once behind a
 conditional (a fusion boundary XLA keeps) and every sum over the block is one matrix-vector product
-of the stacked partials. On a 512x512 G-buffer (benchmarks/bench_shading.py, 2-core machine,
-load average 3.5) value_and_grad took 4.4x the forward (37 ms) against 7.6x (63 ms) for autodiff
-of the kernel, while jvp took 4.5x against 4.2x and compiled in 4.7 s against 2.6 s (value_and_grad
-4.6 s against 4.1 s). Forward mode, which fitting uses, gains nothing, hence opt-in.
+of the stacked partials.
+
+Figures, a 512x512 G-buffer, float32, a spot and a point light (benchmarks/bench_shading.py, one
+run on a shared 2-core machine at load average 5.7, so every figure is inflated alike): forward
+13.1 ms, 15.3x faster than NumPy on (H, W, 3) arrays. value_and_grad 5.1x the forward by autodiff
+over blocks (67 ms; 8.2x, 126 ms, by autodiff of the whole frame in a run at load 7.2) against
+4.3x (56 ms) by the closed form; jvp 3.2x (42 ms) against 4.6x (60 ms); compile time of
+value_and_grad 5.9 s against 9.3 s, of jvp 3.0 s against 7.9 s. Forward mode, which fitting
+uses, is slower with the closed form, hence opt-in.
 
 Covered by the closed form: point, spot and directional lights (up to `UNROLL_LIMIT` of a type),
 Phong and Blinn, local and infinite viewer, one- and two-sided lighting, derivatives with respect

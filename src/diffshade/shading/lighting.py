@@ -307,10 +307,11 @@ def shade(
             the rasterizer's winding); by default a point is back-facing where n.v < 0.
         back_material: material for back faces when `two_sided` (default: `material`).
         backward: how derivatives are computed. "autodiff" (default): JAX's autodiff of the
-            kernel. "closed_form": the kernel's closed-form backward pass over blocks of points
-            (reverse mode; forward mode evaluates its transpose), equal to autodiff to rounding:
-            value_and_grad about 1.7x faster on the CPU, jvp no faster and slower to compile
-            (see diffshade.shading.kernel). Values are the same either way.
+            kernel's forward pass (over blocks of points on large frames). "closed_form": the
+            kernel's closed-form backward pass over blocks of points (reverse mode; forward mode
+            evaluates its transpose), equal to autodiff to rounding: on a 512x512 frame on the
+            CPU, value_and_grad about 1.2x faster, jvp about 1.4x slower and both slower to
+            compile (see diffshade.shading.kernel). Values are the same either way.
 
     Returns:
         Unclamped linear RGB, shape broadcast(points, normals)[:-1] + (3,). The opacity is
