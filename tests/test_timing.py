@@ -6,7 +6,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffshade.timing import first_and_median_ms, interleaved_ms, median_ms
+from diffshade.timing import (
+    first_and_median_ms,
+    interleaved_ms,
+    interleaved_wall_cpu_ms,
+    median_ms,
+)
 
 
 def test_median_ms_measures_the_call_and_accepts_any_result():
@@ -22,6 +27,21 @@ def test_interleaved_ms_times_every_function():
     assert out["slow"] >= 20.0 > out["fast"]
 
 
+def test_interleaved_wall_cpu_ms_separates_waiting_from_work():
+    # sleeping takes wall time but (almost) no CPU time; a busy loop takes both
+    def busy():
+        t = time.process_time()
+        while time.process_time() - t < 0.02:
+            pass
+
+    out = interleaved_wall_cpu_ms({"sleep": lambda: time.sleep(0.02), "busy": busy}, reps=3)
+    (sleep_wall, sleep_cpu), (busy_wall, busy_cpu) = out["sleep"], out["busy"]
+    assert sleep_wall >= 20.0 and sleep_cpu < 10.0
+    assert busy_cpu >= 20.0 and busy_wall >= busy_cpu * 0.9
+
+
 def test_bad_reps_named():
     with pytest.raises(ValueError, match="reps"):
         median_ms(lambda: None, reps=0)
+    with pytest.raises(ValueError, match="reps"):
+        interleaved_wall_cpu_ms({"f": lambda: None}, reps=0)

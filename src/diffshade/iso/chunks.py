@@ -315,8 +315,9 @@ def marching_squares_chunked(field, level, *, chunk, capacity="auto", interpolat
                 cap = _sq._auto_capacity(n)
                 cell, code, total = _band_topology_jit(band, levels[i], mb, capacity=cap,
                                                        saddle=saddle)
-            cells[i].append(np.asarray(cell[:n]).astype(np.int64) + r0 * Wc)
-            codes[i].append(np.asarray(code[:n]))
+            # slice on the host: a device slice would compile once per distinct n
+            cells[i].append(np.asarray(cell)[:n].astype(np.int64) + r0 * Wc)
+            codes[i].append(np.asarray(code)[:n])
         del band, mb
     cells = [np.concatenate(c) for c in cells]
     codes = [np.concatenate(c) for c in codes]
