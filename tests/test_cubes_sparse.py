@@ -163,6 +163,13 @@ def test_auto_capacity_and_empty_surface():
     auto = marching_cubes_static(vol, 0.1, capacity="auto")
     # a quarter octave above the count: 1131 -> 1280
     assert not bool(auto.overflow) and int(dense.count) <= auto.capacity < 1.25 * int(dense.count)
+    # the count behind "auto" bounds the total also where many cells have an interior test
+    # (white noise); reference: the dense form's count
+    rough = np.full(SHAPE, -1.0)
+    rough[2:9, 2:9, 2:9] = np.random.default_rng(9).standard_normal((7, 7, 7))
+    n = int(marching_cubes_static(rough, 0.0, max_triangles=CAP).count)
+    bound = iso._sparse_count(jnp.asarray(rough), jnp.asarray(0.0), None, method="lewiner")
+    assert int(bound) >= n > 300
     assert canon(*held(auto)) == canon(*held(dense))
     # a surface in one corner block only, and none at all
     small = np.full(SHAPE, -1.0)

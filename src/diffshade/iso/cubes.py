@@ -1209,8 +1209,10 @@ def marching_cubes_static(
       ``overflow``. Beyond the keys, the work grows with the blocks the surface passes
       through, not with the volume. A call outside
       `jax.jit` that overflows warns (`CapacityWarning`), and ``to_numpy()`` of an overflowed
-      result raises. ``capacity="auto"`` counts the triangles first (a second pass; not on
-      traced values) and rounds up to a quarter octave (few compilations).
+      result raises. ``capacity="auto"`` counts the triangles first (a second, cheaper pass
+      over the cells' keys; not on traced values; a cell with an interior test counts with
+      the larger of its two triangulations, so the count is an upper bound) and rounds up to
+      a quarter octave (few compilations).
 
     Differentiability: vertex positions ``p_a + t e`` with ``t = (level - f_a) / (f_b - f_a)``
     are differentiable with respect to ``volume``, ``level`` and ``spacing`` (the triangulation,
@@ -1564,16 +1566,14 @@ def _chunk_ntri(win, k, lv, info, tie_joins: bool, B: int):
     return _row_and_ntri(g, k, info, tie_joins)[1]
 
 
-def _sparse_cells(vs, lv, mask, *, cap: int, tie_joins: bool, info, B: int, C: int,
-                  count_only: bool = False):
+def _sparse_cells(vs, lv, mask, *, cap: int, tie_joins: bool, info, B: int, C: int):
     """The first ``cap`` crossed cells (integers, no gradient): screening of the blocks by
     their extrema, then a loop that classifies C blocks at a time and appends their crossed
     cells.
 
     Returns (ck (cap, 2) int32 [flat cell index, key] per cell slot, in the order documented
     in `SparseTriangles`; ncell: crossed cells, also those past the capacity; tail: the
-    triangles of the cells past the capacity, counted only in a chunk that has such cells);
-    with ``count_only`` (cell count, triangle count).
+    triangles of the cells past the capacity, counted only in a chunk that has such cells).
     """
     shape = vs.shape
     mn, mx = _static_block_extrema(vs, B)
@@ -1591,17 +1591,6 @@ def _sparse_cells(vs, lv, mask, *, cap: int, tie_joins: bool, info, B: int, C: i
     def classify(k):
         tid = jax.lax.dynamic_slice(ids, (k * C,), (C,))
         return _chunk_keys(vflat, mflat, shape, nbs, tid, lv, tie_joins, B)
-
-    if count_only:
-        def body_count(state):
-            k, ncell, total = state
-            _, key, win, k4 = classify(k)
-            nt = _chunk_ntri(win, k4, lv, info, tie_joins, B)
-            return (k + 1, ncell + jnp.sum(key > 0, dtype=jnp.int32),
-                    total + jnp.sum(nt, dtype=jnp.int32))
-
-        return jax.lax.while_loop(lambda s: s[0] < n_steps, body_count,
-                                  (jnp.int32(0), jnp.int32(0), jnp.int32(0)))[1:]
 
     K = cap
     # every cell's key at once: cheaper than gathering the blocks' sample windows (the
@@ -1828,12 +1817,15 @@ def _sparse_impl(vol, level, spacing, mask, *, cap: int, ascent: bool, method: s
     return jax.lax.switch(i, branches, vol, level, spacing, ck, ncell, tail)
 
 
-@functools.partial(jax.jit, static_argnames=("method", "B", "C"))
-def _sparse_count(vol, level, mask, *, method: str, B: int = _SB, C: int = _SC):
-    """(crossed cells, triangles) of the surface (the sparse path's screening and
-    classification)."""
-    return _sparse_cells(vol, level, mask, cap=0, tie_joins=method == "lewiner",
-                         info=_static_table(method)[2], B=B, C=C, count_only=True)
+@functools.partial(jax.jit, static_argnames=("method",))
+def _sparse_count(vol, level, mask, *, method: str):
+    """An upper bound of the number of triangles, exact but for the cells with an interior
+    test (lewiner), counted with the larger of their two triangulations: the cells' keys over
+    the whole volume and one table lookup each (no interior tests, no listing)."""
+    info = _static_table(method)[2]
+    inf = info[_cell_keys(vol, level, mask, method == "lewiner").astype(jnp.int32)]
+    nt = jnp.maximum(inf & 15, (inf >> 4) & 15) if method == "lewiner" else inf & 15
+    return jnp.sum(nt, dtype=jnp.int32)
 
 
 def _positive_int(x) -> bool:
@@ -1853,7 +1845,7 @@ def _marching_cubes_sparse(vol, level, spacing, mask, capacity, ascent: bool, me
             raise ValueError(
                 "capacity='auto' counts the triangles on the host and cannot run on traced "
                 "values (inside jax.jit, grad or vmap); pass an int capacity there")
-        capacity = _auto_capacity(int(_sparse_count(vol, level, mask, method=method)[1]))
+        capacity = _auto_capacity(int(_sparse_count(vol, level, mask, method=method)))
     out = _sparse_impl(vol, level, spacing, mask, cap=int(capacity), ascent=ascent,
                        method=method)
     if not _is_traced(out.overflow) and bool(out.overflow):
