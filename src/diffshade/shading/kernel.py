@@ -38,12 +38,13 @@ conditional (a fusion boundary XLA keeps) and every sum over the block is one ma
 of the stacked partials.
 
 Figures, a 512x512 G-buffer, float32, a spot and a point light (benchmarks/bench_shading.py, one
-run on a shared 2-core machine at load average 5.7, so every figure is inflated alike): forward
-13.1 ms, 15.3x faster than NumPy on (H, W, 3) arrays. value_and_grad 5.1x the forward by autodiff
-over blocks (67 ms; 8.2x, 126 ms, by autodiff of the whole frame in a run at load 7.2) against
-4.3x (56 ms) by the closed form; jvp 3.2x (42 ms) against 4.6x (60 ms); compile time of
-value_and_grad 5.9 s against 9.3 s, of jvp 3.0 s against 7.9 s. Forward mode, which fitting
-uses, is slower with the closed form, hence opt-in.
+run on a shared 2-core machine at load average 2.7): forward 8.3 ms, 9.7x faster than NumPy on
+(H, W, 3) arrays (80 ms in that run); value_and_grad 4.1x the forward by autodiff over blocks
+against 4.2x by the closed form; jvp 2.6x against 4.1x; compile time of value_and_grad 3.2 s
+against 4.0 s, of jvp 1.6 s against 5.1 s. Forward mode, which fitting uses, is slower with the
+closed form, hence opt-in. Against the whole-frame kernel before the layout passes and the blocked
+derivatives (same process, interleaved, load 2.6): forward 7.75 -> 7.05 ms, value_and_grad
+55.2 -> 37.0 ms, jvp 27.3 -> 19.0 ms.
 
 Covered by the closed form: point, spot and directional lights (up to `UNROLL_LIMIT` of a type),
 Phong and Blinn, local and infinite viewer, one- and two-sided lighting, derivatives with respect

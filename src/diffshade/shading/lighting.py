@@ -310,8 +310,8 @@ def shade(
             kernel's forward pass (over blocks of points on large frames). "closed_form": the
             kernel's closed-form backward pass over blocks of points (reverse mode; forward mode
             evaluates its transpose), equal to autodiff to rounding: on a 512x512 frame on the
-            CPU, value_and_grad about 1.2x faster, jvp about 1.4x slower and both slower to
-            compile (see diffshade.shading.kernel). Values are the same either way.
+            CPU, value_and_grad about as fast, jvp 1.4-1.6x slower and both slower to compile
+            (see diffshade.shading.kernel). Values are the same either way.
 
     Returns:
         Unclamped linear RGB, shape broadcast(points, normals)[:-1] + (3,). The opacity is
