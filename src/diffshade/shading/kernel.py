@@ -131,6 +131,20 @@ def spot_constants(cutoff, softness):
 # Forward pass
 
 
+# Branches of the fusion-boundary conditionals, defined once: JAX caches a conditional's traced
+# branches by function identity, so fresh lambdas would recompile every eager call.
+def _planes(a):
+    return tuple(a[..., i] for i in range(3))
+
+
+def _stack_last(c):
+    return jnp.stack(c, axis=-1)
+
+
+def _stack_first(a):
+    return jnp.stack(a)
+
+
 def _deinterleave(x):
     """The x, y, z planes of x (shape (..., 3)), computed once behind a fusion boundary.
 
@@ -139,10 +153,9 @@ def _deinterleave(x):
     vector loads. The conditional's two branches are the same transpose (`pred` only keeps XLA
     from folding it). Small arrays (a single broadcast normal) are split in place.
     """
-    planes = lambda a: tuple(a[..., i] for i in range(3))
     if x.ndim < 2 or x.size == 0:
-        return planes(x)
-    return lax.cond(jnp.isfinite(x.reshape(-1)[0]), planes, planes, x)
+        return _planes(x)
+    return lax.cond(jnp.isfinite(x.reshape(-1)[0]), _planes, _planes, x)
 
 
 def _geometry(cfg, args, p, n_raw):
@@ -257,10 +270,9 @@ def _interleave(channels):
     channels are computed by one loop first, then interleaved. Both branches are the same stack,
     so the data-dependent predicate only keeps XLA from folding it.
     """
-    stack = lambda c: jnp.stack(c, axis=-1)
     if channels[0].size == 0:
-        return stack(channels)
-    return lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), stack, stack, channels)
+        return _stack_last(channels)
+    return lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), _stack_last, _stack_last, channels)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -279,8 +291,7 @@ BLOCK = 4096
 
 def _stack_boundary(arrays, pred):
     """jnp.stack(arrays) computed behind a fusion boundary (`pred` only keeps XLA from folding)."""
-    stack = lambda a: jnp.stack(a)
-    return lax.cond(pred, stack, stack, list(arrays))
+    return lax.cond(pred, _stack_first, _stack_first, list(arrays))
 
 
 def _materialize(x, pred, n):

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._validate import as_float_array, check_choice, check_finite, rgb
-from .kernel import UNROLL_LIMIT, Config, shade_kernel
+from .kernel import UNROLL_LIMIT, Config, _stack_last, shade_kernel
 from .kernel import spot_constants as _spot_constants
 from .lights import DirectionalLight, Light, PointLight, SpotLight
 from .materials import Material
@@ -441,10 +441,10 @@ def _interleave(channels):
     channels are computed by one loop first, then interleaved (1.5-3x faster here). Both
     branches are the same stack, so the data-dependent predicate only keeps XLA from folding it.
     """
-    stack = lambda c: jnp.stack(c, axis=-1)
     if channels[0].size == 0:
-        return stack(channels)
-    return jax.lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), stack, stack, channels)
+        return _stack_last(channels)
+    return jax.lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), _stack_last, _stack_last,
+                        channels)
 
 
 def _shade_reference(points, normals, lights, material, *, model="blinn", global_ambient=0.2,
