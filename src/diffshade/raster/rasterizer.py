@@ -245,12 +245,22 @@ def _count(vertices, faces, mvp, offset, *, width, height, cull_backfaces, rows,
     return jnp.stack([jnp.sum(jnp.where(keep, _tile_counts(box, c)[0], 0)) for c in chunks])
 
 
+def _identity(tree):
+    return tree
+
+
+def _zeros_like(tree):
+    return jax.tree.map(jnp.zeros_like, tree)
+
+
 def _materialize(tree, always_true):
     """`tree` unchanged, computed once into buffers. XLA keeps a conditional on a run-time value
     as a fusion boundary (an optimization barrier does not stop it from fusing producers into
-    each consumer); `always_true` must hold at run time, the other branch is never taken."""
-    return jax.lax.cond(always_true, lambda t: t,
-                        lambda t: jax.tree.map(jnp.zeros_like, t), tree)
+    each consumer): small tables (colours per face or vertex, interpolated attributes) would
+    otherwise be fused into every consumer and the lighting recomputed per pixel and channel.
+    `always_true` must hold at run time, the other branch is never taken. The branches are
+    module-level functions, so that eager calls reuse the compiled conditional."""
+    return jax.lax.cond(always_true, _identity, _zeros_like, tree)
 
 
 def _take_rows(table, idx):

@@ -74,7 +74,7 @@ from ..geometry.transforms import _inverse_transpose_3x3
 from ..shading.lighting import MODELS, _as_light_list, safe_pow, shade, spot_factor
 from ..shading.lights import DirectionalLight, Light, SpotLight
 from ..shading.materials import Material
-from .rasterizer import Fragments, rasterize
+from .rasterizer import Fragments, _materialize, rasterize
 
 __all__ = ["render", "shade_fragments", "lights_to_eye", "RenderOptions", "SHADINGS"]
 
@@ -125,14 +125,6 @@ def _host_or_traced(x, name):
 
 def _take(table, idx):
     return jnp.take(table, idx, axis=0, mode="clip")
-
-
-def _materialize(tree, always_true):
-    """`tree` unchanged, but computed once into buffers: XLA otherwise fuses small tables (colours
-    per face or vertex, interpolated attributes) into every consumer and recomputes the lighting
-    per pixel and per channel. A conditional on a run-time value is a fusion boundary it keeps."""
-    return jax.lax.cond(always_true, lambda t: t,
-                        lambda t: jax.tree.map(jnp.zeros_like, t), tree)
 
 
 # ----------------------------------------------------------------------------------------------
