@@ -1686,8 +1686,6 @@ def _sparse_geometry(vol, level, spacing, ck, ncell, tail, *, kc: int, ascent: b
             out_d = jnp.asarray(rows)[:, None] & (i == edge)[None, :]
             inside = ~out_d if inside is None else inside & ~out_d
     raw = vol.reshape(-1)[jnp.where(inside, off[:, None] + base[None, :], base[None, :])]
-    # materialized once (else XLA fuses the gather into each of its many consumers)
-    raw = jax.lax.optimization_barrier(raw)
     fin = inside & jnp.isfinite(raw)  # (32, kc)
     wz = jnp.where(fin, raw, jnp.zeros((), dt))  # double where: NaN never reaches arithmetic
 
