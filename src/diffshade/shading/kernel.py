@@ -614,13 +614,20 @@ _kernel.defjvp(_kernel_jvp, symbolic_zeros=True)
 FBLOCK = 8192
 
 
+def _blocks_apply(cfg, args):
+    """Whether the derivatives run over blocks: a frame larger than a block, full per-point
+    inputs, and a material that is not per point."""
+    full = cfg.out_shape + (3,)
+    return (math.prod(cfg.out_shape) > FBLOCK and args["points"].shape == full
+            and args["normals"].shape == full and _closed_form_applies(cfg, args))
+
+
 def _forward_blocked(cfg, args):
     """_forward over blocks of FBLOCK points (the last padded with copies of the last point)."""
+    if not _blocks_apply(cfg, args):
+        return _forward(cfg, args)
     count = math.prod(cfg.out_shape)
     full = cfg.out_shape + (3,)
-    if (count <= FBLOCK or args["points"].shape != full or args["normals"].shape != full
-            or not _closed_form_applies(cfg, args)):
-        return _forward(cfg, args)
     size = FBLOCK
     blocks = -(-count // size)
     pad = blocks * size - count
@@ -674,4 +681,7 @@ def shade_kernel(cfg: Config, args: dict):
     module docstring); otherwise they are JAX's autodiff of the forward pass, run over blocks of
     FBLOCK points on larger frames.
     """
-    return _kernel(cfg, args) if cfg.closed_form else _autodiff_kernel(cfg, args)
+    if cfg.closed_form:
+        return _kernel(cfg, args)
+    # small frames: plain autodiff of the forward pass, without the custom_jvp (less to compile)
+    return _autodiff_kernel(cfg, args) if _blocks_apply(cfg, args) else _forward(cfg, args)
