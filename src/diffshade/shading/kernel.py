@@ -683,5 +683,10 @@ def shade_kernel(cfg: Config, args: dict):
     """
     if cfg.closed_form:
         return _kernel(cfg, args)
-    # small frames: plain autodiff of the forward pass, without the custom_jvp (less to compile)
-    return _autodiff_kernel(cfg, args) if _blocks_apply(cfg, args) else _forward(cfg, args)
+    # The blocked derivatives need the custom_jvp only when something may be differentiated (a
+    # traced argument) on a frame larger than a block; an eager call on concrete arrays, or a
+    # small frame, is the forward pass itself (an eager custom_jvp call costs ~1 s per new shape).
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
+    if traced and _blocks_apply(cfg, args):
+        return _autodiff_kernel(cfg, args)
+    return _forward(cfg, args)
