@@ -20,7 +20,6 @@ silhouettes' motion.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -57,7 +56,7 @@ class SceneRender(eqx.Module):
         frags = scene_module.rasterize_scene(scene, capacity=self.capacity, chunk=self.chunk,
                                              on_overflow="flag")
         img = scene_module.render_scene(scene, fragments=frags)[..., : self.channels]
-        if isinstance(frags.n_chunks, jax.core.Tracer):
+        if not is_concrete(frags.n_chunks):
             # concrete calls count their own slots and never overflow
             img = jnp.where(frags.n_chunks > self.capacity, jnp.nan, img)
         return img
@@ -72,11 +71,7 @@ def capacity_note(render: SceneRender, scene: Scene, near: float = 0.95) -> str 
     if render.capacity is None or isinstance(scene.geometry, GBuffer) or not _is_concrete_scene(
             scene):
         return None
-    cam = scene.camera
-    chunk = render.chunk or 8
-    need = count_chunks(scene.geometry, model_view=cam.model_view, projection=cam.projection,
-                        width=cam.width, height=cam.height,
-                        cull_backfaces=scene.options.cull_backfaces)[chunk]
+    need = _slot_counts(scene)[render.chunk or 8]
     if need < near * render.capacity:
         return None
     return (f"the fitted scene needs {need} of the {render.capacity} chunk slots of `capacity`: "
@@ -92,6 +87,14 @@ class UserRender(eqx.Module):
     def __call__(self, params, extra):
         del extra
         return self.fn(params)
+
+
+def _slot_counts(scene: Scene) -> dict[int, int]:
+    """`count_chunks` of a concrete mesh scene with its camera: {tile side: slots}."""
+    cam = scene.camera
+    return count_chunks(scene.geometry, model_view=cam.model_view, projection=cam.projection,
+                        width=cam.width, height=cam.height,
+                        cull_backfaces=scene.options.cull_backfaces)
 
 
 def _is_concrete_scene(scene: Scene) -> bool:
@@ -116,10 +119,7 @@ def slot_capacity(scene: Scene, capacity: int | None = None,
     geometry or camera moves: the tile side the rasterizer would pick for it and `headroom`
     times its slot count, rounded up to the rasterizer's buckets; or the given `capacity`,
     which must hold the start's slots."""
-    cam = scene.camera
-    counts = count_chunks(scene.geometry, model_view=cam.model_view, projection=cam.projection,
-                          width=cam.width, height=cam.height,
-                          cull_backfaces=scene.options.cull_backfaces)
+    counts = _slot_counts(scene)
     chunk = _best_chunk(counts)
     need = counts[chunk]
     if capacity is None:
@@ -163,7 +163,7 @@ def scene_render_fn(scene: Scene, target, free, capacity: int | None = None):
         elif capacity is None:
             raise ValueError("`capacity` (chunk slots of the rasterization inside the solve) "
                              "must be given when the scene's geometry or camera is traced and "
-                             "free; size it with diffshade.raster.rasterizer.count_chunks on a "
+                             "free; size it with diffshade.count_chunks on a "
                              "concrete scene, with headroom for the moves")
         else:
             chunk = None

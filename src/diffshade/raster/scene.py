@@ -155,7 +155,7 @@ def rasterize_scene(scene: Scene, *, capacity: int | None = None, chunk: int | N
     `capacity` (chunk slots), `chunk` (tile side) and `on_overflow` are passed to `rasterize`:
     they matter when the geometry or the camera is traced (e.g. inside a fit that moves them),
     where the slots cannot be counted first; size `capacity` with
-    `diffshade.raster.rasterizer.count_chunks` on a concrete scene.
+    `diffshade.count_chunks` on a concrete scene.
     """
     if not isinstance(scene, Scene):
         raise TypeError(f"`scene` must be a diffshade Scene, got {type(scene).__name__}")

@@ -623,9 +623,8 @@ def _blocks_apply(cfg, args):
 
 
 def _forward_blocked(cfg, args):
-    """_forward over blocks of FBLOCK points (the last padded with copies of the last point)."""
-    if not _blocks_apply(cfg, args):
-        return _forward(cfg, args)
+    """_forward over blocks of FBLOCK points (the last padded with copies of the last point);
+    only called where `_blocks_apply` (shade_kernel checks it)."""
     count = math.prod(cfg.out_shape)
     full = cfg.out_shape + (3,)
     size = FBLOCK
