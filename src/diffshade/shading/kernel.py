@@ -70,6 +70,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax.custom_derivatives import SymbolicZero
 
+from .._validate import is_concrete
+
 __all__ = ["shade_kernel", "spot_constants", "UNROLL_LIMIT"]
 
 # Lights of one type up to this count are unrolled into the kernel; shade() sends more through
@@ -685,7 +687,7 @@ def shade_kernel(cfg: Config, args: dict):
     # The blocked derivatives need the custom_jvp only when something may be differentiated (a
     # traced argument) on a frame larger than a block; an eager call on concrete arrays, or a
     # small frame, is the forward pass itself (an eager custom_jvp call costs ~1 s per new shape).
-    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
+    traced = not all(is_concrete(x) for x in jax.tree_util.tree_leaves(args))
     if traced and _blocks_apply(cfg, args):
         return _autodiff_kernel(cfg, args)
     return _forward(cfg, args)
