@@ -16,12 +16,14 @@ from . import geometry as geometry
 from .fitting import BatchFitResult as BatchFitResult
 from .fitting import BoundedLevenbergMarquardt as BoundedLevenbergMarquardt
 from .fitting import FitResult as FitResult
+from .fitting import Target as Target
 from .fitting import TexelMaps as TexelMaps
 from .fitting import check_params as check_params
 from .fitting import fit as fit
 from .fitting import fit_batch as fit_batch
 from .fitting import fit_texels as fit_texels
 from .fitting import free_leaf_domains as free_leaf_domains
+from .fitting import load_target as load_target
 from .fitting import solve as solve
 from .fitting import woodham as woodham
 from .geometry import Mesh as Mesh

@@ -167,12 +167,21 @@ def to_uint8(image: ArrayLike) -> np.ndarray:
 
 def save_png(path: str | os.PathLike, image: ArrayLike) -> str:
     """Write `image` (float in [0, 1], or uint8) as a PNG at `path`, atomically (temporary file in
-    the same folder, then os.replace). Creates the folder. Returns the path as a string."""
+    the same folder, then os.replace). Creates the folder. Returns the path as a string.
+
+    The values are linear (no gamma is applied), and the file says so: a gAMA chunk of 1.0,
+    which `diffshade.load_target` reads (and viewers that honour gAMA display correctly)."""
+    import struct
+
     import imageio.v3 as iio
+    from PIL import PngImagePlugin
 
     a = np.asarray(image)
     data = a if a.dtype == np.uint8 else to_uint8(a)
-    return _atomic(path, lambda tmp: iio.imwrite(tmp, data, extension=".png"), ".png")
+    info = PngImagePlugin.PngInfo()
+    info.add(b"gAMA", struct.pack(">I", 100000))       # gamma 1.0 in units of 1e-5
+    return _atomic(path, lambda tmp: iio.imwrite(tmp, data, extension=".png", pnginfo=info),
+                   ".png")
 
 
 def load_png(path: str | os.PathLike) -> np.ndarray:

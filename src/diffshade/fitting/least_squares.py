@@ -55,7 +55,9 @@ from .domains import (
     to_constrained,
     to_unconstrained,
 )
+from .goodness import Goodness, goodness_of_fit
 from .scene_problem import SceneRender, UserRender, capacity_note, scene_render_fn
+from .targets import Target, as_target
 
 __all__ = ["FitResult", "StartResults", "fit", "solve", "free_leaf_domains"]
 
@@ -125,6 +127,11 @@ class FitResult(eqx.Module):
     active_bounds: tuple = ()
     starts: StartResults | None = None
     cg_steps: int = 0
+    noise: Any = None
+    reduced_chi2: float | None = None
+    explained: bool | None = None
+    goodness: Goodness | None = None
+    stderr_inflated: bool = False
 
 
 # ----------------------------------------------------------------------------------------------
@@ -170,14 +177,22 @@ class _Problem(eqx.Module):
         return jax.tree_util.tree_unflatten(self.treedef, leaves)
 
     def render(self, y, args):
-        _, fixed, _, extra = args
-        return self.render_fn(self.params(y, fixed), extra)
+        return self.render_fn(self.params(y, args[1]), args[3])
+
+    def raw_residuals(self, y, args):
+        """render - target in the target's units; a censored sample counts only where the
+        model is on the wrong side of it (0 elsewhere)."""
+        target, censor = args[0], args[4]
+        r = self.render(y, args) - target
+        if censor is not None:
+            r = jnp.where(((censor > 0) & (r > 0)) | ((censor < 0) & (r < 0)), 0.0, r)
+        return r
 
     def residuals(self, y, args):
-        target, _, scale, _ = args
+        scale = args[2]
         # in the variables' dtype (a float32 fit stays float32 whatever the renderer promotes to)
         dtype = jax.tree_util.tree_leaves(y)[0].dtype
-        r = ((self.render(y, args) - target) * scale).astype(dtype)
+        r = (self.raw_residuals(y, args) * scale).astype(dtype)
         if self.loss == "huber":
             # sqrt(2 huber(r)) with the sign of r: r itself for |r| <= delta, smooth beyond.
             d = self.huber_delta
@@ -205,6 +220,7 @@ class _Setup(eqx.Module):
     lo: tuple = eqx.field(static=True)
     hi: tuple = eqx.field(static=True)
     params0: Any = None
+    noise: Any = None
 
 
 @eqx.filter_jit
@@ -223,39 +239,59 @@ def _rendered_shape(render_fn, params0, extra):
         return jax.eval_shape(lambda p: render_fn(p, extra), params0)
 
 
-def _prepare_target(target, mask, weights, rendered_shape):
-    target = as_float_array(target, "target")
-    # numpy, not jnp: inside a caller's jit a jnp reduction of even a concrete target is traced.
-    if not isinstance(target, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(target))):
-        raise ValueError("`target` must be finite, got NaN or inf (mask such pixels with `mask`)")
-    if tuple(rendered_shape) != tuple(target.shape):
+def _prepare_target(target, mask, weights, noise, rendered_shape):
+    """(image, scale, censor, noise) of a fit: scale = sqrt(weights) * mask / noise per sample
+    (0 where masked out), censor the target's int8 censoring (or None)."""
+    tgt = as_target(target, mask=mask, noise=noise)
+    image = as_float_array(tgt.image, "target")
+    if tuple(rendered_shape) != tuple(image.shape):
         raise ValueError(
-            f"`target` has shape {tuple(target.shape)} but the render of params0 has shape "
+            f"`target` has shape {tuple(image.shape)} but the render of params0 has shape "
             f"{tuple(rendered_shape)}"
         )
-    scale = jnp.ones_like(target)
+    scale = jnp.ones_like(image)
     if weights is not None:
         weights = as_float_array(weights, "weights")
         try:
-            scale = scale * jnp.sqrt(jnp.broadcast_to(weights, target.shape))
+            scale = scale * jnp.sqrt(jnp.broadcast_to(weights, image.shape))
         except ValueError as err:
             raise ValueError(f"`weights` {weights.shape} must broadcast to the target "
-                             f"{target.shape}") from err
-    if mask is not None:
-        mask = jnp.asarray(mask)
+                             f"{image.shape}") from err
+    m = None
+    if tgt.mask is not None:
+        mask = jnp.asarray(tgt.mask)
         try:
-            m = jnp.broadcast_to(mask if mask.ndim == target.ndim else mask[..., None],
-                                 target.shape)
+            m = jnp.broadcast_to(mask.reshape(mask.shape + (1,) * (image.ndim - mask.ndim)),
+                                 image.shape)
         except ValueError as err:
             raise ValueError(f"`mask` {mask.shape} must broadcast to the target "
-                             f"{target.shape}") from err
+                             f"{image.shape}") from err
+    # numpy, not jnp: inside a caller's jit a jnp reduction of even a concrete target is traced.
+    if not isinstance(image, jax.core.Tracer):
+        finite = np.isfinite(np.asarray(image))
+        usable = finite if m is None or isinstance(m, jax.core.Tracer) else finite | ~np.asarray(m)
+        if not np.all(usable):
+            raise ValueError("`target` must be finite where it is used, got NaN or inf (mask "
+                             "such pixels with `mask`)")
+    if m is not None:
         scale = scale * m.astype(scale.dtype)
-        target = jnp.where(m, target, 0.0)
-    return target, scale
+        image = jnp.where(m, image, 0.0)
+    sigma = None
+    if tgt.noise is not None:
+        sigma = jnp.asarray(tgt.noise, image.dtype)
+        try:
+            scale = scale / jnp.broadcast_to(sigma, image.shape)
+        except ValueError as err:
+            raise ValueError(f"`noise` {sigma.shape} must broadcast to the target "
+                             f"{image.shape}") from err
+    censor = None
+    if tgt.censored is not None:
+        censor = jnp.broadcast_to(jnp.asarray(tgt.censored, jnp.int8), image.shape)
+    return image, scale, censor, sigma
 
 
 def _setup(render_fn, extra, params0, target, free, mask, weights, loss, huber_delta,
-           bounded_colours, bounds, solver, checked):
+           bounded_colours, bounds, solver, checked, noise=None):
     check_choice(loss, "loss", ("l2", "huber"))
     if not callable(render_fn):
         raise TypeError(f"`render_fn` must be callable, got {type(render_fn).__name__}")
@@ -314,8 +350,8 @@ def _setup(render_fn, extra, params0, target, free, mask, weights, loss, huber_d
                 (None, None) if mb is None else (_thaw(mb[0]), _thaw(mb[1])))))
     fixed = [x for x, f in zip(leaves, is_free, strict=True) if not f]
     rendered = _rendered_shape(render_fn, params0, extra)
-    target, scale = _prepare_target(target, mask, weights, rendered.shape)
-    args = (target, fixed, scale, extra)
+    target, scale, censor, sigma = _prepare_target(target, mask, weights, noise, rendered.shape)
+    args = (target, fixed, scale, extra, censor)
     options = {}
     if bounded:
         free_lo = [jnp.asarray(np.where(kinds[i] == "unit", -np.inf, lo[i]), y.dtype)
@@ -329,7 +365,12 @@ def _setup(render_fn, extra, params0, target, free, mask, weights, loss, huber_d
     free_idx = [i for i, f in enumerate(is_free) if f]
     return _Setup(problem, y0, args, options, bounded, names,
                   tuple(_freeze(lo[i]) for i in free_idx), tuple(_freeze(hi[i]) for i in free_idx),
-                  params0)
+                  params0, sigma)
+
+
+def _check_max_steps(max_steps):
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int | np.integer) or max_steps < 1:
+        raise ValueError(f"`max_steps` must be an integer >= 1, got {max_steps!r}")
 
 
 def _default_solver(solver, rtol, atol, jacobian, linear_solver):
@@ -362,7 +403,8 @@ def _split_call(first, second, third, free, capacity=None):
             raise TypeError("fit(scene, target, free=...) takes the scene as the starting point "
                             "and no separate params0")
         scene, target = first, second
-        render_fn, extra, once = scene_render_fn(scene, target, free, capacity)
+        image = target.image if isinstance(target, Target) else target
+        render_fn, extra, once = scene_render_fn(scene, image, free, capacity)
         return render_fn, extra, scene, target, once
     if capacity is not None:
         raise ValueError("`capacity` applies to fit(scene, target, ...) with a mesh scene; a "
@@ -378,7 +420,7 @@ def solve(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=
           huber_delta: float = 0.1, bounded_colours: bool = False, max_steps: int = 100,
           rtol: float = 1e-8, atol: float = 1e-8, checked: bool = False,
           return_solution: bool = False, jacobian: str = "auto",
-          linear_solver: str = "cholesky", capacity: int | None = None):
+          linear_solver: str = "cholesky", capacity: int | None = None, noise=None):
     """The fitted parameters only: pure, jit- and vmap-able, and differentiable with respect to
     `target` (and the fixed parameters) through the implicit function theorem (bound-aware).
 
@@ -398,10 +440,11 @@ def solve(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=
     the caller (e.g. `jax.vmap` over scenes) with free geometry or camera leaves needs
     `capacity`: its slots cannot be counted on the host.
     """
+    _check_max_steps(max_steps)
     core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
     solver = _default_solver(solver, rtol, atol, jacobian, linear_solver)
     s = _setup(core, extra, params0, target, free, mask, weights, loss, huber_delta,
-               bounded_colours, bounds, solver, checked)
+               bounded_colours, bounds, solver, checked, noise)
     stop = jax.lax.stop_gradient
     sol = _run(s.problem, solver, stop(s.y0), stop(s.args), stop(s.options), max_steps)
     y = _implicit.attach(sol.value, s.args, s.problem.residuals, s.options.get("lower"),
@@ -482,7 +525,7 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         starts: int | PyTree | None = None, key=None, screen: int | None = None,
         spread: float = 1.0, checked: bool = False, uncertainty: bool = True,
         jacobian: str = "auto", linear_solver: str = "cholesky",
-        capacity: int | None = None) -> FitResult:
+        capacity: int | None = None, noise=None) -> FitResult:
     """Fit the parameters that `free` selects so that the render matches `target`.
 
     Two call forms:
@@ -556,10 +599,11 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         `result`/`converged`/`message` and as a `RuntimeWarning`, never as an exception; so is
         a scene fit that ends near its `capacity` of chunk slots.
     """
+    _check_max_steps(max_steps)
     core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
     solver = _default_solver(solver, rtol, atol, jacobian, linear_solver)
     setup = _setup(core, extra, params0, target, free, mask, weights, loss, huber_delta,
-                   bounded_colours, bounds, solver, checked)
+                   bounded_colours, bounds, solver, checked, noise)
     problem, args = setup.problem, setup.args
     bounded = setup.bounded
     dtype = jax.tree_util.tree_leaves(setup.y0)[0].dtype
@@ -643,14 +687,59 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     if not ok or overflow:
         warnings.warn(f"fit: {message}", RuntimeWarning, stacklevel=2)
     cov = stderr = ident = None
+    noise_known = setup.noise is not None
+    p = sum(int(np.size(v)) for v in y)
     if uncertainty and np.isfinite(final):
-        cov, stderr, ident = _unc.uncertainty(setup, y, final)
+        # with a known noise the residuals are whitened: their variance is 1 if the model holds
+        cov, stderr, ident = _unc.uncertainty(setup, y, final,
+                                              sigma2=1.0 if noise_known else None)
+        p = int(np.sum(ident.relative > ident.tolerance))
+    good = _goodness(setup, y, p) if noise_known and np.isfinite(final) else None
+    inflated = False
+    if good is not None and good.explained is False:
+        message = f"{message}; {good.describe()}"
+        if cov is not None and np.isfinite(good.reduced_chi2):
+            # scipy's curve_fit(absolute_sigma=False) scaling: honest only to first order
+            cov = cov * good.reduced_chi2
+            root = float(np.sqrt(good.reduced_chi2))
+            stderr = jax.tree_util.tree_map(lambda e: e * root, stderr)
+            inflated = True
+            message += (f"; stderr inflated by sqrt(reduced chi^2) = {root:.3g}")
+        warnings.warn(f"fit: {message}", UserWarning, stacklevel=2)
     return FitResult(params=params, loss=final, steps=steps, result=sol.result, converged=ok,
                      message=message, history=history, seconds=seconds, covariance=cov,
                      stderr=stderr, identifiability=ident,
                      active_bounds=_active_bounds(setup, y) if bounded else (),
                      starts=start_results,
-                     cg_steps=int(sol.stats["cg_steps"]) if bounded else 0)
+                     cg_steps=int(sol.stats["cg_steps"]) if bounded else 0,
+                     noise=_noise_summary(setup.noise),
+                     reduced_chi2=None if good is None else good.reduced_chi2,
+                     explained=None if good is None else good.explained,
+                     goodness=good, stderr_inflated=inflated)
+
+
+@eqx.filter_jit
+def _raw_residuals(problem, y, args):
+    return problem.raw_residuals(y, args)
+
+
+def _goodness(setup, y, p):
+    """The chi-squared test (`diffshade.fitting.goodness`) of a fit with known noise at y."""
+    args = setup.args
+    raw = np.asarray(_raw_residuals(setup.problem, y, args), dtype=np.float64)
+    censor = args[4]
+    contributes = True if censor is None else ~((np.asarray(censor) != 0) & (raw == 0))
+    return goodness_of_fit(raw, np.asarray(args[2]), np.asarray(setup.noise), contributes, p)
+
+
+def _noise_summary(noise):
+    """The sigma a fit used: a float when it is one value, else the (host) array."""
+    if noise is None:
+        return None
+    a = np.asarray(noise, dtype=np.float64)
+    if a.size and np.all(a == a.ravel()[0]):
+        return float(a.ravel()[0])
+    return a
 
 
 def free_leaf_domains(params, free, *, bounded_colours=False) -> list[tuple[str, str]]:

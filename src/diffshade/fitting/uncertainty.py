@@ -131,8 +131,11 @@ def _natural_jacobian(problem, natural, args):
     return jnp.concatenate([j.reshape(j.shape[0], -1) for j in jac], axis=1)
 
 
-def uncertainty(setup, y, loss):
-    """(covariance (n, n), stderr pytree like params, Identifiability) at the solution `y`."""
+def uncertainty(setup, y, loss, sigma2=None):
+    """(covariance (n, n), stderr pytree like params, Identifiability) at the solution `y`.
+
+    `sigma2`: the variance of the (whitened) residuals; None estimates it from the fit,
+    2 loss / (m - p). A fit with a known noise has whitened residuals and passes 1.0."""
     problem, args = setup.problem, setup.args
     idx = [i for i, f in enumerate(problem.free_mask) if f]
     params = problem.params(y, args[1])
@@ -175,7 +178,8 @@ def uncertainty(setup, y, loss):
     rel = s / smax
     det = rel > tol
     p = int(det.sum())
-    sigma2 = 2.0 * loss / max(m_eff - p, 1)
+    if sigma2 is None:
+        sigma2 = 2.0 * loss / max(m_eff - p, 1)
     vd = vt[det]
     cov_r = (vd.T / s[det] ** 2) @ vd
     cov = sigma2 * (basis @ cov_r @ basis.T) / np.outer(d, d)
