@@ -104,14 +104,22 @@ def _load_field(path: str, what: str, key: str | None):
 
 def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100):
     """`diffshade.fit(scene, target, free=...)` on the RGB channels: fit the leaves `free(scene)`
-    selects so that `render(scene)[..., :3]` matches `target` (H, W, 3); returns the
-    `FitResult` (`.params` is the fitted Scene, `.stderr` its standard errors)."""
+    selects so that `render(scene)[..., :3]` matches `target` (an (H, W, 3+) array or a
+    `diffshade.Target`); returns the `FitResult` (`.params` is the fitted Scene, `.stderr` its
+    standard errors, `.explained` whether the model explains a target of known noise)."""
     import jax.numpy as jnp
 
     import diffshade as ds
 
+    dtype = scene.material.diffuse.dtype
+    rgb = lambda a: a if a is None or jnp.ndim(a) < 3 else a[..., :3]  # noqa: E731
+    if isinstance(target, ds.Target):
+        target = ds.Target(image=jnp.asarray(target.image, dtype)[..., :3],
+                           mask=rgb(target.mask), noise=rgb(target.noise),
+                           censored=rgb(target.censored))
+    else:
+        target = jnp.asarray(target, dtype)[..., :3]
     # Free geometry or camera leaves re-rasterize at every evaluation (fit's own slot capacity).
-    target = jnp.asarray(target, scene.material.diffuse.dtype)[..., :3]
     return ds.fit(scene, target, free=free, progress=progress, max_steps=max_steps)
 
 
@@ -176,29 +184,49 @@ def render(scene, output, shading, x64):
     _echo(f"wrote {out} ({w}x{h}) in {time.perf_counter() - t:.2f} s")
 
 
-def _load_target(path: str):
-    import numpy as np
-
-    from .io import load_png
+def _load_target(path: str, encoding: str | None, mask: str | None, noise: float | None):
+    from .fitting.targets import load_target
 
     p = _existing(path, "target")
+    if mask is not None:
+        _existing(mask, "--mask")
     try:
-        if p.suffix.lower() == ".npy":
-            a = np.load(p, allow_pickle=False).astype(np.float64)
-        else:
-            a = load_png(p)
-    except Exception as err:
-        _fail(f"target {path!r} cannot be read as an image or .npy: {err}")
-    if a.ndim == 2:
-        a = np.repeat(a[..., None], 3, -1)
-    if a.ndim != 3 or a.shape[-1] not in (3, 4):
-        _fail(f"target {path!r} must be an (H, W, 3) or (H, W, 4) image, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        _fail(f"target {path!r} contains NaN or infinite values")
-    return a[..., :3]
+        tgt = load_target(p, encoding=encoding, mask=mask, noise=noise)
+    except (ValueError, TypeError, OSError) as err:
+        _fail(f"{err}" if str(path) in str(err) else f"target {path!r}: {err}")
+    if tgt.image.shape[-1] not in (3, 4):
+        _fail(f"target {path!r} must be an RGB or RGBA image (H, W, 3) or (H, W, 4), got shape "
+              f"{tgt.image.shape}")
+    return tgt
 
 
-@cli.command(context_settings=_CONTEXT)
+_FIT_EPILOG = """\b
+Targets: PNG (8 or 16 bit) and other images, or .npy/.npz arrays (linear floats). An
+integer image's samples are quantised: the noise of each is 1/(255*sqrt(12)) in the
+file's encoding (or --noise), and samples at 255 (or 0) are clipped: they count only
+where the model falls below (rises above) them. --encoding auto reads the file's own
+record (diffshade's PNGs say linear; none means linear); photographs: --encoding srgb.
+
+\b
+Exit status:
+  0  fitted, and the model explains the target (or its noise is unknown)
+  3  fitted, but the model does not explain the target (reduced chi^2 above its
+     99.9% limit): one line says by how much; the error bars are inflated
+  2  bad input (a missing or unreadable file, a --free path that names nothing, ...)
+"""
+
+
+class _NotExplained(click.ClickException):
+    """A finished fit whose model does not explain its target: one line, exit status 3."""
+
+    exit_code = 3
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.ctx = click.get_current_context(silent=True)
+
+
+@cli.command(context_settings=_CONTEXT, epilog=_FIT_EPILOG)
 @click.argument("target", metavar="TARGET")
 @click.argument("scene", metavar="SCENE")
 @click.option("--free", "free_paths", multiple=True, required=True, metavar="PATH",
@@ -206,18 +234,28 @@ def _load_target(path: str):
                    "global_ambient (repeatable).")
 @click.option("-o", "--output", default="fitted.toml", show_default=True, metavar="TOML",
               help="The fitted scene file; also writes <name>_comparison.png and "
-                   "<name>_loss.png beside it.")
+                   "<name>_loss.png beside it (folders are created).")
 @click.option("--max-steps", default=100, show_default=True, type=click.IntRange(min=1),
               help="Levenberg-Marquardt step limit.")
-def fit(target, scene, free_paths, output, max_steps):
+@click.option("--encoding", type=click.Choice(["auto", "linear", "srgb"]), default="auto",
+              show_default=True, help="How TARGET's integer values encode linear light.")
+@click.option("--mask", default=None, metavar="IMAGE",
+              help="Usable pixels: an image or .npy of TARGET's size, non-zero = use.")
+@click.option("--noise", type=float, default=None, metavar="SIGMA",
+              help="Per-sample noise (standard deviation, linear units); default: an integer "
+                   "image's quantisation noise, unknown for float arrays.")
+def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
     """Fit the --free parameters of SCENE so that its image matches TARGET (PNG or .npy).
 
-    Prints the loss per step, writes the fitted scene file, a start / target / fit comparison
-    figure and the loss curve.
+    Prints the loss per step, the fitted values with their standard errors, the reduced
+    chi^2 and whether the model explains the target; writes the fitted scene file, a start /
+    target / fit comparison figure and the loss curve.
     """
+    if noise is not None and not (math.isfinite(noise) and noise > 0):
+        _fail(f"--noise {noise!r} must be a positive number")
     _x64(True)
     sc = _load_scene(scene)
-    tgt = _load_target(target)
+    tgt = _load_target(target, None if encoding == "auto" else encoding, mask, noise)
     out = _writable(output, "-o/--output", (".toml",))
     from .scene_file import leaf_selector
 
@@ -251,13 +289,17 @@ def fit(target, scene, free_paths, output, max_steps):
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
-        result = fit_scene(sc, tgt, free, progress=step, max_steps=max_steps)
+        warnings.simplefilter("ignore", UserWarning)    # not explained: said below, once
+        try:
+            result = fit_scene(sc, tgt, free, progress=step, max_steps=max_steps)
+        except ValueError as err:
+            _fail(str(err))
     for w_ in caught:
         _echo(f"warning: {w_.message}")
     fitted = result.params
     save_scene(fitted, out)
     stem = out.with_suffix("")
-    fig = comparison_figure([ds.render(sc), tgt, ds.render(fitted)],
+    fig = comparison_figure([ds.render(sc), tgt.image, ds.render(fitted)],
                             ["start", "target", "fit"], suptitle=f"fit of {', '.join(free_paths)}")
     cmp_path = save_figure(fig, f"{stem}_comparison.png", dpi=90, bbox_inches="tight")
     loss_path = save_figure(loss_curve(result.history, xlabel="Levenberg-Marquardt step"),
@@ -271,7 +313,22 @@ def fit(target, scene, free_paths, output, max_steps):
             err = "  ± " + np.array2string(np.asarray(sel(result.stderr)),
                                            formatter={"float_kind": lambda x: f"{x:.2g}"})
         _echo(f"  {path} = {value}{err}")
-    _echo(f"{result.message}; wrote {out}, {cmp_path}, {loss_path}")
+    good = result.goodness
+    head = result.message.split("; the model does not explain")[0]
+    _echo(f"{head}; wrote {out}, {cmp_path}, {loss_path}")
+    if good is None:
+        _echo("goodness of fit: not tested (the target's noise is unknown: give --noise)")
+        return
+    _echo(f"chi^2 {good.chi2:.6g} over {good.samples} samples, {good.dof} degrees of freedom: "
+          f"reduced chi^2 {good.reduced_chi2:.4g} (99.9% limit {good.limit:.4g})")
+    if good.explained is False:
+        inflate = (f"; the standard errors above are inflated by sqrt(reduced chi^2) = "
+                   f"{good.reduced_chi2 ** 0.5:.3g}" if result.stderr_inflated else "")
+        raise _NotExplained(
+            f"the model does not explain the target: RMS residual {good.rms_residual:.3g} "
+            f"against noise {good.rms_noise:.3g} (reduced chi^2 {good.reduced_chi2:.4g}); "
+            f"{good.where}{inflate}")
+    _echo("the model explains the target (residuals consistent with its noise)")
 
 
 def _check_levels(level, levels, field, what="--level"):
@@ -412,6 +469,9 @@ def main(argv: list[str] | None = None) -> int:
         ctx = getattr(err, "ctx", None)
         name = ctx.command_path if ctx is not None else "diffshade"
         message = " ".join(err.format_message().split())
+        if isinstance(err, _NotExplained):
+            click.echo(f"{name}: {message}", err=True)
+            return err.exit_code
         click.echo(f"{name}: error: {message}", err=True)
         return 2 if isinstance(err, click.UsageError | InputError) else err.exit_code
     return rv if isinstance(rv, int) else 0
