@@ -18,7 +18,14 @@ through the implicit function theorem, bound-aware). Batching it is `jax.vmap` o
     fitted = jax.jit(jax.vmap(one))(targets)                          # params with leading B
 
 `fit` adds progress output, the per-step loss history, multi-start (`starts=`), error bars
-(`covariance`, `stderr`, `identifiability`) and a readable report of how the solve ended.
+(`covariance`, `stderr`, `identifiability`), the goodness of fit against a known noise
+(`reduced_chi2`, `explained`; see `diffshade.fitting.goodness`) and a readable report of how the
+solve ended.
+
+Targets as images come: `fit(scene, ds.load_target("target.png"), free=...)` takes a
+`diffshade.Target` (linear image, mask, per-sample noise, censored samples; see
+`diffshade.fitting.targets`). An 8-bit file's clipped highlight is censored (a one-sided
+residual) and its quantisation noise is known, so the fit can say whether the model explains it.
 
 Identifiability: when both a light's intensity and a material's reflectance of the same term are
 free, only their product (ka*Ia, kd*Id, ks*Is per channel) is determined by the image;
@@ -111,6 +118,27 @@ class FitResult(eqx.Module):
         starts: `StartResults` of a multi-start fit, else None.
         cg_steps: conjugate-gradient iterations in all (default solver with
             `linear_solver="cg"`; of the best start in a multi-start fit), else 0.
+        noise: the per-sample noise sigma the fit used (a float, or an array shaped like the
+            target), or None when unknown.
+        reduced_chi2: sum(w r^2 / sigma^2) / (N - p) over the N usable samples (censored
+            samples only where they contribute) and p determined parameters; None when the
+            noise is unknown.
+        explained: True when the residuals are consistent with the noise (reduced chi^2 at
+            most the 99.9% quantile of chi^2(N - p) / (N - p), see
+            `diffshade.fitting.goodness`), False when not (then `message` says by how much
+            and where, and a `UserWarning` is raised), None when the noise is unknown.
+            `converged` keeps its own meaning: a fit can converge and not explain its target.
+        goodness: the `Goodness` record of the test (chi2, samples, dof, limit, RMS residual
+            and noise, where the residual concentrates), or None.
+        stderr_inflated: True when `covariance` and `stderr` were scaled by the reduced
+            chi^2 (and its square root) because the model does not explain the target: then
+            they are a first-order guide (scipy's curve_fit with absolute_sigma=False), not
+            the precise error bars of a correct model.
+
+    Error bars: with a known noise the residuals are whitened (divided by sigma), so the
+    covariance is (J^T J)^-1 of the whitened residuals, the spread of the fit over noise
+    realisations (scipy's curve_fit with absolute_sigma=True); with an unknown noise sigma^2 is
+    estimated from the residuals.
     """
 
     params: PyTree
@@ -540,8 +568,18 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     * `fit(render_fn, params0, target, free=...)`: any traceable `render_fn(params) -> image`
       for custom pipelines; `params0` any pytree of diffshade parameters.
 
+    `target` is an array or a `diffshade.Target` (`ds.load_target("photo.png")`: a linear
+    image with its mask, per-sample noise and censored samples). Clipped samples (censored)
+    contribute only where the model is on their wrong side (below a sample clipped at the top,
+    above one clipped at 0). With a known noise the residuals are whitened by it (the loss is
+    then chi^2 / 2) and the result says whether the model explains the target (`explained`,
+    `reduced_chi2`).
+
     Args:
         free: function selecting the leaves (or sub-trees) to fit, like equinox.tree_at's `where`.
+        noise: the per-sample noise sigma of the target in its own (linear) units, a scalar
+            or an array broadcastable to it; overrides a `Target`'s own noise. None: the
+            Target's, or unknown for an array target.
         bounds: extra box bounds, a sequence of `(where, lower, upper)` triples (`where` as
             `free`; lower/upper broadcast to the selected leaves, None for unbounded), e.g.
             `[(lambda s: s.lights[0].position, (-3, -3, -1), (3, 3, 4))]`; intersected with the
@@ -550,11 +588,11 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
             `BoundedLevenbergMarquardt(rtol, atol)`. Other solvers see the domains and bounds
             through smooth maps (see `diffshade.fitting.domains`).
         mask: optional boolean, broadcastable to the target (or to its leading axes): pixels
-            outside the mask are ignored.
+            outside the mask are ignored (and-ed with a `Target`'s own mask).
         weights: optional non-negative per-pixel (per-channel) weights of the squared residuals.
         loss: "l2" or "huber" (quadratic up to `huber_delta`, linear beyond; robust to outliers).
         bounded_colours: constrain colour coefficients to [0, 1] instead of [0, inf).
-        max_steps: the solver's step limit; reaching it is reported, never raised.
+        max_steps: the solver's step limit (>= 1); reaching it is reported, never raised.
         rtol, atol: tolerances of the default solver (see `BoundedLevenbergMarquardt`).
         progress: True prints one line per step (step, loss of the iterate, step size); False is
             silent; a callable receives a dict per step instead. Multi-start fits print one line
@@ -597,7 +635,9 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     Returns:
         A `FitResult`. Non-convergence (step limit, non-finite loss) is reported in
         `result`/`converged`/`message` and as a `RuntimeWarning`, never as an exception; so is
-        a scene fit that ends near its `capacity` of chunk slots.
+        a scene fit that ends near its `capacity` of chunk slots. A fit whose model does not
+        explain its target (known noise) is reported in `explained`/`message` and as a
+        `UserWarning`.
     """
     _check_max_steps(max_steps)
     core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
