@@ -6,9 +6,13 @@ checks that need values are skipped (shapes are still checked), so validation ne
 
 from __future__ import annotations
 
+import threading
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ._domains import DOMAIN_BOUNDS, domain_error, leaf_domain, path_name
 
 
 def is_concrete(x) -> bool:
@@ -84,3 +88,159 @@ def scalar(x, name: str):
 def check_choice(value, name: str, choices) -> None:
     if value not in choices:
         raise ValueError(f"`{name}` must be one of {sorted(choices)!r}, got {value!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Value checks of whole parameter trees (the public entries: shade, render, shade_fragments, fit)
+
+# Leaves of at least this many elements (geometry, G-buffers) are checked one by one; the small
+# ones (lights, materials, matrices, colours) are concatenated and checked by a few NumPy
+# operations on one vector: about 40 us for a whole scene, against ~60 us leaf by leaf.
+_BIG = 4096
+# Domains with more than a box to check (180 = no cone; rows not all zero): leaf by leaf.
+_SPECIAL = ("cutoff", "attenuation", "unit_vector")
+_CACHE: dict = {}
+_CACHE_SIZE = 256
+_NESTED = threading.local()
+
+
+def _plan(trees, treedef):
+    """(names, domains) of the leaves of `trees` ((root name, pytree, default domain)
+    triples), from the classes' `domains`, and a dict for `_layout`: a function of the tree
+    structure, remembered per structure."""
+    key = (tuple((root, default) for root, _, default in trees), treedef)
+    try:
+        hit = _CACHE.get(key)
+    except TypeError:                       # an unhashable static field: no cache
+        key, hit = None, None
+    if hit is not None:
+        return hit
+    names, domains = [], []
+    for root, tree, default in trees:
+        for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            names.append(path_name(path, root))
+            domains.append(leaf_domain(tree, path, default=default))
+    plan = (tuple(names), tuple(domains), {})
+    if key is not None:
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.clear()
+        _CACHE[key] = plan
+    return plan
+
+
+def _entry(item):
+    """(root, tree, default domain) from a (root, tree) pair or a (root, value, domain) triple;
+    a tuple or list value of a triple (e.g. `eye=(0, 0, 0)`) is read as one array."""
+    if len(item) == 2:
+        return item[0], item[1], "real"
+    root, tree, domain = item
+    if isinstance(tree, tuple | list):
+        try:
+            tree = np.asarray(tree, dtype=np.float64)
+        except (TypeError, ValueError):
+            pass
+    return root, tree, domain
+
+
+_MAX = np.finfo(np.float64).max
+
+
+def _layout(values, domains, layouts):
+    """(small, special, lower, upper): the leaves checked in one concatenated vector against
+    the bounds `lower <= x <= upper` per element (infinite bounds as +-float64 max, so that
+    the two comparisons also reject NaN and inf), and those checked one by one."""
+    key = tuple((v.dtype.kind, v.size) for v in values)
+    hit = layouts.get(key)
+    if hit is not None:
+        return hit
+    small, special, lo, hi = [], [], [], []
+    for i, ((kind, size), d) in enumerate(zip(key, domains, strict=True)):
+        if kind not in "fiu":
+            continue                        # masks, non-numeric leaves
+        if size >= _BIG:
+            special.append((i, None))
+            continue
+        if d in _SPECIAL:
+            special.append((i, d))
+        a, b = DOMAIN_BOUNDS.get(d, (-np.inf, np.inf))
+        b = 180.0 if d == "cutoff" else b   # (90, 180) is rejected by its own check
+        small.append(i)
+        lo.append(np.full(size, max(a, -_MAX)))
+        hi.append(np.full(size, min(b, _MAX)))
+    lo = np.concatenate(lo) if lo else np.zeros(0)
+    hi = np.concatenate(hi) if hi else np.zeros(0)
+    if len(layouts) >= 16:
+        layouts.clear()
+    layouts[key] = hit = (tuple(small), tuple(special), lo, hi)
+    return hit
+
+
+def check_values(*trees) -> None:
+    """Check every leaf of `trees` eagerly: finite and within the domain its class declares
+    (`diffshade._domains`); ValueError naming the first bad leaf, e.g. "`lights[0].position`
+    must be finite, got [nan  1.  2.]".
+
+    Each entry is a pair (root name, pytree), whose undeclared leaves need only be finite, or
+    a triple (root name, value, domain) for a plain value (`("global_ambient", ga,
+    "nonnegative")`). The root name is prefixed: ("material", m) gives `material.shininess`;
+    ("", scene) the scene's own paths (`lights[0].position`, `camera.model_view`,
+    `geometry.vertices`). Entries whose value is None are skipped.
+
+    One host pass over the leaves: on the CPU each leaf is read in place (`np.asarray`), on an
+    accelerator all are fetched with one `jax.device_get`; the small leaves are checked as one
+    concatenated vector, large ones (vertices, G-buffers: >= 4096 elements) one by one. About
+    60 us for a whole scene on the CPU (see benchmarks/bench_fit.py --checks).
+    Nothing is checked when any leaf is a tracer (under jit, vmap, grad the values do not
+    exist yet: `diffshade.check_params` checks at run time there), nor inside
+    `nested_checks_done()` (an outer entry, e.g. `render` around `shade_fragments`, has checked
+    the same values under its own names)."""
+    if getattr(_NESTED, "depth", 0):
+        return
+    trees = tuple(_entry(item) for item in trees if item[1] is not None)
+    leaves, treedef = jax.tree_util.tree_flatten(tuple(tree for _, tree, _ in trees))
+    if not leaves:
+        return
+    for x in leaves:
+        if isinstance(x, jax.core.Tracer):
+            return
+    if jax.default_backend() == "cpu":
+        values = [np.asarray(x) for x in leaves]
+    else:
+        values = [np.asarray(v) for v in jax.device_get(leaves)]
+    names, domains, layouts = _plan(trees, treedef)
+    small, special, lo, hi = _layout(values, domains, layouts)
+    bad = False
+    if small:
+        flat = np.concatenate([values[i].ravel() for i in small])
+        bad = not ((flat >= lo) & (flat <= hi)).all()
+    if not bad:
+        for i, d in special:
+            v = values[i]
+            if d is None:
+                bad = domain_error(v, names[i], domains[i]) is not None
+            elif d == "cutoff":
+                bad = not ((v <= 90) | (v == 180)).all()
+            elif d == "attenuation":
+                bad = not (np.atleast_1d(v).sum(-1) > 0).all()
+            else:                           # unit_vector
+                bad = v.ndim > 0 and not ((v * v).sum(-1) > 0).all()
+            if bad:
+                break
+    if bad:                                 # name the first bad leaf, in order
+        for v, name, d in zip(values, names, domains, strict=True):
+            msg = domain_error(v, name, d)
+            if msg is not None:
+                raise ValueError(msg)
+
+
+class nested_checks_done:
+    """Context manager: the public entries called inside skip `check_values` (the caller has
+    checked the same values, under the caller's names)."""
+
+    def __enter__(self):
+        _NESTED.depth = getattr(_NESTED, "depth", 0) + 1
+        return self
+
+    def __exit__(self, *exc):
+        _NESTED.depth -= 1
+        return False

@@ -3,7 +3,8 @@
 Under `jax.jit` the constructors' checks (shininess >= 0, finite positions, ...) cannot run: a
 traced value has no concrete value. `check_params(params)` returns `params` unchanged, with a
 runtime check attached to every float leaf: finite, and inside its domain (see
-`diffshade.fitting.domains`). A failing check raises at run time, naming the leaf:
+`diffshade._domains`, re-exported by `diffshade.fitting.domains`). A failing check raises at
+run time, naming the leaf:
 
     @jax.jit
     def image(scene):
@@ -13,7 +14,9 @@ runtime check attached to every float leaf: finite, and inside its domain (see
     # raises: `material.shininess` outside its domain 'positive' [0.0, inf] ...
 
 `fit(..., checked=True)` (the default) applies it at every residual evaluation of the solve; its
-cost there is measured in `benchmarks/bench_fit.py`.
+cost there is measured in `benchmarks/bench_fit.py`. Eager calls need none of this: `shade`,
+`render`, `shade_fragments` and `fit` check every concrete leaf on the host before they run
+(`diffshade._validate.check_values`, one pass over the leaves).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .domains import DOMAIN_BOUNDS, domain_tree, leaf_names
+from .._domains import DOMAIN_BOUNDS, domain_tree, leaf_names
 
 __all__ = ["check_params", "check_leaf"]
 
@@ -39,9 +42,12 @@ def check_leaf(x, name: str, domain: str):
         if domain == "cutoff":
             bad = jnp.any(((x < lo) | (x > hi)) & (x != 180.0))
         x = eqx.error_if(x, bad, f"`{name}` outside its domain {domain!r} [{lo}, {hi}]")
-    if domain == "unit_vector":
+    if domain == "unit_vector" and jnp.ndim(x):
         x = eqx.error_if(x, jnp.any(jnp.sum(x * x, axis=-1) == 0),
                          f"`{name}` is a zero direction")
+    if domain == "attenuation":
+        x = eqx.error_if(x, jnp.any(jnp.sum(jnp.atleast_1d(x), axis=-1) <= 0),
+                         f"`{name}` (kc, kl, kq) are all 0")
     return x
 
 

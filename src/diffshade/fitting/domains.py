@@ -26,57 +26,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["domain_tree", "leaf_names", "free_mask", "DOMAIN_BOUNDS", "resolve_bounds",
-           "check_start", "to_unconstrained", "to_constrained"]
+# The domain knowledge lives below shading/, raster/ and fitting/ (diffshade._domains), so that
+# the eager checks of shade and render use it too; these names stay importable from here.
+from .._domains import COLOUR_FIELDS as COLOUR_FIELDS
+from .._domains import DOMAIN_BOUNDS as DOMAIN_BOUNDS
+from .._domains import domain_error
+from .._domains import domain_tree as domain_tree
+from .._domains import leaf_names as leaf_names
 
-COLOUR_FIELDS = ("ambient", "diffuse", "specular", "emission")
-DOMAIN_BOUNDS = {
-    "nonnegative": (0.0, np.inf),
-    "positive": (0.0, np.inf),
-    "attenuation": (0.0, np.inf),
-    "cutoff": (0.0, 90.0),
-    "unit_interval": (0.0, 1.0),
-    "real": (-np.inf, np.inf),
-    "unit_vector": (-np.inf, np.inf),
-}
+__all__ = ["domain_tree", "leaf_names", "free_mask", "DOMAIN_BOUNDS", "COLOUR_FIELDS",
+           "resolve_bounds", "check_start", "to_unconstrained", "to_constrained"]
+
 _TINY = 1e-6
-
-
-def _child(obj, key):
-    if isinstance(key, jax.tree_util.GetAttrKey):
-        return getattr(obj, key.name)
-    if isinstance(key, jax.tree_util.SequenceKey):
-        return obj[key.idx]
-    if isinstance(key, jax.tree_util.DictKey):
-        return obj[key.key]
-    return obj
-
-
-def domain_tree(params, bounded_colours=False, default="real"):
-    """A pytree like `params` whose leaves are domain names, from the classes' `domains`
-    (`default` for fields no class declares)."""
-
-    def lookup(path, _leaf):
-        parent = params
-        for key in path[:-1]:
-            parent = _child(parent, key)
-        last = path[-1] if path else None
-        name = getattr(last, "name", None)
-        domain = getattr(type(parent), "domains", {}).get(name, default)
-        if bounded_colours and domain == "nonnegative" and name in COLOUR_FIELDS:
-            domain = "unit_interval"
-        return domain
-
-    return jax.tree_util.tree_map_with_path(lookup, params)
-
-
-def leaf_names(params) -> list[str]:
-    """Readable names of the leaves, e.g. "lights[0].position", "material.diffuse"."""
-    out = []
-    for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]:
-        s = jax.tree_util.keystr(path)
-        out.append(s[1:] if s.startswith(".") else (s or "params"))
-    return out
 
 
 def free_mask(params, where, what="free"):
@@ -149,8 +110,26 @@ def resolve_bounds(params, leaves, is_free, domains, names, bounds):
     return lo, hi
 
 
+def _natural_domain(domain: str, name: str) -> str:
+    """The domain a fixed leaf's value must lie in: a colour that `bounded_colours` limits to
+    [0, 1] for the search is a valid fixed value above 1 (colours are unclamped)."""
+    if domain == "unit_interval" and name.rsplit(".", 1)[-1] in COLOUR_FIELDS:
+        return "nonnegative"
+    return domain
+
+
 def check_start(leaves, is_free, domains, names, lo, hi):
-    """ValueError naming the leaf when a starting value is NaN/inf or outside its bounds."""
+    """ValueError naming the leaf when a value of the start is NaN/inf or outside its domain:
+    every leaf, fixed or free (a fixed NaN would otherwise surface only as a non-finite loss
+    after the solve); free leaves must also lie within their bounds (`lo`, `hi`: the domain
+    intersected with the user's `bounds`)."""
+    fixed = [i for i, f in enumerate(is_free) if not f]
+    if fixed and not any(isinstance(leaves[i], jax.core.Tracer) for i in fixed):
+        values = jax.device_get([leaves[i] for i in fixed])      # one host transfer
+        for i, v in zip(fixed, values, strict=True):
+            msg = domain_error(v, names[i], _natural_domain(domains[i], names[i]))
+            if msg is not None:
+                raise ValueError(f"{msg} (fixed in this fit)")
     for x, f, d, name, a, b in zip(leaves, is_free, domains, names, lo, hi, strict=True):
         if not f or isinstance(x, jax.core.Tracer):
             continue
@@ -168,6 +147,9 @@ def check_start(leaves, is_free, domains, names, lo, hi):
         if np.any(bad):
             raise ValueError(f"the start of `{name}` = {v.tolist()} lies outside its bounds "
                              f"[{a.tolist()}, {b.tolist()}] ({d} domain and `bounds`)")
+        if d == "attenuation" and not np.all(np.atleast_1d(v).sum(-1) > 0):
+            raise ValueError(f"the start of `{name}` (kc, kl, kq) must not all be 0, got "
+                             f"{v.tolist()}")
 
 
 # ----------------------------------------------------------------------------------------------

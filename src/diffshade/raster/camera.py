@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._validate import as_float_array, check_finite
+from .._validate import as_float_array, check_finite, is_concrete
 from ..geometry import transforms as T
 
 __all__ = ["Camera"]
@@ -41,6 +41,38 @@ def _matrix(x, name: str):
         raise ValueError(f"`{name}` must be a 4x4 matrix, got shape {tuple(m.shape)}")
     check_finite(m, name)
     return m
+
+
+def _check_view(eye, target, up) -> None:
+    """ValueError naming `eye`, `target` or `up` when gluLookAt's frame does not exist: a
+    non-finite or misshapen vector, eye == target (no viewing direction), a zero `up` or one
+    parallel to the viewing direction (no sideways axis). Skipped for traced values."""
+    vecs = {}
+    for name, x in (("eye", eye), ("target", target), ("up", up)):
+        if not is_concrete(x):
+            return
+        try:
+            v = np.asarray(x, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"`{name}` must be 3 real numbers, got {x!r}") from err
+        if v.shape != (3,):
+            raise ValueError(f"`{name}` must have shape (3,), got shape {v.shape}")
+        if not np.isfinite(v).all():
+            raise ValueError(f"`{name}` must be finite, got {v}")
+        vecs[name] = v
+    f = vecs["target"] - vecs["eye"]
+    scale = max(np.abs(vecs["eye"]).max(), np.abs(vecs["target"]).max(), 1.0)
+    if np.linalg.norm(f) <= 1e-12 * scale:
+        raise ValueError(f"`eye` and `target` must differ (the camera looks from `eye` towards "
+                         f"`target`), got both {vecs['eye']}")
+    u = vecs["up"]
+    if not np.any(u):
+        raise ValueError(f"`up` must be a non-zero vector, got {u}")
+    fu = f / np.linalg.norm(f)
+    uu = u / np.linalg.norm(u)
+    if np.linalg.norm(np.cross(fu, uu)) <= 1e-6:      # within 0.2 arc seconds
+        raise ValueError(f"`up` must not be parallel to the viewing direction target - eye = "
+                         f"{f}, got up = {u}")
 
 
 def _floats(x) -> tuple[float, ...]:
@@ -85,7 +117,9 @@ class Camera(eqx.Module):
         """A perspective camera at `eye` looking at `target` (`gluLookAt` + `gluPerspective`).
 
         Args:
-            eye, target, up: (3,) world-space points / direction.
+            eye, target, up: (3,) world-space points / direction: finite, `eye != target`,
+                `up` non-zero and not parallel to `target - eye` (else a ValueError names
+                which; the matrix would be NaN).
             fov_y: vertical field of view in degrees, in (0, 180).
             width, height: image size in pixels; the aspect ratio is width / height.
             near, far: clip distances, 0 < near < far.
@@ -95,6 +129,7 @@ class Camera(eqx.Module):
             raise ValueError(f"`fov_y` must be in (0, 180) degrees, got {fov_y!r}")
         if not 0.0 < float(near) < float(far):
             raise ValueError(f"`near` and `far` must satisfy 0 < near < far, got {near!r}, {far!r}")
+        _check_view(eye, target, up)
         recipe = (("kind", "look_at"), ("eye", _floats(eye)), ("target", _floats(target)),
                   ("up", _floats(up)), ("fov_y", float(fov_y)), ("near", float(near)),
                   ("far", float(far)))

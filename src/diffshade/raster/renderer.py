@@ -67,7 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._validate import as_float_array, check_choice
+from .._validate import as_float_array, check_choice, check_values, nested_checks_done
 from ..geometry.mesh import Mesh
 from ..geometry.normals import face_normals, safe_normalize, vertex_normals
 from ..geometry.transforms import _inverse_transpose_3x3
@@ -428,6 +428,16 @@ def check_global_ambient(global_ambient):
     return ga
 
 
+def _check_leaves(mesh, lights, material, back_material, model_view, projection, background,
+                  global_ambient):
+    """Every leaf of the keyword form's arguments, finite and in its domain, when concrete
+    (one host pass over the parameters and the mesh's vertices; see `check_values`)."""
+    check_values(("lights", lights), ("material", material), ("back_material", back_material),
+                 ("mesh", mesh), ("model_view", model_view, "real"),
+                 ("projection", projection, "real"), ("background", background, "unit_interval"),
+                 ("global_ambient", global_ambient, "nonnegative"))
+
+
 def shade_fragments(
     fragments: Fragments,
     mesh: Mesh,
@@ -458,10 +468,17 @@ def shade_fragments(
 
     Returns:
         (H, W, 4) float RGBA, row 0 at the top.
+
+    Raises:
+        ValueError naming the leaf (`lights[0].position`, `material.shininess`, `model_view`,
+        `mesh.vertices`, ...) when a concrete value is NaN or inf or outside its domain, however
+        it was set (constructor, `eqx.tree_at`); nothing is checked under a trace.
     """
     opts = RenderOptions.build(options, option_kwargs)
     _check_scene_inputs(fragments, mesh, material, back_material)
     lights = _as_light_list(lights)
+    _check_leaves(mesh, lights, material, back_material, model_view, None, background,
+                  global_ambient)
     mv = _host_or_traced(model_view, "model_view")
     if mv.shape != (4, 4):
         raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
@@ -518,6 +535,13 @@ def render(
     the same (H, W, 4) array, bit for bit. It takes no `fragments` (each tile rasterizes its
     own; `capacity` is ignored). Under a JAX trace (jit, grad, vmap) the tiled path, a host
     loop, cannot run: the frame is then rendered whole (the same values, no memory bound).
+
+    Value checks: an eager call checks every leaf of its arguments (of the scene), however it
+    was set (constructor, `eqx.tree_at`, `scene.replace`): finite and in its domain, raising a
+    ValueError that names the leaf, e.g. "`lights[0].position` must be finite, got
+    [nan  1.  2.]". One host pass over the parameters and the mesh's vertices (never over the
+    pixels), about 0.1 ms: ~1% of an eager 256x256 render on the CPU. Under jit, vmap or grad
+    nothing is checked (`diffshade.check_params` adds run-time checks there).
     """
     from .scene import Scene, render_scene  # the scene module builds on this one
 
@@ -534,9 +558,12 @@ def render(
     if isinstance(mesh, Scene):
         if lights is not None or material is not None:
             raise TypeError("`render(scene)` takes no `lights` or `material`: they are in the scene")
-        if tile is not None:
-            return jnp.asarray(render_tiled(mesh, tile=tile, **option_kwargs))
-        return render_scene(mesh, fragments=fragments, **option_kwargs)
+        # every leaf of the scene, named by its path (`lights[0].position`), once for the call
+        check_values(("", mesh))
+        with nested_checks_done():
+            if tile is not None:
+                return jnp.asarray(render_tiled(mesh, tile=tile, **option_kwargs))
+            return render_scene(mesh, fragments=fragments, **option_kwargs)
     if lights is None or material is None:
         raise TypeError("`render(mesh, lights, material, ...)` needs `lights` and `material` "
                         "(or pass a Scene)")
@@ -546,15 +573,19 @@ def render(
         raise TypeError(f"`render` of a mesh needs the keyword arguments {missing} "
                         "(or pass a Scene with a Camera)")
     opts = RenderOptions.build(options, option_kwargs)
-    if tile is not None:
-        return jnp.asarray(render_tiled(
-            mesh, lights, material, model_view=model_view, projection=projection, width=width,
-            height=height, tile=tile, background=background, global_ambient=global_ambient,
-            back_material=back_material, options=opts))
-    if fragments is None:
-        fragments = rasterize(mesh, model_view=model_view, projection=projection, width=width,
-                              height=height, cull_backfaces=opts.cull_backfaces,
-                              capacity=capacity)
-    return shade_fragments(fragments, mesh, lights, material, model_view=model_view,
-                           background=background, global_ambient=global_ambient,
-                           back_material=back_material, options=opts)
+    if isinstance(mesh, Mesh):
+        _check_leaves(mesh, _as_light_list(lights), material, back_material, model_view,
+                      projection, background, global_ambient)
+    with nested_checks_done():      # rasterize, shade_fragments and the tiles: checked above
+        if tile is not None:
+            return jnp.asarray(render_tiled(
+                mesh, lights, material, model_view=model_view, projection=projection,
+                width=width, height=height, tile=tile, background=background,
+                global_ambient=global_ambient, back_material=back_material, options=opts))
+        if fragments is None:
+            fragments = rasterize(mesh, model_view=model_view, projection=projection,
+                                  width=width, height=height, cull_backfaces=opts.cull_backfaces,
+                                  capacity=capacity)
+        return shade_fragments(fragments, mesh, lights, material, model_view=model_view,
+                               background=background, global_ambient=global_ambient,
+                               back_material=back_material, options=opts)

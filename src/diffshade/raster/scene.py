@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._validate import check_values, nested_checks_done
 from ..geometry.mesh import Mesh
 from ..shading.lighting import _as_light_list, shade
 from ..shading.lights import Light
@@ -197,19 +198,21 @@ def render_scene(scene: Scene, *, fragments: Fragments | None = None,
     """
     if not isinstance(scene, Scene):
         raise TypeError(f"`scene` must be a diffshade Scene, got {type(scene).__name__}")
+    check_values(("", scene))       # every leaf, named by its path; skipped inside `render`
     if option_kwargs:
         scene = scene.replace(**option_kwargs)
-    if isinstance(scene.geometry, GBuffer):
-        if fragments is not None:
-            raise TypeError("`fragments` applies to mesh scenes; a GBuffer scene is shaded "
-                            "directly")
-        return _shade_gbuffer(scene)
-    if fragments is None:
-        fragments = rasterize_scene(scene)
-    return shade_fragments(fragments, scene.geometry, list(scene.lights), scene.material,
-                           model_view=scene.camera.model_view, background=scene.background,
-                           global_ambient=scene.global_ambient,
-                           back_material=scene.back_material, options=scene.options)
+    if isinstance(scene.geometry, GBuffer) and fragments is not None:
+        raise TypeError("`fragments` applies to mesh scenes; a GBuffer scene is shaded "
+                        "directly")
+    with nested_checks_done():      # the scene's leaves are checked above
+        if isinstance(scene.geometry, GBuffer):
+            return _shade_gbuffer(scene)
+        if fragments is None:
+            fragments = rasterize_scene(scene)
+        return shade_fragments(fragments, scene.geometry, list(scene.lights), scene.material,
+                               model_view=scene.camera.model_view, background=scene.background,
+                               global_ambient=scene.global_ambient,
+                               back_material=scene.back_material, options=scene.options)
 
 
 def changes_coverage(scene: Scene, free) -> bool:

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from .._validate import as_float_array, check_choice, check_finite, rgb
+from .._validate import as_float_array, check_choice, check_finite, check_values, rgb
 from .kernel import UNROLL_LIMIT, Config, _stack_last, shade_kernel
 from .kernel import spot_constants as _spot_constants
 from .lights import DirectionalLight, Light, PointLight, SpotLight
@@ -313,11 +313,23 @@ def shade(
             CPU, value_and_grad about as fast, jvp 1.4-1.6x slower and both slower to compile
             (see diffshade.shading.kernel). Values are the same either way.
 
+    Raises:
+        ValueError naming the leaf (e.g. "`lights[0].position` must be finite, got [nan 1. 2.]",
+        "`material.shininess` must be >= 0, got -1.0") when a concrete value is NaN or inf or
+        outside its domain, however it was set (constructor, `eqx.tree_at`): every leaf of
+        `lights`, `material`, `back_material`, `global_ambient`, `eye`, `points` and `normals`.
+        Under jit/vmap/grad nothing is checked (use `diffshade.check_params` there).
+
     Returns:
         Unclamped linear RGB, shape broadcast(points, normals)[:-1] + (3,). The opacity is
         `material.alpha`. Differentiable with respect to every float leaf of the inputs, in
         forward and reverse mode, to any order, under jit and vmap, with either `backward`.
     """
+    # Every leaf of the parameters, however it was set (constructor, eqx.tree_at, replace):
+    # finite and in its domain, when concrete (one host pass; nothing under a trace).
+    check_values(("lights", _as_light_list(lights)), ("material", material),
+                 ("back_material", back_material),
+                 ("global_ambient", global_ambient, "nonnegative"), ("eye", eye, "real"))
     return _shade(points, normals, lights, material, model=model, global_ambient=global_ambient,
                   local_viewer=local_viewer, two_sided=two_sided, eye=eye,
                   front_facing=front_facing, back_material=back_material, kernel=True,
