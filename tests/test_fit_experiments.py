@@ -19,6 +19,7 @@ sys.path.insert(0, str(EXPERIMENTS))
 import fit_attenuation  # noqa: E402
 import fit_cassini  # noqa: E402
 import fit_opengl_target  # noqa: E402
+import fit_real_targets  # noqa: E402
 import fit_spotlight  # noqa: E402
 
 
@@ -79,3 +80,17 @@ def test_opengl_targets_recovered_through_render(tmp_path):
         assert case["converged"], case["message"]
         # GL renders in float32: errors of a few 1e-6 are its rounding, not the fit's.
         assert case["max_rel_error"] <= 1e-4, (case["scene"], case["errors"])
+
+
+def test_real_targets_are_explained_and_within_their_error_bars(tmp_path):
+    r = run(fit_real_targets, tmp_path)
+    assert r["clipped_fraction"] > 0.005
+    c = r["cases"]
+    for name in ("8-bit linear PNG (load_target)", "8-bit sRGB PNG (encoding='srgb')"):
+        assert c[name]["explained"] is True, c[name]["message"]
+        assert c[name]["max_error_over_stderr"] <= 4.0, name
+    assert c["8-bit sRGB PNG read as linear"]["explained"] is False
+    assert c["float, noise unknown"]["explained"] is None
+    # without censoring the clipped highlight pulls the light far away
+    assert (c["8-bit linear PNG as a plain array"]["max_abs_error"]
+            > 20 * c["8-bit linear PNG (load_target)"]["max_abs_error"])
