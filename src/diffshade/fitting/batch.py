@@ -1,15 +1,40 @@
 """Batched fits: B independent least-squares problems in one compiled, vmapped solve.
 
-`fit_batch(render_fn, params0, targets, free=...)` (or `fit_batch(scene, targets, free=...)`)
+`fit_batch(render_fn, params0, targets, free=...)` or `fit_batch(scene, targets, free=...)`
 fits every target of a stack (B, H, W, C) with the same free leaves, by `jax.vmap` over
 `diffshade.fitting.solve` (the pure core of `fit`, default solver the bounded
-Levenberg-Marquardt; `solve`'s keywords pass through: `bounds`, `solver`, `mask`, `weights`,
-`loss`, `max_steps`, ...). `params0` is shared by all problems, or carries a leading B on its free
-leaves (one start per problem); `mask` and `weights` are shared or carry a leading B.
+Levenberg-Marquardt; `solve`'s keywords pass through: `bounds`, `solver`, `weights`, `loss`,
+`max_steps`, ...). `params0` (or the scene) is shared by all problems, or carries a leading B on
+its free leaves (one start per problem); `mask`, `weights` and `noise` are shared or carry a
+leading B. `targets` may also be a `Target` whose image has a leading B (its mask, noise and
+censoring shared or per problem), or a list of B `Target`s.
+
+Scenes. A G-buffer scene is shaded directly. A mesh scene is sized on the host for every
+problem before anything is traced (the rasterizer cannot count its slots under a trace), as
+`fit(scene, ...)` sizes one problem (`diffshade.fitting.scene_problem.batch_scene_render`):
+
+* no free leaf moves coverage (materials, lights, ambient, background): the scene is rasterized
+  once for the whole batch (the problems differ only in free leaves, so their coverage is the
+  same) and only shading runs inside the solve;
+* free camera or geometry leaves: each problem's start is counted (B starts when they carry a
+  leading B), the tile side is the one with the least work for the largest count, and the
+  static slot capacity is the largest of the problems' own capacities (each twice its start's
+  count, rounded up, or `capacity=`). Each problem keeps its own capacity as a traced limit: a
+  trial point beyond it renders as NaN and is rejected, as in that problem's separate fit.
+  Problems that end near their limit are listed in `notes` (and warned about).
+
+Spare slots and the tile side do not change the arithmetic of a frame that fits, so every
+problem's result equals its separate `fit` (to rounding, the same step count).
 
 Inside a vmapped while loop every problem keeps stepping until the last one stops (the finished
 ones are frozen, their values do not change), so a batch costs about B times the slowest
 problem's steps, in one kernel launch per step instead of B.
+
+Goodness of fit. With a known noise (a `Target` with `noise`, or `noise=`), every problem gets
+`reduced_chi2` and `explained` from `diffshade.fitting.goodness.goodness_of_fit`, as `fit`
+computes them, except that p counts every free parameter component (a batch computes no
+Jacobian at the solution; `fit` counts the determined directions, which differs only for an
+undetermined problem).
 
 Scale. One host, several devices (GPUs, or CPU devices with
 `XLA_FLAGS=--xla_force_host_platform_device_count=8` set before jax is imported):
@@ -36,7 +61,9 @@ problems are independent, so no communication is needed at all.
 
 from __future__ import annotations
 
+import itertools
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -49,9 +76,14 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, PyTree
 
-from ..raster.renderer import render
 from ..raster.scene import Scene
 from .least_squares import solve
+from .scene_problem import SceneRender, batch_scene_render, capacity_note, check_target_shape
+
+try:  # the Target class (diffshade.fitting.targets); batches of plain arrays need none
+    from .targets import Target
+except ImportError:  # pragma: no cover
+    Target = None
 
 __all__ = ["BatchFitResult", "fit_batch"]
 
@@ -62,7 +94,8 @@ class BatchFitResult(eqx.Module):
     Attributes:
         params: the fitted parameters, like `params0` (or the fitted `Scene`) with a leading B
             on every array leaf.
-        loss: (B,) final loss 0.5 * sum(residual^2) (masked and weighted, as `fit`).
+        loss: (B,) final loss 0.5 * sum(residual^2) (masked, weighted and whitened by the
+            noise, as `fit`).
         steps: (B,) solver steps.
         result: the optimistix `RESULTS` of each problem (batched).
         converged: (B,) bool: solver successful and loss finite.
@@ -70,6 +103,14 @@ class BatchFitResult(eqx.Module):
             stopped (default solver), else None.
         seconds: wall time of the batch, compilation included.
         devices: number of devices the batch was split over.
+        reduced_chi2: (B,) reduced chi^2 of each problem when the noise is known, else None.
+        explained: (B,) whether each problem's model explains its target (the chi-squared test
+            of `diffshade.fitting.goodness`; None entries where too few samples), else None.
+        goodness: a tuple of B `Goodness` (the whole test of each problem), else None.
+        capacity: the static chunk-slot capacity of a mesh scene batch that rasterizes inside
+            the solve, else None; `limits` (B,) each problem's own capacity.
+        notes: (problem index, sentence) for every problem whose fitted scene needs at least
+            95% of its slot capacity (the fit may have stopped at that limit).
     """
 
     params: PyTree
@@ -80,6 +121,12 @@ class BatchFitResult(eqx.Module):
     reason: np.ndarray | None
     seconds: float
     devices: int = 1
+    reduced_chi2: np.ndarray | None = None
+    explained: np.ndarray | None = None
+    goodness: tuple | None = None
+    capacity: int | None = None
+    limits: np.ndarray | None = None
+    notes: tuple = ()
 
     def __getitem__(self, i):
         """The parameters of problem `i` (a pytree like `params0`)."""
@@ -101,12 +148,34 @@ def _is_array(x):
     return isinstance(x, jax.Array | np.ndarray)
 
 
-def _batch_axes(render_fn, params0, targets, free, batched):
-    """in_axes for params0: None (shared) or 0 on the free leaves that carry the batch."""
-    b = targets.shape[0]
-    single = tuple(targets.shape[1:])
+def _batch_axes(render_fn, params0, b, single, free, batched):
+    """in_axes for params0: None (shared) or 0 on the free leaves that carry the batch.
+
+    `batched`: None (inferred: when params0 does not render one target's shape, the free
+    leaves with a leading B carry it; where B equals a leaf's own length, e.g. B = 3 and a
+    (3,) colour, the largest set of them whose slices render one target's shape), a bool, or
+    a function selecting the leaves that carry B (like `free`)."""
     mask = _free_mask(params0, free)
-    shape_of = lambda p: tuple(jax.eval_shape(render_fn, p).shape)
+    shape_of = lambda p: tuple(jax.eval_shape(render_fn, p).shape)  # noqa: E731
+    if callable(batched):
+        chosen = _free_mask(params0, batched)
+        axes = jax.tree_util.tree_map(
+            lambda leaf, m, c: 0 if (c and _is_array(leaf) and jnp.ndim(leaf) > 0
+                                     and jnp.shape(leaf)[0] == b) else None,
+            params0, mask, chosen)
+        if not any(a == 0 for a in jax.tree_util.tree_leaves(axes)):
+            raise ValueError(f"`batched` selects no leaf with a leading batch axis of size "
+                             f"B = {b}")
+        if jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+                lambda a, m: a == 0 and not m, axes, mask)).count(True):
+            raise ValueError("`batched` selects leaves that `free` does not: only free leaves "
+                             "may differ between the problems")
+        renders = shape_of(_take(params0, axes, 0))
+        if renders != single:
+            raise ValueError(f"`params0` with a leading B on the leaves `batched` selects "
+                             f"renders shape {renders} per problem, but each target has shape "
+                             f"{single}")
+        return axes
     if batched is None:
         try:
             batched = shape_of(params0) != single
@@ -117,15 +186,31 @@ def _batch_axes(render_fn, params0, targets, free, batched):
     axes = jax.tree_util.tree_map(
         lambda leaf, m: 0 if (m and _is_array(leaf) and jnp.ndim(leaf) > 0
                               and jnp.shape(leaf)[0] == b) else None, params0, mask)
-    if not any(a == 0 for a in jax.tree_util.tree_leaves(axes)):
+    leaves, treedef = jax.tree_util.tree_flatten(axes, is_leaf=lambda x: x is None)
+    candidates = [i for i, a in enumerate(leaves) if a == 0]
+    if not candidates:
         raise ValueError(
             f"`params0` renders shape {shape_of(params0)} but each target has shape {single}, "
             f"and none of its free leaves has a leading batch axis of size B = {b}")
-    first = jax.tree_util.tree_map(lambda leaf, a: leaf[0] if a == 0 else leaf, params0, axes)
-    if shape_of(first) != single:
-        raise ValueError(f"`params0` with a leading B on its free leaves renders shape "
-                         f"{shape_of(first)} per problem, but each target has shape {single}")
-    return axes
+    renders = None
+    for k in range(len(candidates), 0, -1):
+        for subset in itertools.combinations(candidates, k):
+            trial = treedef.unflatten([0 if i in subset else None
+                                       for i in range(len(leaves))])
+            try:
+                renders = shape_of(_take(params0, trial, 0))
+            except Exception:
+                continue
+            if renders == single:
+                return trial
+    raise ValueError(f"`params0` with a leading B on its free leaves renders shape "
+                     f"{renders if renders is not None else 'nothing (it fails)'} per problem, "
+                     f"but each target has shape {single}")
+
+
+def _take(tree, axes, i):
+    """Problem `i` of `tree`: its leaves with axis 0 in `axes` indexed at i."""
+    return jax.tree_util.tree_map(lambda leaf, a: leaf[i] if a == 0 else leaf, tree, axes)
 
 
 def _per_problem(x, name, b, target_shape):
@@ -137,6 +222,12 @@ def _per_problem(x, name, b, target_shape):
     if len(shape) >= 1 and shape[0] == b and full[:len(shape)] == tuple(shape) and (
             len(shape) >= len(full) - 1):
         return 0
+    if len(shape) == len(full) and shape[0] == b:
+        try:
+            np.broadcast_shapes(shape[1:], tuple(target_shape))
+            return 0
+        except ValueError:
+            pass
     try:
         np.broadcast_shapes(shape if len(shape) != len(target_shape) - 1 else shape + (1,),
                             tuple(target_shape))
@@ -144,6 +235,107 @@ def _per_problem(x, name, b, target_shape):
         raise ValueError(f"`{name}` {shape} must broadcast to one target {tuple(target_shape)} "
                          f"or carry a leading B = {b}: ({b}, ...)") from err
     return None
+
+
+def _noise_axis(x, name, b, target_shape):
+    """(value, axis) of a noise (or censoring) array: a (B,) vector that does not broadcast to
+    one target is one value per problem (reshaped to (B, 1, ..., 1))."""
+    if x is None:
+        return None, None
+    shape = np.shape(x)
+    if len(shape) == 1 and shape[0] == b and b > 1:
+        try:
+            np.broadcast_shapes(shape, tuple(target_shape))
+        except ValueError:
+            return jnp.reshape(jnp.asarray(x), (b,) + (1,) * len(target_shape)), 0
+    return x, _per_problem(x, name, b, target_shape)
+
+
+def _expanded(m, ndim):
+    """A mask over the leading axes of an ndim-array, with trailing unit axes."""
+    return np.reshape(m, np.shape(m) + (1,) * (ndim - np.ndim(m)))
+
+
+def _host_field(x, axis, i, shape):
+    """Problem i's value of a target field, broadcast to one target's `shape` (host)."""
+    v = np.asarray(x if axis is None else x[i])
+    return np.broadcast_to(_expanded(v, len(shape)), shape)
+
+
+def _stack_targets(items):
+    """A list of `Target`s as one Target with a leading B on every field."""
+    images = [np.asarray(t.image) for t in items]
+    shapes = {im.shape for im in images}
+    if len(shapes) != 1:
+        raise ValueError(f"the targets of a batch must share one shape, got {sorted(shapes)}")
+    shape = images[0].shape
+
+    def stack(field, fill, dtype):
+        vals = [getattr(t, field) for t in items]
+        if all(v is None for v in vals):
+            return None
+        if fill is None and any(v is None for v in vals):
+            raise ValueError(f"`{field}` is known for some targets of the batch and not for "
+                             f"others; give every target a `{field}` or none")
+        return np.stack([np.broadcast_to(fill if v is None else
+                                         _expanded(np.asarray(v, dtype), len(shape)),
+                                         shape).astype(dtype) for v in vals])
+
+    return Target(image=np.stack(images), mask=stack("mask", True, bool),
+                  noise=stack("noise", None, np.float64),
+                  censored=stack("censored", 0, np.int8))
+
+
+def _batch_target(targets, noise):
+    """(images (B, ...), Target or None, its in_axes or None): the stack of targets; a
+    `Target` (given, stacked from a list, or made for `noise=`) carries the per-problem or
+    shared mask, noise and censoring."""
+    is_target = Target is not None and isinstance(targets, Target)
+    if (Target is not None and isinstance(targets, list | tuple) and targets
+            and all(isinstance(t, Target) for t in targets)):
+        targets, is_target = _stack_targets(targets), True
+    images = targets.image if is_target else targets
+    images = images if isinstance(images, jax.Array) else np.asarray(images)
+    if images.ndim < 1 or images.shape[0] < 1:
+        raise ValueError(f"`targets` must have a leading batch axis B >= 1, got shape "
+                         f"{tuple(images.shape)}")
+    if not jnp.issubdtype(images.dtype, jnp.floating):
+        images = np.asarray(images, dtype=jnp.result_type(float))
+    if not is_target and noise is None:
+        return images, None, None
+    if Target is None:  # pragma: no cover
+        raise TypeError("a known `noise` needs diffshade.fitting.targets")
+    b, single = int(images.shape[0]), tuple(images.shape[1:])
+    mask, censored = (targets.mask, targets.censored) if is_target else (None, None)
+    noise = noise if noise is not None else (targets.noise if is_target else None)
+    m_axis = _per_problem(mask, "targets.mask", b, single)
+    noise, n_axis = _noise_axis(noise, "noise", b, single)
+    if noise is not None and not isinstance(noise, jax.core.Tracer):
+        sig = np.asarray(noise, dtype=np.float64)
+        if not np.all(np.isfinite(sig)) or np.any(sig <= 0):
+            raise ValueError("`noise` must be finite and > 0 everywhere")
+    censored, c_axis = _noise_axis(censored, "targets.censored", b, single)
+    tgt = Target(image=images, mask=mask, noise=noise, censored=censored)
+    return images, tgt, Target(image=0, mask=m_axis, noise=n_axis, censored=c_axis)
+
+
+def _check_finite(images, masks):
+    """ValueError unless `images` are finite wherever every mask in `masks` ((value, axis),
+    per problem or shared) keeps them."""
+    bad = ~np.isfinite(np.asarray(images))
+    if not bad.any():
+        return
+    full = images.shape
+    for m, axis in masks:
+        if m is None:
+            continue
+        m = np.asarray(m, bool)
+        keep = (np.broadcast_to(_expanded(m, len(full)), full) if axis == 0 else
+                np.broadcast_to(_expanded(m, len(full) - 1), full[1:]))
+        bad = bad & keep
+    if bad.any():
+        raise ValueError("`targets` must be finite where they are used, got NaN or inf (mask "
+                         "such pixels with `mask`)")
 
 
 def _pad(x, axis, b, n):
@@ -184,62 +376,149 @@ def _mesh_of(targets, mesh, axis):
     return None, None
 
 
+class _SceneProblem(eqx.Module):
+    """The render of one problem of a scene batch: params are (scene, (fragments, limit)), the
+    shared coverage or None and the problem's own slot limit or None. Hashable (static)."""
+
+    core: SceneRender = eqx.field(static=True)
+
+    def __call__(self, params):
+        scene, (fragments, limit) = params
+        return self.core(scene, fragments, limit)
+
+
+def _on_scene(where):
+    """`where` (a function of the scene) as a function of (scene, extra)."""
+    return lambda params: where(params[0])
+
+
+def _scene_bounds(bounds):
+    """`bounds` triples whose `where` selects from the scene, for params (scene, extra)."""
+    if bounds is None:
+        return None
+    items = [bounds] if (isinstance(bounds, tuple) and len(bounds) == 3
+                         and callable(bounds[0])) else bounds
+    try:
+        return [(_on_scene(w), lo, hi) for w, lo, hi in items]
+    except (TypeError, ValueError) as err:
+        raise TypeError("`bounds` must be a sequence of (where, lower, upper) triples, e.g. "
+                        "[(lambda s: s.lights[0].position, (-3, -3, -1), (3, 3, 4))]") from err
+
+
+def _none_tree(tree):
+    return jax.tree_util.tree_map(lambda _: None, tree)
+
+
+def _censored_residual(r, censor):
+    """A censored sample's residual counts only where the model is on its wrong side (as
+    `fit`'s residuals)."""
+    if censor is None:
+        return r
+    censor = jnp.broadcast_to(censor, r.shape)
+    return jnp.where(((censor > 0) & (r > 0)) | ((censor < 0) & (r < 0)), 0.0, r)
+
+
+def _goodness(raw, scale, tgt, t_axes, p):
+    """One `Goodness` per problem from its residuals and whitening at the solution."""
+    from .goodness import goodness_of_fit
+
+    out = []
+    shape = raw.shape[1:]
+    for i in range(raw.shape[0]):
+        sigma = _host_field(tgt.noise, t_axes.noise, i, shape)
+        contributes = True
+        if tgt.censored is not None:
+            censor = _host_field(tgt.censored, t_axes.censored, i, shape)
+            contributes = ~((censor != 0) & (raw[i] == 0))
+        out.append(goodness_of_fit(raw[i], scale[i], sigma, contributes, p))
+    return tuple(out)
+
+
 def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=None, *, free,
               mesh: Mesh | None = None, axis: str | None = None, batched: bool | None = None,
-              mask=None, weights=None, progress: bool = False, **solve_kwargs) -> BatchFitResult:
+              mask=None, weights=None, noise=None, capacity: int | None = None,
+              progress: bool = False, **solve_kwargs) -> BatchFitResult:
     """Fit B targets at once: `fit_batch(render_fn, params0, targets, free=...)` or
     `fit_batch(scene, targets, free=...)`.
 
     Args:
-        render_fn: params -> image, or a `Scene` (then `params0` is the stack of targets).
+        render_fn: params -> image, or a `Scene` (then `params0` is the stack of targets):
+            a G-buffer scene, or a mesh scene sized on the host for every problem (see the
+            module docstring).
         params0: starting parameters shared by all problems, or with a leading B on the free
-            leaves (one start per problem).
-        targets: (B, ...) the images, each shaped like one render.
+            leaves (one start per problem); the same for the scene of the scene form.
+        targets: (B, ...) the images, each shaped like one render ((H, W, 3) or (H, W, 4) for
+            a scene); or a `Target` whose image has a leading B (mask, noise, censored shared
+            or with a leading B); or a list of B `Target`s (stacked).
         free: the leaves to fit, as `fit`.
         mesh: a `jax.sharding.Mesh`: split the batch across its devices (see the module
             docstring); `axis` names the mesh axis (default its first).
-        batched: whether `params0` carries the batch on its free leaves (default: inferred from
-            the render's shape).
-        mask, weights: shared, or with a leading B.
+        batched: whether `params0` (the scene) carries the batch on its free leaves (default:
+            inferred from the render's shape), or a function selecting the free leaves that
+            carry it (where B equals a leaf's own length, e.g. B = 3 with (3,) colours).
+        mask, weights: shared, or with a leading B (a mask is and-ed with a Target's own).
+        noise: the per-sample standard deviation (overrides a Target's): shared (a scalar or
+            broadcastable to one target), one per problem ((B,), unless that also broadcasts
+            to one target), or with a leading B. Gives `reduced_chi2` and `explained`.
+        capacity: chunk slots of a mesh scene batch whose free leaves move coverage, every
+            problem's limit (default: each problem's own, twice its start's count); as `fit`.
         progress: print one line when the batch is done.
         **solve_kwargs: passed to `diffshade.fitting.solve` (`bounds`, `solver`, `loss`,
             `huber_delta`, `bounded_colours`, `max_steps`, `rtol`, `atol`, ...).
 
     Returns:
-        A `BatchFitResult` (leading B on every field).
+        A `BatchFitResult` (leading B on every field). Each problem's result equals its
+        separate `fit` (to rounding, with the same step count).
     """
     t0 = time.perf_counter()
-    if isinstance(render_fn, Scene):
+    if "return_solution" in solve_kwargs:
+        raise TypeError("`return_solution` is not an option of fit_batch")
+    if "target" in solve_kwargs:
+        raise TypeError("fit_batch takes the stack of targets as `targets`")
+    scene_form = isinstance(render_fn, Scene)
+    if scene_form:
         if targets is not None:
             raise TypeError("fit_batch(scene, targets, free=...) takes no separate params0")
         scene, targets = render_fn, params0
-        params0, call = scene, lambda p, t, **kw: solve(p, t, free=free, **kw)
-        shape_fn = lambda s: render(s)
     else:
         if not callable(render_fn):
             raise TypeError(f"`render_fn` must be callable or a Scene, got "
                             f"{type(render_fn).__name__}")
         if targets is None:
             raise TypeError("fit_batch(render_fn, params0, targets, free=...) needs `targets`")
-        fn = render_fn
-        call = lambda p, t, **kw: solve(fn, p, t, free=free, **kw)
-        shape_fn = render_fn
-    if "return_solution" in solve_kwargs:
-        raise TypeError("`return_solution` is not an option of fit_batch")
-    targets = targets if isinstance(targets, jax.Array) else np.asarray(targets)
-    if targets.ndim < 1 or targets.shape[0] < 1:
-        raise ValueError(f"`targets` must have a leading batch axis B >= 1, got shape "
-                         f"{tuple(targets.shape)}")
-    if not jnp.issubdtype(targets.dtype, jnp.floating):
-        targets = np.asarray(targets, dtype=jnp.result_type(float))
-    if not bool(np.all(np.isfinite(np.asarray(targets)))):
-        raise ValueError("`targets` must be finite, got NaN or inf (mask such pixels with "
-                         "`mask`)")
-    b = int(targets.shape[0])
-    p_axes = _batch_axes(shape_fn, params0, targets, free, batched)
-    m_axis = _per_problem(mask, "mask", b, targets.shape[1:])
-    w_axis = _per_problem(weights, "weights", b, targets.shape[1:])
-    dev_mesh, dev_axis = _mesh_of(targets, mesh, axis)
+        if capacity is not None:
+            raise ValueError("`capacity` applies to fit_batch(scene, targets, ...) with a mesh "
+                             "scene; a render_fn sizes its own rasterization")
+    images, tgt, t_axes = _batch_target(targets, noise)
+    b, single = int(images.shape[0]), tuple(images.shape[1:])
+    m_axis = _per_problem(mask, "mask", b, single)
+    w_axis = _per_problem(weights, "weights", b, single)
+    _check_finite(images, [(mask, m_axis)] + ([] if tgt is None else
+                                              [(tgt.mask, t_axes.mask)]))
+
+    plan = None
+    if scene_form:
+        channels = check_target_shape(scene, single)
+        probe = SceneRender(channels, 64, 8)      # shapes only: a traced rasterization
+        s_axes = _batch_axes(lambda s: probe(s, None), scene, b, single, free, batched)
+        starts = [scene] if s_axes is None else [_take(scene, s_axes, i) for i in range(b)]
+        plan = batch_scene_render(starts, single, free, capacity, b)
+        limits = None if plan.limits is None else jnp.asarray(plan.limits)
+        params0 = (scene, (plan.fragments, limits))
+        p_axes = (_none_tree(scene) if s_axes is None else s_axes,
+                  (_none_tree(plan.fragments), None if limits is None else 0))
+        if not any(a == 0 for a in jax.tree_util.tree_leaves(p_axes)):
+            p_axes = None
+        fn, fn_free = _SceneProblem(plan.render), _on_scene(free)
+        kwargs = dict(solve_kwargs)
+        if "bounds" in kwargs:
+            kwargs["bounds"] = _scene_bounds(kwargs["bounds"])
+        key_fn = fn
+    else:
+        p_axes = _batch_axes(render_fn, params0, b, single, free, batched)
+        fn, fn_free, kwargs, key_fn = render_fn, free, solve_kwargs, id(render_fn)
+    known_noise = tgt is not None and tgt.noise is not None
+    dev_mesh, dev_axis = _mesh_of(images, mesh, axis)
     n_dev = 1 if dev_mesh is None else int(dev_mesh.shape[dev_axis])
     n = -(-b // n_dev) * n_dev
 
@@ -248,28 +527,42 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
 
     def one(target, dyn_i, m_i, w_i):
         p = eqx.combine(dyn_i, static)
-        params, sol = call(p, target, mask=m_i, weights=w_i, return_solution=True,
-                           **solve_kwargs)
+        params, sol = solve(fn, p, target, free=fn_free, mask=m_i, weights=w_i,
+                            return_solution=True, **kwargs)
         stats = sol.stats
-        loss = stats.get("loss", jnp.asarray(jnp.nan, target.dtype))
+        image = target.image if tgt is not None else target
+        loss = stats.get("loss", jnp.asarray(jnp.nan, image.dtype))
         reason = stats.get("reason", jnp.asarray(-1, jnp.int32))
         ok = (sol.result == optx.RESULTS.successful) & jnp.isfinite(loss)
         p_dyn, _ = eqx.partition(params, eqx.is_array)
-        return p_dyn, loss, stats["num_steps"], sol.result, ok, reason
+        out = (p_dyn, loss, stats["num_steps"], sol.result, ok, reason)
+        if known_noise:
+            # the residuals and whitening at the solution, as `fit` forms them
+            from .least_squares import _prepare_target
+
+            img, scale, censor, _ = _prepare_target(target, m_i, w_i, None, image.shape)
+            raw = _censored_residual(fn(params) - img, censor)
+            out = out + (raw, scale)
+        return out
 
     d_axes = dyn_axes if p_axes is not None else None
-    batched_fn = jax.vmap(one, in_axes=(0, d_axes, m_axis, w_axis))
-    args = (_pad(jnp.asarray(targets), 0, b, n),
+    batched_fn = jax.vmap(one, in_axes=(0 if tgt is None else t_axes, d_axes, m_axis, w_axis))
+    pad = lambda x, a: x if x is None else _pad(jnp.asarray(x), a, b, n)  # noqa: E731
+    args = (pad(images, 0) if tgt is None else
+            Target(image=pad(tgt.image, 0), mask=pad(tgt.mask, t_axes.mask),
+                   noise=pad(tgt.noise, t_axes.noise),
+                   censored=pad(tgt.censored, t_axes.censored)),
             dyn if p_axes is None else jax.tree_util.tree_map(
                 lambda x, a: _pad(x, a, b, n), dyn, dyn_axes),
-            None if mask is None else _pad(jnp.asarray(mask), m_axis, b, n),
-            None if weights is None else _pad(jnp.asarray(weights), w_axis, b, n))
+            None if mask is None else pad(mask, m_axis),
+            None if weights is None else pad(weights, w_axis))
 
     def build():
         if dev_mesh is None:
             return jax.jit(batched_fn)
         spec = P(dev_axis)
-        specs = (spec,
+        specs = (spec if tgt is None else
+                 jax.tree_util.tree_map(lambda _, a: spec if a == 0 else P(), tgt, t_axes),
                  jax.tree_util.tree_map(lambda _: P(), dyn) if p_axes is None else
                  jax.tree_util.tree_map(lambda _, a: spec if a == 0 else P(), dyn,
                                         dyn_axes),
@@ -280,31 +573,59 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
 
     # Compiled runners are kept per (function, free, options, structure, mesh); the entry
     # holds the function and `free` themselves, so that their ids stay theirs.
-    key = (id(render_fn), id(free), repr(sorted(solve_kwargs.items())),
+    key = (key_fn, id(free), repr(sorted(solve_kwargs.items())),
            jax.tree_util.tree_structure(dyn), repr(static), repr(d_axes), m_axis, w_axis,
-           mask is None, weights is None, dev_mesh, dev_axis)
+           mask is None, weights is None, dev_mesh, dev_axis,
+           None if tgt is None else (jax.tree_util.tree_structure(tgt), repr(t_axes)))
     entry = _compiled(key, lambda: (render_fn, free, build()))
     runner = entry[2]
     if dev_mesh is not None:
         sharding = NamedSharding(dev_mesh, P(dev_axis))
         replicated = NamedSharding(dev_mesh, P())
-        put = lambda x, a: jax.device_put(x, sharding if a == 0 else replicated)
-        args = (put(args[0], 0),
+        put = lambda x, a: jax.device_put(x, sharding if a == 0 else replicated)  # noqa: E731
+        args = (put(args[0], 0) if tgt is None else
+                jax.tree_util.tree_map(put, args[0], t_axes),
                 jax.tree_util.tree_map(lambda x: put(x, None), args[1]) if p_axes is None else
                 jax.tree_util.tree_map(put, args[1], dyn_axes),
                 None if mask is None else put(args[2], m_axis),
                 None if weights is None else put(args[3], w_axis))
-    p_dyn, loss, steps, result, ok, reason = runner(*args)
+    outs = runner(*args)
+    p_dyn, loss, steps, result, ok, reason = outs[:6]
     params = eqx.combine(jax.tree_util.tree_map(lambda x: x[:b], p_dyn), static)
+    if scene_form:
+        params = params[0]
     loss = np.asarray(loss)[:b]
     steps = np.asarray(steps)[:b]
     ok = np.asarray(ok)[:b]
     reason = np.asarray(reason)[:b]
     result = jax.tree_util.tree_map(lambda x: x[:b], result)
+
+    red = explained = good = None
+    if known_noise:
+        raw, scale = (np.asarray(x, dtype=np.float64)[:b] for x in outs[6:8])
+        first = jax.tree_util.tree_map(lambda x: x[0], params)
+        p_free = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(free(first)))
+        good = _goodness(raw, scale, tgt, t_axes, p_free)
+        red = np.array([g.reduced_chi2 for g in good])
+        flags = [g.explained for g in good]
+        explained = (np.array(flags, bool) if all(f is not None for f in flags)
+                     else np.array(flags, object))
+
+    notes = ()
+    if plan is not None and plan.limits is not None:
+        notes = tuple((i, note) for i in range(b) if (note := capacity_note(
+            SceneRender(plan.render.channels, int(plan.limits[i]), plan.render.chunk),
+            jax.tree_util.tree_map(lambda x, i=i: x[i], params))))
+        if notes:
+            warnings.warn("fit_batch: " + "; ".join(f"problem {i}: {s}" for i, s in notes),
+                          RuntimeWarning, stacklevel=2)
     seconds = time.perf_counter() - t0
     if progress:
         print(f"  fit_batch: {b} problems on {n_dev} device(s), {int(ok.sum())} converged, "
               f"median loss {np.median(loss):.3e}, {seconds:.2f} s", flush=True)
     return BatchFitResult(params=params, loss=loss, steps=steps, result=result, converged=ok,
                           reason=None if np.all(reason < 0) else reason, seconds=seconds,
-                          devices=n_dev)
+                          devices=n_dev, reduced_chi2=red, explained=explained, goodness=good,
+                          capacity=None if plan is None or plan.limits is None else
+                          plan.render.capacity,
+                          limits=None if plan is None else plan.limits, notes=notes)

@@ -15,9 +15,20 @@ triangles missing; a fit that ends near the capacity says so (`capacity_note`). 
 piecewise constant in these leaves: the fit sees only the shading's gradients (how the surface
 points under fixed pixels, their normals and the eye and light vectors move), not the
 silhouettes' motion.
+
+Batches (`fit_batch(scene, targets, free=...)`, `batch_scene_render`) are sized the same way on
+the host, for every problem: coverage that no free leaf moves is rasterized once for the whole
+batch (the batch's free leaves cannot change it); otherwise each problem's start is counted, the
+tile side is the one with the least work for the worst problem, and the static capacity is the
+largest of the problems' capacities, while every problem keeps its own as a traced limit (a
+trial point beyond it renders as NaN, as in that problem's own fit). The tile side and spare
+slots do not change the arithmetic of a frame that fits: the batched renders are those of the
+separate fits.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -26,11 +37,12 @@ import numpy as np
 from .._validate import is_concrete
 from ..raster import scene as scene_module
 from ..raster.gbuffer import GBuffer
-from ..raster.rasterizer import _best_chunk, _round_capacity, count_chunks
+from ..raster.rasterizer import Fragments, _best_chunk, _round_capacity, count_chunks
 from ..raster.scene import Scene
 
 __all__ = ["SceneRender", "UserRender", "scene_render_fn", "slot_capacity", "capacity_note",
-           "check_capacity", "CAPACITY_HEADROOM"]
+           "check_capacity", "check_target_shape", "batch_scene_render", "BatchScene",
+           "CAPACITY_HEADROOM"]
 
 CAPACITY_HEADROOM = 2   # capacity of a moving-coverage fit: this many times the start's slots
 
@@ -41,14 +53,15 @@ class SceneRender(eqx.Module):
 
     With `capacity` set (a fit whose free leaves move coverage) a traced call rasterizes with
     that many chunk slots of side `chunk`, and a frame that needs more renders as NaN (a
-    rejected trial point) instead of raising.
+    rejected trial point) instead of raising. `limit` (traced, at most `capacity`) lowers that
+    threshold for one problem of a batch whose static capacity is the largest of several.
     """
 
     channels: int = eqx.field(static=True)
     capacity: int | None = eqx.field(static=True, default=None)
     chunk: int | None = eqx.field(static=True, default=None)
 
-    def __call__(self, scene, fragments):
+    def __call__(self, scene, fragments, limit=None):
         if fragments is not None or self.capacity is None or isinstance(scene.geometry,
                                                                          GBuffer):
             img = scene_module.render_scene(scene, fragments=fragments)
@@ -58,7 +71,8 @@ class SceneRender(eqx.Module):
         img = scene_module.render_scene(scene, fragments=frags)[..., : self.channels]
         if not is_concrete(frags.n_chunks):
             # concrete calls count their own slots and never overflow
-            img = jnp.where(frags.n_chunks > self.capacity, jnp.nan, img)
+            img = jnp.where(frags.n_chunks > (self.capacity if limit is None else limit),
+                            jnp.nan, img)
         return img
 
 
@@ -131,6 +145,31 @@ def slot_capacity(scene: Scene, capacity: int | None = None,
     return chunk, capacity
 
 
+def check_target_shape(scene: Scene, shape) -> int:
+    """The channel count (3 or 4) of a scene fit's `target` of `shape`; ValueError otherwise."""
+    shape = tuple(shape)
+    if len(shape) != 3 or shape[-1] not in (3, 4):
+        raise ValueError(f"`target` of a scene fit must be RGB (H, W, 3) or RGBA (H, W, 4), got "
+                         f"shape {shape}")
+    h, w = scene.size
+    if shape[:2] != (h, w):
+        raise ValueError(f"`target` is {shape[0]}x{shape[1]} but the scene renders {h}x{w}")
+    return int(shape[-1])
+
+
+def _moves(scene, free):
+    try:
+        return scene_module.changes_coverage(scene, free)
+    except Exception as err:
+        raise ValueError(f"`free` must select leaves of the scene, e.g. lambda s: "
+                         f"(s.material.diffuse, s.lights[0].position): {err}") from err
+
+
+_TRACED_CAPACITY = ("`capacity` (chunk slots of the rasterization inside the solve) must be "
+                    "given when the scene's geometry or camera is traced and free; size it with "
+                    "diffshade.count_chunks on a concrete scene, with headroom for the moves")
+
+
 def scene_render_fn(scene: Scene, target, free, capacity: int | None = None):
     """(render_fn, extra, rasterized_once) for a scene fit against `target` (H, W, 3 or 4).
 
@@ -139,33 +178,93 @@ def scene_render_fn(scene: Scene, target, free, capacity: int | None = None):
     if not isinstance(scene, Scene):
         raise TypeError(f"`scene` must be a diffshade Scene, got {type(scene).__name__}")
     capacity = check_capacity(capacity)
-    shape = np.shape(target)
-    if len(shape) != 3 or shape[-1] not in (3, 4):
-        raise ValueError(f"`target` of a scene fit must be RGB (H, W, 3) or RGBA (H, W, 4), got "
-                         f"shape {shape}")
-    h, w = scene.size
-    if shape[:2] != (h, w):
-        raise ValueError(f"`target` is {shape[0]}x{shape[1]} but the scene renders {h}x{w}")
-    channels = int(shape[-1])
+    channels = check_target_shape(scene, np.shape(target))
     if isinstance(scene.geometry, GBuffer):
         if capacity is not None:
             raise ValueError("`capacity` applies to mesh scenes; a GBuffer scene is shaded "
                              "directly, without rasterization")
         return SceneRender(channels), None, False
-    try:
-        moves = scene_module.changes_coverage(scene, free)
-    except Exception as err:
-        raise ValueError(f"`free` must select leaves of the scene, e.g. lambda s: "
-                         f"(s.material.diffuse, s.lights[0].position): {err}") from err
-    if moves:
+    if _moves(scene, free):
         if _is_concrete_scene(scene):
             chunk, capacity = slot_capacity(scene, capacity)
         elif capacity is None:
-            raise ValueError("`capacity` (chunk slots of the rasterization inside the solve) "
-                             "must be given when the scene's geometry or camera is traced and "
-                             "free; size it with diffshade.count_chunks on a "
-                             "concrete scene, with headroom for the moves")
+            raise ValueError(_TRACED_CAPACITY)
         else:
             chunk = None
         return SceneRender(channels, capacity, chunk), None, False
     return SceneRender(channels), scene_module.rasterize_scene(scene, capacity=capacity), True
+
+
+class BatchScene(NamedTuple):
+    """How the B problems of a batched scene fit render (`batch_scene_render`).
+
+    Attributes:
+        render: the `SceneRender` of every problem (static: channels, capacity, tile side).
+        fragments: the coverage shared by all problems when no free leaf moves it (rasterized
+            once, on the host), else None.
+        limits: (B,) int32: each problem's own slot capacity (what its separate fit would use;
+            the static `render.capacity` is their maximum), when free leaves move coverage;
+            else None.
+    """
+
+    render: SceneRender
+    fragments: Fragments | None
+    limits: np.ndarray | None
+
+
+def batch_scene_render(starts, target_shape, free, capacity: int | None = None,
+                       batch: int | None = None,
+                       headroom: float = CAPACITY_HEADROOM) -> BatchScene:
+    """The rendering of B scene fits that share `free`, sized on the host.
+
+    Args:
+        starts: the start scenes: one (shared by every problem) or B (one per problem), all
+            with the same static structure (only the free leaves differ).
+        target_shape: the shape of one target, (H, W, 3) or (H, W, 4).
+        free: the free leaves, as `fit`.
+        capacity: chunk slots (every problem's limit); default each problem's `headroom` x its
+            start's count, rounded up, as its own fit sizes it. It must hold every start's slots.
+        batch: B (default `len(starts)`).
+
+    Coverage that no free leaf moves is the same for every problem (only free leaves differ
+    between them): it is rasterized once, from the first start. Otherwise the tile side is the
+    one with the least work for the problems' largest slot counts, and `limits` holds each
+    problem's capacity in that tile side (the separate fit's, when it picks the same side).
+    """
+    starts = list(starts)
+    if not starts or not all(isinstance(s, Scene) for s in starts):
+        raise TypeError("`starts` must be one or more diffshade Scenes")
+    b = len(starts) if batch is None else int(batch)
+    if len(starts) not in (1, b):
+        raise ValueError(f"{len(starts)} start scenes for a batch of {b}")
+    scene = starts[0]
+    capacity = check_capacity(capacity)
+    channels = check_target_shape(scene, target_shape)
+    if isinstance(scene.geometry, GBuffer):
+        if capacity is not None:
+            raise ValueError("`capacity` applies to mesh scenes; a GBuffer scene is shaded "
+                             "directly, without rasterization")
+        return BatchScene(SceneRender(channels), None, None)
+    if not _moves(scene, free):
+        return BatchScene(SceneRender(channels),
+                          scene_module.rasterize_scene(scene, capacity=capacity), None)
+    if not all(_is_concrete_scene(s) for s in starts):
+        if capacity is None:
+            raise ValueError(_TRACED_CAPACITY)
+        return BatchScene(SceneRender(channels, capacity, None), None,
+                          np.full((b,), capacity, np.int32))
+    counts = [_slot_counts(s) for s in starts]
+    worst = {c: max(n[c] for n in counts) for c in counts[0]}
+    chunk = _best_chunk(worst)
+    if capacity is None:
+        limits = [_round_capacity(int(np.ceil(headroom * n[chunk]))) for n in counts]
+    else:
+        i = int(np.argmax([n[chunk] for n in counts]))
+        if capacity < worst[chunk]:
+            which = "the start scene" if len(starts) == 1 else f"the start of problem {i}"
+            raise ValueError(f"`capacity` = {capacity} chunk slots is below the {worst[chunk]} "
+                             f"that {which} needs (tiles of {chunk} pixels); leave it None for "
+                             f"{headroom:g}x each start's count")
+        limits = [capacity] * len(counts)
+    limits = np.broadcast_to(np.asarray(limits, np.int32), (b,)).copy()
+    return BatchScene(SceneRender(channels, int(limits.max()), chunk), None, limits)
