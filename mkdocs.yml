@@ -57,6 +57,7 @@ nav:
   - Home: index.md
   - Command line: cli.md
   - Scene files: scene-files.md
+  - Fitting real images: fitting-real-images.md
   - Notebooks:
       - Lighting: notebooks/01_lighting.ipynb
       - Rendering: notebooks/02_rendering.ipynb

@@ -30,14 +30,15 @@ def test_linear_png_records_its_encoding_and_is_censored_at_both_ends(tmp_path):
     img = np.full((4, 5, 4), 0.5)
     img[0, 0, :3] = 1.7          # clipped highlight
     img[1, 1, :3] = 0.0          # black
-    img[..., 3] = 1.0            # opaque: alpha at 255 is exact, not clipped
+    img[..., 3] = 0.5
+    img[0, 0, 3] = 1.0           # opaque
     path = save_png(tmp_path / "a.png", img)
     assert iio.immeta(path)["gamma"] == pytest.approx(1.0)       # gAMA chunk written
     t = ds.load_target(path)
     assert t.image.shape == (4, 5, 4)
     np.testing.assert_allclose(t.image[2, 2, :3], 128 / 255)
     assert float(t.noise) == pytest.approx(Q)
-    assert t.censored[0, 0].tolist() == [1, 1, 1, 0]
+    assert t.censored[0, 0].tolist() == [1, 1, 1, 1]
     assert t.censored[1, 1].tolist() == [-1, -1, -1, 0]
     assert t.censored[2, 2].tolist() == [0, 0, 0, 0]
     assert t.mask is None

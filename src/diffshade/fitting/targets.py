@@ -22,7 +22,8 @@ arrays:
   exact 0 wherever the model cannot go below 0). A fit uses censored samples one-sidedly: they
   contribute a residual only where the model is on the wrong side of them (a Tobit-style
   residual), so a clipped highlight never pulls the fit down to 1.
-* Colour channels only: an alpha channel is linear and never censored.
+* An alpha channel is linear (never sRGB-decoded); its samples at 0 and 1 are censored like
+  the others (an exact 0 or 1 has no rounding error to measure).
 * `.npy` / float files are linear, uncensored and have `noise=None` unless `noise` is given.
 
 Encodings: `"linear"` (the project's convention; `save_png` records it in the file with a
@@ -255,9 +256,8 @@ def load_target(path: str | os.PathLike, *, encoding: str | None = None, mask=No
         if enc == "srgb":
             image[..., :colour] = srgb_to_linear(v[..., :colour])
             sigma[..., :colour] = sigma_enc * _srgb_slope(v[..., :colour])
-        censored = np.zeros(v.shape, np.int8)
-        censored[..., :colour] = np.where(raw[..., :colour] >= levels, 1,
-                                          np.where(raw[..., :colour] <= 0, -1, 0))
+        # every channel: alpha at 0 or 1 is exact, and so carries no rounding error to count
+        censored = np.where(raw >= levels, 1, np.where(raw <= 0, -1, 0)).astype(np.int8)
         if noise is None:
             noise = np.asarray(sigma_enc) if np.all(sigma == sigma_enc) else sigma
         censored = censored if np.any(censored) else None
