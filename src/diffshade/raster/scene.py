@@ -163,6 +163,8 @@ def rasterize_scene(scene: Scene, *, capacity: int | None = None, chunk: int | N
     if not isinstance(scene.geometry, Mesh):
         raise TypeError("`rasterize_scene` needs a mesh scene; a GBuffer scene has no "
                         "rasterization")
+    # the leaves coverage depends on, named by their scene paths (skipped inside `render`)
+    check_values(("geometry", scene.geometry), ("camera", scene.camera))
     cam = scene.camera
     return rasterize(scene.geometry, model_view=cam.model_view, projection=cam.projection,
                      width=cam.width, height=cam.height,
