@@ -74,9 +74,11 @@ from ..shading.lights import DirectionalLight, SpotLight
 __all__ = ["TexelMaps", "fit_texels", "woodham"]
 
 _MAPS = ("diffuse", "specular", "shininess", "normals")
-_SHININESS_GRID = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0)
-# why a texel's solve ended
-REASONS = ("max_steps", "loss_floor", "ftol", "xtol", "damping", "non_finite")
+# the shininess starts of a restart
+_RESTART_SHININESS = (3.0, 8.0, 20.0, 50.0, 125.0, 300.0)
+# why a texel's solve ended ("noise_floor": at the noise floor, decreasing by a negligible amount)
+REASONS = ("max_steps", "loss_floor", "ftol", "xtol", "damping", "non_finite", "noise_floor")
+_CONVERGED_REASONS = (1, 2, 3, 4, 6)
 
 
 class TexelMaps(eqx.Module):
@@ -87,14 +89,34 @@ class TexelMaps(eqx.Module):
         specular: (H, W, 3) ks (the three channels equal with `specular_colour="grey"`).
         shininess: (H, W) s.
         normals: (H, W, 3) unit normals (eye space).
-        loss: (H, W) final 0.5 * sum of squared (weighted) residuals.
-        converged: (H, W) bool.
-        steps: (H, W) solver steps taken.
+        loss: (H, W) final 0.5 * sum of squared (weighted) residuals: the best over the
+            texel's starts.
+        converged: (H, W) bool: the solver stopped properly (a tolerance, the rounding floor or
+            the noise floor; not `max_steps`, not a non-finite loss). It says nothing about
+            which basin the texel ended in: that is `explained`.
+        steps: (H, W) solver steps taken (of the start that was kept).
         reason: (H, W) index into `diffshade.fitting.texels.REASONS` of why the solve stopped.
         diffuse_stderr, specular_stderr: (H, W, 3); shininess_stderr: (H, W); normal_stderr:
-            (H, W) angular standard error of the normal in radians.
+            (H, W) angular standard error of the normal in radians. From the residual
+            variance (sigma^2 (J^T J)^-1); ks and s get inf where `specular_determined` is
+            False.
         woodham_normals, woodham_diffuse: (H, W, 3) the closed-form Lambertian start.
         mask: (H, W) the texels solved.
+        explained: (H, W) bool: the final loss is consistent with the texel's noise floor
+            (at most `noise_floor` (1 + z sqrt(2 / (M - P))), z = `explain_z`; see the module
+            docstring). False marks a texel still in a wrong basin (or a model that does not
+            fit, e.g. a cast shadow the weights did not remove).
+        specular_determined: (H, W) bool: the data determine the fitted ks and s: the
+            highlight peak (largest specular term of any sample) is above 3 noise sigma and
+            their standard errors under the noise are below `determined_rtol` of their
+            values. False where the highlight never reaches a light (ks c^s is all the data
+            say), or ks = 0 (s is then anything). True when neither ks nor s is fitted.
+        restarted: (H, W) bool: the texel was restarted (its first solve was not explained).
+        noise_floor: (H, W) the loss expected of a correct fit, 0.5 sum w sigma^2 (M - P) / M
+            over its M used samples (P free parameters), at least the rounding floor.
+        specular_peak: (H, W) the highlight peak above (weighted, linear units).
+        noise_estimate: the population estimate of a unit-weight sample's noise variance
+            sigma^2 (None when the noise was given).
         seconds: wall time, compilation included.
     """
 
@@ -113,13 +135,32 @@ class TexelMaps(eqx.Module):
     woodham_normals: Float[Array, "H W 3"]
     woodham_diffuse: Float[Array, "H W 3"]
     mask: Bool[Array, "H W"]
+    explained: Bool[Array, "H W"]
+    specular_determined: Bool[Array, "H W"]
+    restarted: Bool[Array, "H W"]
+    noise_floor: Float[Array, "H W"]
+    specular_peak: Float[Array, "H W"]
+    noise_estimate: float | None = eqx.field(static=True)
     seconds: float = eqx.field(static=True)
+
+    def _fraction(self, field) -> float:
+        m = np.asarray(self.mask)
+        return float(np.asarray(field)[m].mean()) if m.any() else 1.0
 
     @property
     def converged_fraction(self) -> float:
         """Fraction of the masked texels that converged."""
-        m = np.asarray(self.mask)
-        return float(np.asarray(self.converged)[m].mean()) if m.any() else 1.0
+        return self._fraction(self.converged)
+
+    @property
+    def explained_fraction(self) -> float:
+        """Fraction of the masked texels whose loss is at their noise floor."""
+        return self._fraction(self.explained)
+
+    @property
+    def restarted_fraction(self) -> float:
+        """Fraction of the masked texels that were restarted."""
+        return self._fraction(self.restarted)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -430,47 +471,48 @@ def _nonneg_lstsq(d, y):
     return u, jnp.sum((d @ u - y) ** 2)
 
 
+def _linear_at(layout, model, o, w, p, n, kd0, ks0, s, table):
+    """With the normal n and the shininess s fixed the image is linear in kd and ks: the free
+    ones by non-negative least squares. Returns (kd (3,), ks (3,), cost)."""
+    l, scale = _light_geometry(p, table)
+    a = (scale * jnp.maximum(l @ n, 0.0))[:, None] * table["diffuse"] * w      # (K, 3)
+    ch = jnp.eye(3, dtype=a.dtype)
+    b = (scale * _spec_factor(n, l, s, model))[:, None] * table["specular"] * w
+    y = o * w
+    cols = []
+    if layout.diffuse:
+        cols += [(a * ch[c]).reshape(-1) for c in range(3)]
+    else:
+        y = y - a * kd0
+    if layout.specular:
+        if layout.grey:
+            cols.append(b.reshape(-1))
+        else:
+            cols += [(b * ch[c]).reshape(-1) for c in range(3)]
+    else:
+        y = y - b * ks0
+    y = y.reshape(-1)
+    if not cols:
+        return kd0, ks0, jnp.sum(y * y)
+    u, cost = _nonneg_lstsq(jnp.stack(cols, 1), y)
+    kd = u[:3] if layout.diffuse else kd0
+    rest = u[3:] if layout.diffuse else u
+    ks = (jnp.broadcast_to(rest[0], (3,)) if layout.grey else rest) if layout.specular else ks0
+    return kd, ks, cost
+
+
 def _linear_start(layout, model, obs, sw, points, normals, kd_f, ks_f, s_f, table):
-    """With the normal fixed the image is linear in kd and ks: for each shininess of a grid
-    (coarse, then fine around the best) solve for the free ones by non-negative least squares,
-    and keep the best (kd, ks, s)."""
+    """For each shininess of a grid (coarse, then fine around the best) the linear kd, ks of
+    `_linear_at`; the best (kd, ks, s) is kept."""
     def one(o, w, p, n, kd0, ks0, s0):
-        l, scale = _light_geometry(p, table)
-        a = (scale * jnp.maximum(l @ n, 0.0))[:, None] * table["diffuse"] * w      # (K, 3)
-        ch = jnp.eye(3, dtype=a.dtype)
-
-        def trial(s):
-            b = (scale * _spec_factor(n, l, s, model))[:, None] * table["specular"] * w
-            y = o * w
-            cols = []
-            if layout.diffuse:
-                cols += [(a * ch[c]).reshape(-1) for c in range(3)]
-            else:
-                y = y - a * kd0
-            if layout.specular:
-                if layout.grey:
-                    cols.append(b.reshape(-1))
-                else:
-                    cols += [(b * ch[c]).reshape(-1) for c in range(3)]
-            else:
-                y = y - b * ks0
-            y = y.reshape(-1)
-            if not cols:
-                return kd0, ks0, jnp.sum(y * y)
-            u, cost = _nonneg_lstsq(jnp.stack(cols, 1), y)
-            kd = u[:3] if layout.diffuse else kd0
-            rest = u[3:] if layout.diffuse else u
-            ks = (jnp.broadcast_to(rest[0], (3,)) if layout.grey else rest) \
-                if layout.specular else ks0
-            return kd, ks, cost
-
+        trial = lambda s: _linear_at(layout, model, o, w, p, n, kd0, ks0, s, table)  # noqa: E731
         if not layout.shininess:
             kd, ks, _ = trial(s0)
             return kd, ks, s0
-        coarse = 2.0 ** jnp.arange(0.0, 10.01, 0.5, dtype=a.dtype)
+        coarse = 2.0 ** jnp.arange(0.0, 10.01, 0.5, dtype=o.dtype)
         kds, kss, cost = jax.vmap(trial)(coarse)
         best = coarse[jnp.argmin(cost)]
-        fine = best * 2.0 ** jnp.linspace(-0.5, 0.5, 11, dtype=a.dtype)
+        fine = best * 2.0 ** jnp.linspace(-0.5, 0.5, 11, dtype=o.dtype)
         kds, kss, cost = jax.vmap(trial)(fine)
         i = jnp.argmin(cost)
         return kds[i], kss[i], fine[i]
@@ -482,7 +524,12 @@ def _linear_start(layout, model, obs, sw, points, normals, kd_f, ks_f, s_f, tabl
 # Stage 3: projected Levenberg-Marquardt per texel
 
 
-def _lm_texel(cfg, theta0, obs, sw, fixed, point, table, lo, hi, steps0, limit):
+def _lm_texel(cfg, theta0, obs, sw, fixed, point, table, lo, hi, steps0, limit, stop):
+    """One texel's projected LM. `stop` (2,) = (loss at or below which the texel is at its noise
+    floor, the absolute decrease that is negligible there): an accepted step that ends at the
+    floor and decreased the loss by less stops the solve (reason "noise_floor"), so that a texel
+    whose remaining freedom (ks and s along their valley) the data do not determine does not
+    creep on to `max_steps`. (0, 0) switches it off."""
     dt = theta0.dtype
     eps = float(jnp.finfo(dt).eps)
     ftol = max(cfg.ftol, 4 * eps)
@@ -534,9 +581,10 @@ def _lm_texel(cfg, theta0, obs, sw, fixed, point, table, lo, hi, steps0, limit):
         stop_ftol = accept & (((rel <= ftol) & (pred <= ftol * loss)) | (rel <= 4 * eps))
         stop_xtol = jnp.all(jnp.abs(d) <= xtol * (jnp.abs(th) + xtol))
         stop_damp = lam_new > 1e20
+        stop_noise = accept & (loss_new <= stop[0]) & (actual <= stop[1])
         steps = s["steps"] + 1
-        reason = jnp.select([stop_floor, stop_ftol, stop_xtol, stop_damp, ~jnp.isfinite(loss)],
-                            [1, 2, 3, 4, 5], 0)
+        reason = jnp.select([stop_floor, stop_ftol, stop_xtol, stop_damp, ~jnp.isfinite(loss),
+                             stop_noise], [1, 2, 3, 4, 5, 6], 0)
         done = (reason > 0) | (steps >= limit)
         keep = lambda new, old: jnp.where(accept, new, old)
         return dict(theta=keep(th_new, th), r=keep(r_new, r), j=j_new,
@@ -567,13 +615,14 @@ def _stderr(cfg, out, obs):
     return jnp.sqrt(jnp.maximum(var, 0.0)), cov
 
 
-def _solve_chunk(cfg, theta0, obs, sw, fixed, points, table, steps0, limit):
+def _solve_chunk(cfg, theta0, obs, sw, fixed, points, table, steps0, limit, stop):
     """Solve every texel of a chunk from `theta0`, its step count going from `steps0` up to at
-    most `limit` (a run-time value: later rounds reuse the compiled solve)."""
+    most `limit` (a run-time value: later rounds reuse the compiled solve); `stop` (N, 2) the
+    noise-floor stop of `_lm_texel`."""
     lo, hi = cfg.layout.bounds(cfg.max_shininess, theta0.dtype, cfg.max_reflectance)
 
-    def one(t0, o, w, f, p, s0):
-        out = _lm_texel(cfg, t0, o, w, f, p, table, lo, hi, s0, limit)
+    def one(t0, o, w, f, p, s0, st):
+        out = _lm_texel(cfg, t0, o, w, f, p, table, lo, hi, s0, limit, st)
         se, cov = _stderr(cfg, out, o)
         kd, ks, s, n = cfg.layout.unpack(out["theta"], f)
         res = dict(diffuse=kd, specular=ks, shininess=s, normals=n, loss=out["loss"],
@@ -599,7 +648,7 @@ def _solve_chunk(cfg, theta0, obs, sw, fixed, points, table, steps0, limit):
             res["normal_stderr"] = z3[0]
         return res
 
-    return jax.vmap(one)(theta0, obs, sw, fixed, points, steps0)
+    return jax.vmap(one)(theta0, obs, sw, fixed, points, steps0, stop)
 
 
 _solve_chunk_jit = eqx.filter_jit(_solve_chunk)
@@ -608,10 +657,11 @@ _solve_chunk_jit = eqx.filter_jit(_solve_chunk)
 def _sharded_solver(cfg, mesh, axis):
     spec = P(axis)
 
-    def f(theta0, obs, sw, fixed, points, table, steps0, limit):
-        return _solve_chunk(cfg, theta0, obs, sw, fixed, points, table, steps0, limit)
+    def f(theta0, obs, sw, fixed, points, table, steps0, limit, stop):
+        return _solve_chunk(cfg, theta0, obs, sw, fixed, points, table, steps0, limit, stop)
 
-    sm = jax.shard_map(f, mesh=mesh, in_specs=(spec, spec, spec, spec, spec, P(), spec, P()),
+    sm = jax.shard_map(f, mesh=mesh,
+                       in_specs=(spec, spec, spec, spec, spec, P(), spec, P(), spec),
                        out_specs=spec, check_vma=False)
     return jax.jit(sm)
 
@@ -644,17 +694,225 @@ _start_jit = jax.jit(_start, static_argnums=(0, 1, 2, 3, 4))
 
 
 # ----------------------------------------------------------------------------------------------
+# Restarts and diagnostics
+
+
+def _tilted(n, degrees, azimuths):
+    """(N, 3) unit normals -> (N, len(degrees) * azimuths, 3): n tilted by each angle towards
+    `azimuths` directions evenly spaced around it (kept in front: n_z >= 0.1)."""
+    helper = jnp.where(jnp.abs(n[:, 2:3]) < 0.9, jnp.asarray([0.0, 0.0, 1.0], n.dtype),
+                       jnp.asarray([1.0, 0.0, 0.0], n.dtype))
+    t1 = jnp.cross(n, helper)
+    t1 = t1 / jnp.linalg.norm(t1, axis=-1, keepdims=True)
+    t2 = jnp.cross(n, t1)
+    out = []
+    for deg in degrees:
+        a = np.radians(deg)
+        for i in range(azimuths):
+            phi = 2 * np.pi * (i + 0.5 * (deg == degrees[-1])) / azimuths
+            v = np.cos(a) * n + np.sin(a) * (np.cos(phi) * t1 + np.sin(phi) * t2)
+            v = v.at[:, 2].set(jnp.maximum(v[:, 2], 0.1))
+            out.append(v / jnp.linalg.norm(v, axis=-1, keepdims=True))
+    return jnp.stack(out, 1)
+
+
+def _restart_starts(layout, model, shadow_threshold, stage, obs, sw, points, table, n_cur,
+                    kd_f, ks_f, s_f):
+    """The starts of one restart stage for N texels: (theta0 (N, S, P), fixed (N, S, 10)).
+
+    Stage 0: the current normal and Woodham's with 0, 1 and 2 brightest samples dropped;
+    stage 1: the current normal tilted by 3 and 8 degrees in 6 directions each. Every normal is
+    paired with each shininess of `_RESTART_SHININESS`, and kd, ks are then the linear
+    least-squares ones of `_linear_at` (with a fixed normal, stage 0 only)."""
+    if layout.normals:
+        if stage == 0:
+            cands = [n_cur] + [_woodham_core(obs, sw, points, table, shadow_threshold, d)[0]
+                               for d in (0, 1, 2)]
+            ns = jnp.stack(cands, 1)
+        else:
+            ns = _tilted(n_cur, (3.0, 8.0), 6)
+    else:
+        ns = n_cur[:, None]
+    grid = (jnp.asarray(_RESTART_SHININESS, obs.dtype) if layout.shininess
+            else None)
+
+    def texel(o, w, p, nc, kd0, ks0, s0):
+        ss = grid if grid is not None else s0[None]
+        nn = jnp.repeat(nc, ss.shape[0], 0)
+        sv = jnp.tile(ss, nc.shape[0])
+        kd, ks, _ = jax.vmap(lambda n, s: _linear_at(layout, model, o, w, p, n, kd0, ks0, s,
+                                                     table))(nn, sv)
+        if layout.grey:
+            ks = jnp.broadcast_to(jnp.mean(ks, -1, keepdims=True), ks.shape)
+        return (layout.pack(kd, ks, sv, nn),
+                jnp.concatenate([kd, ks, sv[:, None], nn], -1))
+
+    return jax.vmap(texel)(obs, sw, points, ns, kd_f, ks_f, s_f)
+
+
+_restart_starts_jit = jax.jit(_restart_starts, static_argnums=(0, 1, 2, 3))
+
+
+def _diagnose(cfg, theta, obs, sw, fixed, points, table, sigma2):
+    """Per texel at its solution: the highlight peak (the largest weighted specular term of
+    any sample) and the relative standard errors of the grey ks and of s under the noise
+    variance `sigma2` (per weighted sample), from sigma2 (J^T J)^-1 over the parameters not
+    held at a bound. Returns (peak (N,), rel_ks (N,), rel_s (N,)); NaN for maps not fitted."""
+    lo, hi = cfg.layout.bounds(cfg.max_shininess, theta.dtype, cfg.max_reflectance)
+    sl = cfg.layout.slices()
+
+    def one(th, o, w, f, p, s2):
+        r_fn = lambda t: _residual(cfg, t, o, w, f, p, table)  # noqa: E731
+        r = r_fn(th)
+        j = jax.jacfwd(r_fn)(th)
+        kd, ks, s, n = cfg.layout.unpack(th, f)
+        l, scale = _light_geometry(p, table)
+        spec = (scale * _spec_factor(n, l, s, cfg.model))[:, None] * table["specular"] * ks * w
+        peak = jnp.max(jnp.abs(spec))
+        dt = th.dtype
+        g = j.T @ r
+        held = ((th <= lo) & (g >= 0)) | ((th >= hi) & (g <= 0))
+        h = j.T @ j
+        free = ~held
+        a = jnp.where(free[:, None] & free[None, :], h, 0.0) + jnp.diag(held.astype(dt))
+        a = a + jnp.diag(jnp.where(free, jnp.finfo(dt).eps * jnp.maximum(
+            jnp.max(jnp.diagonal(h)), jnp.finfo(dt).tiny), 0.0))
+        cov = s2 * _cholesky_solve(a, jnp.eye(a.shape[0], dtype=dt))
+        cov = jnp.where(free[:, None] & free[None, :], cov, 0.0)
+        tiny = jnp.finfo(dt).tiny
+        nan = jnp.asarray(jnp.nan, dt)
+        if cfg.layout.specular:
+            c = cov[sl["specular"], sl["specular"]]
+            k = th[sl["specular"]]
+            mean = jnp.mean(k)
+            var = jnp.sum(c) / k.size ** 2
+            rel_ks = jnp.where(mean > 0, jnp.sqrt(jnp.maximum(var, 0.0)) / jnp.maximum(mean, tiny),
+                               jnp.inf)
+        else:
+            rel_ks = nan
+        if cfg.layout.shininess:
+            i = sl["shininess"].start
+            rel_s = jnp.where(th[i] > 0, jnp.sqrt(jnp.maximum(cov[i, i], 0.0))
+                              / jnp.maximum(th[i], tiny), jnp.inf)
+        else:
+            rel_s = nan
+        # a nonfinite covariance (singular block) is no determination
+        rel_ks = jnp.where(jnp.isnan(rel_ks) & cfg.layout.specular, jnp.inf, rel_ks)
+        rel_s = jnp.where(jnp.isnan(rel_s) & cfg.layout.shininess, jnp.inf, rel_s)
+        return peak, rel_ks, rel_s
+
+    return jax.vmap(one)(theta, obs, sw, fixed, points, sigma2)
+
+
+_diagnose_jit = eqx.filter_jit(_diagnose)
+
+
+def _chi2_median_ratio(nu):
+    """Median of chi^2_nu / nu (Wilson-Hilferty)."""
+    nu = np.maximum(np.asarray(nu, np.float64), 1.0)
+    return (1.0 - 2.0 / (9.0 * nu)) ** 3
+
+
+def _estimate_variance(loss, w, m_used, p):
+    """The noise variance of a unit-weight sample from a population of per-texel losses.
+
+    A texel at its true minimum has 2 loss / (sigma^2 w (M - P) / M) ~ chi^2_(M-P) / (M - P):
+    each texel's ratio estimates sigma^2, and their median (over the median of that
+    distribution) is the estimate, unaffected by up to half the texels sitting in wrong basins.
+    Also returns the robust spread of the log ratios (1.4826 x their median absolute
+    deviation), which widens the tolerance when the losses are not chi^2 (e.g. float32
+    rounding of noise-free images). Returns (sigma2, spread); (0, 0) for an empty population."""
+    m = np.maximum(m_used, 1).astype(np.float64)
+    nu = np.maximum(m - p, 1.0)
+    unit = 0.5 * w * nu / m
+    ok = (unit > 0) & np.isfinite(loss)
+    if not ok.any():
+        return 0.0, 0.0
+    ratio = loss[ok] / unit[ok]
+    sigma2 = float(np.median(ratio) / _chi2_median_ratio(np.median(nu[ok])))
+    logs = np.log(np.maximum(ratio, np.finfo(np.float64).tiny))
+    return sigma2, 1.4826 * float(np.median(np.abs(logs - np.median(logs))))
+
+
+def _noise_floor(w, s2w, m_used, p, rounding, z, estimate=None):
+    """The noise floor of each texel, from the given noise or a population estimate.
+
+    Args (host arrays over N texels): w (N,) the sum of the weights of the used samples;
+    s2w (N,) the sum of w sigma^2 over them (the given noise), or None with `estimate` =
+    (sigma2, spread) of `_estimate_variance`; m_used (N,) the number of used samples; p the
+    free parameters per texel; rounding (N,) the solver's rounding floor; z the tolerance in
+    standard deviations.
+
+    Returns (expected (N,): the loss expected of a correct fit, 0.5 sum w sigma^2 (M - P) / M,
+    at least the rounding floor; threshold (N,): the largest loss consistent with it,
+    expected (1 + z sqrt(2 / (M - P))), or expected exp(z spread) if wider for an estimate;
+    sigma2 (N,): the noise variance of one weighted sample, averaged over the texel's).
+    """
+    m = np.maximum(m_used, 1).astype(np.float64)
+    nu = np.maximum(m - p, 1.0)
+    factor = 1.0 + z * np.sqrt(2.0 / nu)
+    if s2w is not None:
+        s2w = np.asarray(s2w, np.float64)
+    else:
+        sigma2_hat, spread = estimate
+        s2w = sigma2_hat * np.asarray(w, np.float64)
+        factor = np.maximum(factor, np.exp(z * spread))
+    expected = 0.5 * s2w * nu / m
+    rounding = np.asarray(rounding, np.float64)
+    threshold = np.maximum(expected * factor, rounding)
+    sigma2 = np.maximum(s2w / m, 2.0 * rounding / m)
+    return np.maximum(expected, rounding), threshold, sigma2
+
+
+# ----------------------------------------------------------------------------------------------
 # Public functions
 
 
-def _prepare(images, lights, mask, weights, camera, points):
+def _field(a, shape, name):
+    """`a` broadcast to the image shape (K, H, W, 3): an (H, W) array is per texel, an array over
+    the leading axes ((K,), (K, H, W)) gets trailing unit axes, anything else broadcasts as in
+    NumPy."""
+    a = np.asarray(a)
+    if a.shape == tuple(shape[1:3]):
+        a = a[None, :, :, None]
+    elif 0 < a.ndim < 4 and a.shape == tuple(shape[:a.ndim]):
+        a = a.reshape(a.shape + (1,) * (4 - a.ndim))
+    try:
+        return np.broadcast_to(a, shape)
+    except ValueError as err:
+        raise ValueError(f"`{name}` must broadcast to the images' {tuple(shape)} (or be "
+                         f"(H, W) or (K, H, W)), got shape {np.shape(a)}") from err
+
+
+def _unpack_target(images, noise):
+    """A `Target` -> (image, sample weights from its mask and censoring or None, noise)."""
+    from .targets import Target
+
+    if not isinstance(images, Target):
+        return images, None, noise
+    img = np.asarray(images.image)
+    if img.ndim != 4:
+        return img, None, noise          # _check_images names the shape
+    keep = np.ones(img.shape, bool)
+    if images.mask is not None:
+        keep &= _field(np.asarray(images.mask, bool), img.shape, "Target.mask")
+    if images.censored is not None:
+        # a censored sample (clipped: only a bound on the truth) must not pull the fit
+        keep &= _field(np.asarray(images.censored), img.shape, "Target.censored") == 0
+    if noise is None and images.noise is not None:
+        noise = images.noise
+    return img, keep.astype(np.float64), noise
+
+
+def _prepare(images, lights, mask, weights, camera, points, noise=None):
+    images, target_w, noise = _unpack_target(images, noise)
     imgs = _check_images(images)
     k, h, w, _ = imgs.shape
     lights = _check_lights(lights, k)
     m = _check_mask(mask, h, w)
     dtype = imgs.dtype
     if weights is None:
-        sw = np.ones((k, h, w, 3), dtype)
+        wt = np.ones((k, h, w, 3))
     else:
         wt = np.asarray(weights, dtype=np.float64)
         try:
@@ -664,9 +922,17 @@ def _prepare(images, lights, mask, weights, camera, points):
                              f"(or be (K, H, W)), got shape {np.shape(weights)}") from err
         if np.any(wt < 0) or not np.all(np.isfinite(wt)):
             raise ValueError("`weights` must be finite and >= 0")
-        sw = np.sqrt(wt).astype(dtype)
+    if target_w is not None:
+        wt = wt * target_w
+        m = m & np.any(target_w > 0, axis=(0, 3))     # texels with no usable sample: unsolved
+    sw = np.sqrt(wt).astype(dtype)
+    sigma = None
+    if noise is not None:
+        sigma = np.asarray(_field(np.asarray(noise, dtype=np.float64), (k, h, w, 3), "noise"))
+        if not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
+            raise ValueError("`noise` must be finite and >= 0")
     pts = _texel_points(camera, points, h, w, dtype)
-    return imgs, _light_table(lights, dtype), m, sw, pts
+    return imgs, _light_table(lights, dtype), m, sw, pts, sigma
 
 
 def woodham(images, lights, *, mask=None, weights=None, camera=None, points=None,
@@ -690,7 +956,7 @@ def woodham(images, lights, *, mask=None, weights=None, camera=None, points=None
     check = MODELS
     if model not in check:
         raise ValueError(f"`model` must be one of {sorted(check)!r}, got {model!r}")
-    imgs, table, m, sw, pts = _prepare(images, lights, mask, weights, camera, points)
+    imgs, table, m, sw, pts, _ = _prepare(images, lights, mask, weights, camera, points)
     k, h, w, _ = imgs.shape
     idx = np.flatnonzero(m.reshape(-1))
     obs = jnp.asarray(np.moveaxis(np.asarray(imgs), 0, 2).reshape(h * w, k, 3)[idx])
@@ -707,12 +973,13 @@ def woodham(images, lights, *, mask=None, weights=None, camera=None, points=None
 
 
 def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=None, mask=None,
-               weights=None, model: str = "blinn",
+               weights=None, noise=None, model: str = "blinn",
                free: Sequence[str] = ("diffuse", "specular", "shininess"),
                diffuse=None, specular=None, shininess=None, specular_colour: str = "rgb",
                camera: Camera | None = None, points=None, shadow_threshold: float = 0.02,
-               drop_brightest: int = 1, refine_start: int = 2, max_steps: int = 200,
-               ftol: float = 1e-10,
+               drop_brightest: int = 1, refine_start: int = 2, restarts: bool | int = True,
+               explain_z: float = 4.0, determined_rtol: float = 0.3,
+               noise_ftol: float = 1e-6, max_steps: int = 200, ftol: float = 1e-10,
                xtol: float = 1e-10, max_shininess: float = 1e4,
                max_reflectance: float = 1.0, chunk_size: int = 16384,
                round_steps: int = 16,
@@ -720,7 +987,10 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
     """Per-texel kd, ks, shininess (and normals) from K images under K known lights.
 
     Args:
-        images: (K, H, W, 3) linear RGB, image k lit by `lights[k]` alone (no ambient term).
+        images: (K, H, W, 3) linear RGB, image k lit by `lights[k]` alone (no ambient term);
+            or a `diffshade.Target` whose image is that: its mask and its censored samples
+            (clipped highlights: only a bound on the truth) get weight 0, and its noise is the
+            noise floor unless `noise` is given. Texels with no usable sample are not solved.
         lights: K diffshade lights in eye space (DirectionalLight for classic photometric
             stereo; point and spot lights work too, with `points` or the camera's texel grid).
         normals: (H, W, 3) known normals (then not fitted unless "normals" is in `free`, when
@@ -728,6 +998,11 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
         mask: (H, W) bool, the texels to solve; others are NaN (False in `converged`).
         weights: (K, H, W) or (K, H, W, 3) weights of the squared residuals (0: sample ignored,
             e.g. a cast shadow or a saturated pixel).
+        noise: the standard deviation of each sample in linear units: a scalar, or an array
+            broadcastable to (K, H, W, 3) ((H, W) and (K, H, W) arrays are per texel / per
+            image and texel). None (and no Target noise): estimated from the population of
+            texels (see the module docstring). It sets each texel's noise floor, `explained`,
+            which texels are restarted and whether ks and s are determined.
         model: "blinn" or "phong", as `shade`.
         free: which of "diffuse", "specular", "shininess" (and "normals") to fit.
         diffuse, specular, shininess: (H, W, 3) / (H, W) maps or scalars: the fixed values of
@@ -740,8 +1015,21 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
         points: (H, W, 3) eye-space points instead of the camera's grid.
         shadow_threshold, drop_brightest: sample selection of the Woodham start (see `woodham`).
         refine_start: rounds of (remove the specular estimate, redo Woodham with all lit
-            samples, redo the linear kd/ks/s start) before the solver: a start close enough that
-            the solver does not settle in the shallow minima of a low shininess.
+            samples, redo the linear kd/ks/s start) before the solver.
+        restarts: restart the texels whose loss is above their noise floor (not `explained`)
+            from other starts and keep each texel's best: True (both stages, the default), an
+            int (that many stages, at most 2), False or 0 (none). Stage 0 pairs the current
+            normal and Woodham's with 0, 1 and 2 brightest samples dropped with a shininess
+            grid; stage 1, for the texels still unexplained, the current normal tilted by 3
+            and 8 degrees. Only a fit with a free normal or shininess can have wrong basins;
+            otherwise the problem is linear and nothing is restarted.
+        explain_z: the tolerance of `explained` in standard deviations of the texel's chi^2.
+        determined_rtol: ks (grey) and s count as determined when the highlight peak is above
+            3 sigma and their standard errors under the noise are below this fraction of
+            their values.
+        noise_ftol: a texel at its noise floor stops once a step decreases the loss by less
+            than this fraction of the floor (reason "noise_floor"): its remaining freedom is
+            not determined by the data (0: off).
         max_steps, ftol, xtol: the per-texel solver's limits (see the module docstring).
         max_shininess: upper bound of the shininess.
         max_reflectance: upper bound of kd and ks (1: physical reflectances under lights of
@@ -773,7 +1061,13 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
         raise ValueError(f"`max_steps` must be >= 1, got {max_steps!r}")
     if int(chunk_size) < 1:
         raise ValueError(f"`chunk_size` must be >= 1, got {chunk_size!r}")
-    imgs, table, m, sw, pts = _prepare(images, lights, mask, weights, camera, points)
+    n_stages = (2 if restarts else 0) if isinstance(restarts, bool) else int(restarts)
+    if not 0 <= n_stages <= 2:
+        raise ValueError(f"`restarts` must be a bool or 0, 1 or 2, got {restarts!r}")
+    if not (explain_z > 0 and determined_rtol > 0 and noise_ftol >= 0):
+        raise ValueError("`explain_z` and `determined_rtol` must be > 0 and `noise_ftol` >= 0")
+    imgs, table, m, sw, pts, sigma = _prepare(images, lights, mask, weights, camera, points,
+                                              noise)
     k, h, w, _ = imgs.shape
     dtype = imgs.dtype
     fit_normals = normals is None or "normals" in free
@@ -816,67 +1110,130 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
         solver = _SHARDED_CACHE[key]
         sharding = NamedSharding(mesh, P(mesh.axis_names[0]))
     else:
-        solver = lambda *a: _solve_chunk_jit(cfg, *a)
+        solver = lambda *a: _solve_chunk_jit(cfg, *a)  # noqa: E731
         sharding = None
 
     obs_all = np.moveaxis(np.asarray(imgs), 0, 2).reshape(h * w, k, 3)
     sw_all = np.moveaxis(sw, 0, 2).reshape(h * w, k, 3)
     pts_all = pts.reshape(-1, 3)
+    # per texel: the used samples, their weights and (given) noise, the rounding floor
+    w_all = sw_all.astype(np.float64) ** 2
+    m_used = np.sum(w_all > 0, (1, 2))
+    wsum = np.sum(w_all, (1, 2))
+    s2w = None if sigma is None else np.sum(
+        w_all * np.moveaxis(sigma, 0, 2).reshape(h * w, k, 3) ** 2, (1, 2))
+    eps = float(np.finfo(dtype).eps)
+    scale = np.max(np.abs(obs_all * sw_all), (1, 2)).astype(np.float64)
+    rounding = 0.5 * 3 * k * (8 * eps * np.maximum(scale, eps)) ** 2
+
     names = ("diffuse", "specular", "shininess", "normals", "loss", "steps", "reason",
-             "diffuse_stderr", "specular_stderr", "shininess_stderr", "normal_stderr")
-    shapes = dict(diffuse=3, specular=3, normals=3, diffuse_stderr=3, specular_stderr=3)
-    out = {nm: np.full((h * w,) + ((shapes[nm],) if nm in shapes else ()),
-                       0 if nm in ("steps", "reason") else np.nan,
-                       np.int32 if nm in ("steps", "reason") else dtype) for nm in names}
+             "diffuse_stderr", "specular_stderr", "shininess_stderr", "normal_stderr", "theta")
+    shapes = dict(diffuse=3, specular=3, normals=3, diffuse_stderr=3, specular_stderr=3,
+                  theta=layout.size)
+
+    def new_out(n):
+        return {nm: np.full((n,) + ((shapes[nm],) if nm in shapes else ()),
+                            0 if nm in ("steps", "reason") else np.nan,
+                            np.int32 if nm in ("steps", "reason") else dtype) for nm in names}
+
+    def floor_of(rows, estimate):
+        return _noise_floor(wsum[rows], None if s2w is None else s2w[rows], m_used[rows],
+                            layout.size, rounding[rows], float(explain_z), estimate)
+
+    def stop_of(rows, estimate):
+        """(R, 2) noise-floor stop of the solver for texel rows `rows`."""
+        if noise_ftol <= 0 or (s2w is None and estimate is None):
+            return np.zeros((rows.size, 2), dtype)
+        expected, threshold, _ = floor_of(rows, estimate)
+        return np.stack([threshold, float(noise_ftol) * expected], -1).astype(dtype)
+
+    def solve_rows(rows, theta0, fixed, stop, sw_rows=None, label="fit_texels"):
+        """Solve texel rows `rows` (R,) of obs_all from theta0 (R, P), fixed (R, 10), in
+        chunks and rounds. With an estimated noise floor (`stop` None) the first round runs
+        without the noise stop and sets it. Returns the results (R, ...) and the stop."""
+        r_n = rows.size
+        out = new_out(r_n)
+        size0 = bucketed(r_n)
+        first = (int(max_steps) if size0 <= _MIN_CHUNK
+                 else min(int(max_steps), max(1, int(round_steps))))
+        sw_src = sw_all[rows] if sw_rows is None else sw_rows
+        st_rows = np.zeros((r_n, 2), dtype) if stop is None else stop
+        def run(sel, th0, steps0, limit, size):
+            pad = size - sel.size
+            sel_p = np.concatenate([sel, np.full(pad, sel[-1])]) if pad else sel
+            args = (jnp.asarray(th0[sel_p]), jnp.asarray(obs_all[rows[sel_p]]),
+                    jnp.asarray(sw_src[sel_p]), jnp.asarray(fixed[sel_p]),
+                    jnp.asarray(pts_all[rows[sel_p]]))
+            s0 = jnp.asarray(steps0[sel_p].astype(np.int32))
+            st = jnp.asarray(st_rows[sel_p])
+            if sharding is not None:
+                args = tuple(jax.device_put(a, sharding) for a in args)
+                s0, st = jax.device_put(s0, sharding), jax.device_put(st, sharding)
+            res = solver(*args, table, s0, jnp.asarray(limit, jnp.int32), st)
+            res = jax.tree_util.tree_map(np.asarray, res)
+            for nm in names:
+                out[nm][sel] = res[nm][:sel.size]
+
+        zeros = np.zeros(r_n, np.int32)
+        for c0 in range(0, r_n, size0):
+            t_c = time.perf_counter()
+            sel = np.arange(c0, min(c0 + size0, r_n))
+            run(sel, theta0, zeros, first, size0)
+            if progress:
+                done = np.mean(out["reason"][sel] > 0)
+                print(f"  {label} chunk {c0 // size0 + 1}/{-(-r_n // size0)}: {sel.size} rows, "
+                      f"{time.perf_counter() - t_c:.2f} s, {100 * done:.1f}% done in {first} "
+                      f"steps, median loss {np.median(out['loss'][sel]):.3e}", flush=True)
+        if stop is None and s2w is None and noise_ftol > 0:
+            # the floor from the texels that stopped in the first round (if most did)
+            fin = out["reason"] > 0
+            if fin.mean() >= 0.5:
+                est = _estimate_variance(out["loss"][fin], wsum[rows[fin]], m_used[rows[fin]],
+                                         layout.size)
+                st_rows = stop_of(rows, est)
+        limit = first
+        while limit < int(max_steps) and r_n:
+            limit = min(int(max_steps), 2 * limit)
+            going = np.flatnonzero((out["reason"] == 0) & (out["steps"] < limit)
+                                   & np.isfinite(out["loss"]))
+            if going.size == 0:
+                break
+            t_c = time.perf_counter()
+            size = bucketed(going.size)   # the stragglers in the smallest bucket that holds them
+            for c0 in range(0, going.size, size):
+                sel = going[c0:c0 + size]
+                run(sel, out["theta"], out["steps"], limit, size)
+            if progress:
+                print(f"  {label}: {going.size} rows continued to {limit} steps, "
+                      f"{time.perf_counter() - t_c:.2f} s", flush=True)
+        return out, st_rows
+
+    # Stage 1-2: the starts of every texel, chunk by chunk
     wood_n = np.full((h * w, 3), np.nan, dtype)
     wood_kd = np.full((h * w, 3), np.nan, dtype)
-    theta_all = np.zeros((h * w, layout.size), dtype)
-    fixed_all = np.zeros((h * w, 10), dtype)
-    n_chunks = -(-n_tex // chunk) if n_tex else 0
-    # Rounds pay when the texels still going after the first round fit a smaller chunk; the
-    # smallest chunk (64 texels) is run to the end in one pass.
-    first = (int(max_steps) if chunk <= _MIN_CHUNK
-             else min(int(max_steps), max(1, int(round_steps))))
-
-    def run(sel, theta0, fixed, steps0, limit, size=chunk):
-        """Solve the texels `sel` (padded to `size`) and store their results."""
-        pad = size - sel.size
-        sel_p = np.concatenate([sel, np.full(pad, sel[-1])]) if pad else sel
-        padp = lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a
-        args = (jnp.asarray(padp(np.asarray(theta0))), jnp.asarray(obs_all[sel_p]),
-                jnp.asarray(sw_all[sel_p]), jnp.asarray(padp(np.asarray(fixed))),
-                jnp.asarray(pts_all[sel_p]))
-        s0 = jnp.asarray(padp(np.asarray(steps0, np.int32)))
-        if sharding is not None:
-            args = tuple(jax.device_put(a, sharding) for a in args)
-            s0 = jax.device_put(s0, sharding)
-        res = solver(*args, table, s0, jnp.asarray(limit, jnp.int32))
-        res = jax.tree_util.tree_map(np.asarray, res)
-        for nm in names:
-            out[nm][sel] = res[nm][:sel.size]
-        theta_all[sel] = res["theta"][:sel.size]
-        return res
-
-    for c in range(n_chunks):
-        t_c = time.perf_counter()
-        sel = idx[c * chunk:(c + 1) * chunk]
+    theta0_all = np.zeros((n_tex, layout.size), dtype)
+    fixed_all = np.zeros((n_tex, 10), dtype)
+    zeros3 = np.zeros((h * w, 3), dtype)
+    given = lambda g, default, rows: np.asarray(  # noqa: E731
+        (g if g is not None else default).reshape(h * w, -1)[rows])
+    kd_f_all = given(kd_map, zeros3, idx)
+    ks_f_all = given(ks_map, zeros3, idx)
+    s_f_all = given(s_map, np.ones(h * w, dtype), idx)[:, 0]
+    n_f_all = None if n_map is None else given(n_map, None, idx)
+    for c0 in range(0, n_tex, chunk):
+        sel = np.arange(c0, min(c0 + chunk, n_tex))
         pad = chunk - sel.size
         sel_p = np.concatenate([sel, np.full(pad, sel[-1])]) if pad else sel
-        obs = jnp.asarray(obs_all[sel_p])
-        swc = jnp.asarray(sw_all[sel_p])
-        pc = jnp.asarray(pts_all[sel_p])
-        take = lambda given, default, rows=sel_p: jnp.asarray(
-            (given if given is not None else default).reshape(h * w, -1)[rows])
-        zeros3 = np.zeros((h * w, 3), dtype)
-        kd_f = take(kd_map, zeros3)
-        ks_f = take(ks_map, zeros3)
-        s_f = take(s_map, np.ones(h * w, dtype))[:, 0]
-        n_f = None if n_map is None else take(n_map, None)
+        rows = idx[sel_p]
+        kd_f, ks_f = jnp.asarray(kd_f_all[sel_p]), jnp.asarray(ks_f_all[sel_p])
+        s_f = jnp.asarray(s_f_all[sel_p])
+        n_f = None if n_f_all is None else jnp.asarray(n_f_all[sel_p])
         n_w, kd_w, _ok, n_s, kd_s, ks_s, s_s = _start_jit(
-            layout, model, float(shadow_threshold), int(drop_brightest), int(refine_start), obs,
-            swc, pc, table, n_f, kd_f, ks_f, s_f)
-        wood_n[sel] = np.asarray(n_w)[:sel.size]
-        wood_kd[sel] = np.asarray(kd_w)[:sel.size]
+            layout, model, float(shadow_threshold), int(drop_brightest), int(refine_start),
+            jnp.asarray(obs_all[rows]), jnp.asarray(sw_all[rows]), jnp.asarray(pts_all[rows]),
+            table, n_f, kd_f, ks_f, s_f)
+        wood_n[idx[sel]] = np.asarray(n_w)[:sel.size]
+        wood_kd[idx[sel]] = np.asarray(kd_w)[:sel.size]
         # given starting values of free maps replace the estimates
         if layout.diffuse and kd_map is not None:
             kd_s = kd_f
@@ -886,43 +1243,107 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
             s_s = s_f
         if layout.grey:
             ks_s = jnp.broadcast_to(jnp.mean(ks_s, -1, keepdims=True), ks_s.shape)
-        theta0 = layout.pack(kd_s, ks_s, s_s, n_s)[:sel.size]
-        fixed = jnp.concatenate([kd_s, ks_s, s_s[:, None], n_s], -1)[:sel.size]
-        fixed_all[sel] = np.asarray(fixed)
-        res = run(sel, theta0, fixed, np.zeros(sel.size, np.int32), first)
-        if progress:
-            done = np.mean(res["reason"][:sel.size] > 0)
-            print(f"  fit_texels chunk {c + 1}/{n_chunks}: {sel.size} texels, "
-                  f"{time.perf_counter() - t_c:.2f} s, {100 * done:.1f}% done in {first} "
-                  f"steps, median loss {np.median(res['loss'][:sel.size]):.3e}", flush=True)
-    # Later rounds: the texels still going, packed into full chunks, step limit doubling. A
-    # vmapped loop runs until its slowest texel stops, so the slow few no longer hold up a whole
-    # chunk each.
-    limit = first
-    while limit < int(max_steps) and n_tex:
-        limit = min(int(max_steps), 2 * limit)
-        going = idx[(out["reason"][idx] == 0) & (out["steps"][idx] < limit)
-                    & np.isfinite(out["loss"][idx])]
-        if going.size == 0:
+        theta0_all[sel] = np.asarray(layout.pack(kd_s, ks_s, s_s, n_s))[:sel.size]
+        fixed_all[sel] = np.asarray(jnp.concatenate([kd_s, ks_s, s_s[:, None], n_s],
+                                                    -1))[:sel.size]
+
+    # Stage 3: the solve
+    out, stop = solve_rows(idx, theta0_all, fixed_all,
+                           None if s2w is None else stop_of(idx, None))
+
+    def estimate():
+        if s2w is not None:
+            return None
+        return _estimate_variance(out["loss"], wsum[idx], m_used[idx], layout.size)
+
+    # Restarts of the texels above their noise floor
+    restarted = np.zeros(n_tex, bool)
+    can_restart = layout.normals or layout.shininess
+    for stage in range(n_stages if can_restart and n_tex else 0):
+        est = estimate()
+        _, threshold, _ = floor_of(idx, est)
+        bad = np.flatnonzero(~(out["loss"] <= threshold))
+        if bad.size == 0:
             break
         t_c = time.perf_counter()
-        size = bucketed(going.size)   # the stragglers in the smallest bucket that holds them
-        for c0 in range(0, going.size, size):
-            sel = going[c0:c0 + size]
-            run(sel, theta_all[sel], fixed_all[sel], out["steps"][sel], limit, size)
+        restarted[bad] = True
+        stop_bad = stop_of(idx[bad], est) if stop is not None else None
+        n_start = None
+        for g0 in range(0, bad.size, max(1, chunk // 16)):
+            grp = bad[g0:g0 + max(1, chunk // 16)]
+            th_s, fx_s = _restart_starts_jit(
+                layout, model, float(shadow_threshold), stage, jnp.asarray(obs_all[idx[grp]]),
+                jnp.asarray(sw_all[idx[grp]]), jnp.asarray(pts_all[idx[grp]]), table,
+                jnp.asarray(out["normals"][grp]), jnp.asarray(kd_f_all[grp]),
+                jnp.asarray(ks_f_all[grp]), jnp.asarray(s_f_all[grp]))
+            n_start = th_s.shape[1]
+            rows = np.repeat(idx[grp], n_start)
+            st = None if stop_bad is None else np.repeat(stop_bad[g0:g0 + grp.size], n_start, 0)
+            res, _ = solve_rows(rows, np.asarray(th_s).reshape(rows.size, -1),
+                                np.asarray(fx_s).reshape(rows.size, -1), st,
+                                label=f"restart stage {stage}")
+            loss_s = np.where(np.isfinite(res["loss"]), res["loss"], np.inf)
+            loss_s = loss_s.reshape(grp.size, n_start)
+            best = np.argmin(loss_s, 1)
+            take = np.arange(grp.size) * n_start + best
+            better = loss_s[np.arange(grp.size), best] < np.where(
+                np.isfinite(out["loss"][grp]), out["loss"][grp], np.inf)
+            for nm in names:
+                out[nm][grp[better]] = res[nm][take[better]]
+            fixed_all[grp[better]] = np.asarray(fx_s).reshape(rows.size, -1)[take[better]]
         if progress:
-            print(f"  fit_texels: {going.size} texels continued to {limit} steps, "
+            print(f"  fit_texels restart stage {stage}: {bad.size} texels "
+                  f"({100 * bad.size / n_tex:.1f}%), {n_start} starts each, "
                   f"{time.perf_counter() - t_c:.2f} s", flush=True)
-    converged = np.zeros(h * w, bool)
-    converged[idx] = (out["reason"][idx] > 0) & (out["reason"][idx] < 5) & np.isfinite(
-        out["loss"][idx])
-    shape2 = lambda a: a.reshape((h, w) + a.shape[1:])
+
+    # Diagnostics: the noise floor, explained, whether ks and s are determined
+    est = estimate()
+    expected, threshold, sigma2 = floor_of(idx, est)
+    explained = out["loss"] <= threshold
+    spec_free = layout.specular or layout.shininess
+    determined = np.ones(n_tex, bool)
+    peak = np.full(n_tex, np.nan, dtype)
+    if n_tex and spec_free:
+        for c0 in range(0, n_tex, chunk):
+            sel = np.arange(c0, min(c0 + chunk, n_tex))
+            pad = chunk - sel.size
+            sel_p = np.concatenate([sel, np.full(pad, sel[-1])]) if pad else sel
+            pk, rel_ks, rel_s = (np.asarray(a)[:sel.size] for a in _diagnose_jit(
+                cfg, jnp.asarray(out["theta"][sel_p]), jnp.asarray(obs_all[idx[sel_p]]),
+                jnp.asarray(sw_all[idx[sel_p]]), jnp.asarray(fixed_all[sel_p]),
+                jnp.asarray(pts_all[idx[sel_p]]), table, jnp.asarray(sigma2[sel_p], dtype)))
+            ok = pk > 3.0 * np.sqrt(sigma2[sel])
+            if layout.specular:
+                ok &= rel_ks <= determined_rtol
+            if layout.shininess:
+                ok &= rel_s <= determined_rtol
+            determined[sel] = ok
+            peak[sel] = pk
+        if layout.specular:
+            out["specular_stderr"][~determined] = np.inf
+        if layout.shininess:
+            out["shininess_stderr"][~determined] = np.inf
+
+    def full(vals, fill, dt=None):
+        vals = np.asarray(vals)
+        a = np.full((h * w,) + vals.shape[1:], fill, dt or vals.dtype)
+        a[idx] = vals
+        return a.reshape((h, w) + vals.shape[1:])
+
+    reason = out["reason"]
+    converged = np.isin(reason, _CONVERGED_REASONS) & np.isfinite(out["loss"])
     return TexelMaps(
-        diffuse=shape2(out["diffuse"]), specular=shape2(out["specular"]),
-        shininess=shape2(out["shininess"]), normals=shape2(out["normals"]),
-        loss=shape2(out["loss"]), converged=shape2(converged), steps=shape2(out["steps"]),
-        reason=shape2(out["reason"]), diffuse_stderr=shape2(out["diffuse_stderr"]),
-        specular_stderr=shape2(out["specular_stderr"]),
-        shininess_stderr=shape2(out["shininess_stderr"]),
-        normal_stderr=shape2(out["normal_stderr"]), woodham_normals=shape2(wood_n),
-        woodham_diffuse=shape2(wood_kd), mask=m, seconds=time.perf_counter() - t_start)
+        diffuse=full(out["diffuse"], np.nan), specular=full(out["specular"], np.nan),
+        shininess=full(out["shininess"], np.nan), normals=full(out["normals"], np.nan),
+        loss=full(out["loss"], np.nan), converged=full(converged, False),
+        steps=full(out["steps"], 0), reason=full(reason, 0),
+        diffuse_stderr=full(out["diffuse_stderr"], np.nan),
+        specular_stderr=full(out["specular_stderr"], np.nan),
+        shininess_stderr=full(out["shininess_stderr"], np.nan),
+        normal_stderr=full(out["normal_stderr"], np.nan),
+        woodham_normals=wood_n.reshape(h, w, 3), woodham_diffuse=wood_kd.reshape(h, w, 3),
+        mask=m, explained=full(explained, False), specular_determined=full(determined, False),
+        restarted=full(restarted, False), noise_floor=full(expected.astype(dtype), np.nan),
+        specular_peak=full(peak, np.nan),
+        noise_estimate=None if est is None else float(est[0]),
+        seconds=time.perf_counter() - t_start)
