@@ -285,3 +285,19 @@ def test_console_script_reports_one_line(tmp_path):
     assert p.returncode == 2
     assert p.stderr.strip().count("\n") == 0 and "Traceback" not in p.stderr
     assert "`glow`" in p.stderr and "s.toml" in p.stderr
+
+
+def test_the_command_starts_without_jax():
+    """`diffshade --help` must not wait for JAX: importing the command (and the package) loads
+    neither JAX nor the package's subpackages; the first use of a name does."""
+    code = ("import sys, diffshade.cli, diffshade; "
+            "assert 'jax' not in sys.modules, 'jax imported'; "
+            "assert 'diffshade.raster' not in sys.modules; "
+            "diffshade.render; assert 'jax' in sys.modules; "
+            "import jax; assert jax.config.jax_compilation_cache_dir is not None "
+            "or diffshade.compilation_cache.cache_dir() is None")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    from diffshade.raster.renderer import SHADINGS
+
+    assert cli.SHADINGS == SHADINGS            # the command's own copy of the choices

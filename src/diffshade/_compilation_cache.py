@@ -1,8 +1,9 @@
 """JAX's persistent compilation cache, on by default in a per-user folder.
 
 Compiling the rasterizer and the shaders takes seconds on a CPU; every new Python process would
-pay it again. `import diffshade` therefore points JAX's persistent compilation cache at a folder
-of the current user,
+pay it again. diffshade therefore points JAX's persistent compilation cache at a folder of the
+current user, before its first compilation (at `import diffshade` when JAX is already imported,
+else when the first of its subpackages is, i.e. when any `diffshade` name is first used),
 
     $XDG_CACHE_HOME/diffshade/jax      (~/.cache/diffshade/jax when XDG_CACHE_HOME is unset)
 

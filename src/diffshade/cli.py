@@ -21,7 +21,9 @@ from pathlib import Path
 
 import click
 
-from .raster.renderer import SHADINGS
+# diffshade.raster.renderer.SHADINGS, spelled out: importing the renderer imports JAX, and
+# `--help` must not wait for it (tests/test_cli.py checks that the two agree)
+SHADINGS = ("flat", "gouraud", "phong", "phong_varyings")
 
 __all__ = ["main", "cli", "fit_scene"]
 

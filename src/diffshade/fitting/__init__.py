@@ -1,5 +1,6 @@
 """Fitting: least-squares fits of scene parameters to images (optimistix solvers)."""
 
+from .. import _compilation_cache  # noqa: F401  (configures JAX's cache before any compile)
 from .batch import BatchFitResult as BatchFitResult
 from .batch import fit_batch as fit_batch
 from .bounded_lm import BoundedLevenbergMarquardt as BoundedLevenbergMarquardt

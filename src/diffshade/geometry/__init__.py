@@ -1,5 +1,6 @@
 """Geometry: triangle meshes, primitives, normals, Bezier patches, parametric/implicit surfaces."""
 
+from .. import _compilation_cache  # noqa: F401  (configures JAX's cache before any compile)
 from . import transforms as transforms
 from .bezier import bernstein as bernstein
 from .bezier import bezier_curve as bezier_curve

@@ -6,6 +6,7 @@
 * :mod:`.cubes` with its case table :mod:`.cube_table`.
 """
 
+from .. import _compilation_cache  # noqa: F401  (configures JAX's cache before any compile)
 from .chunks import find_contours_chunked as find_contours_chunked
 from .chunks import marching_squares_chunked as marching_squares_chunked
 from .chunks import resegment as resegment

@@ -3,6 +3,7 @@
 geometry (eye space via the camera) -> fragments (coverage, barycentrics, depth) -> shading.
 """
 
+from .. import _compilation_cache  # noqa: F401  (configures JAX's cache before any compile)
 from .camera import Camera as Camera
 from .gbuffer import GBuffer as GBuffer
 from .gbuffer import sphere_gbuffer as sphere_gbuffer

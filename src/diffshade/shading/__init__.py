@@ -3,6 +3,7 @@
 Pure functions of eye-space points and normals; nothing here knows about meshes or images.
 """
 
+from .. import _compilation_cache  # noqa: F401  (configures JAX's cache before any compile)
 from . import terrain as terrain
 from .lighting import MODELS as MODELS
 from .lighting import attenuation as attenuation
