@@ -301,3 +301,42 @@ def test_the_command_starts_without_jax():
     from diffshade.raster.renderer import SHADINGS
 
     assert cli.SHADINGS == SHADINGS            # the command's own copy of the choices
+
+
+def test_unwritable_outputs_and_out_of_range_levels_fail_before_any_work(tmp_path, capsys,
+                                                                         monkeypatch):
+    """An output the folder will not take (a /proc path) and a level outside the field's range
+    end with one line and exit 2, before the command does its work (the work function is never
+    called)."""
+    if not os.path.isdir("/proc") or os.access("/proc", os.W_OK) and _writes("/proc"):
+        pytest.skip("needs a folder that refuses new files (/proc)")
+    import diffshade.fitting.least_squares as ls
+
+    called = []
+    monkeypatch.setattr(ls, "fit", lambda *a, **k: called.append("fit"))
+    monkeypatch.setattr(ds, "find_contours", lambda *a, **k: called.append("contours"))
+    scene = tmp_path / "s.toml"
+    scene.write_text(MESH_SCENE)
+    np.save(tmp_path / "t.npy", np.zeros((20, 24, 3)))
+    np.save(tmp_path / "f.npy", np.arange(36.0).reshape(6, 6))
+    np.save(tmp_path / "v.npy", np.random.default_rng(0).random((6, 6, 6)))
+    assert_bad(capsys, ["render", scene, "-o", "/proc/x.png"], "/proc/x.png", "cannot be written")
+    assert_bad(capsys, ["fit", tmp_path / "t.npy", scene, "--free", "material.diffuse",
+                        "-o", "/proc/f.toml"], "/proc/f.toml")
+    assert_bad(capsys, ["contour", tmp_path / "f.npy", "--level", "3", "-o", "/proc/c.json"],
+               "/proc/c.json")
+    assert_bad(capsys, ["isosurface", tmp_path / "v.npy", "-o", "/proc/m.ply"], "/proc/m.ply")
+    assert_bad(capsys, ["contour", tmp_path / "f.npy", "--level", "1000"], "--level", "1000",
+               "range")
+    assert called == []
+    assert not list(tmp_path.glob("*_contours.*"))
+
+
+def _writes(folder):
+    try:
+        with open(os.path.join(folder, ".diffshade-probe"), "w"):
+            pass
+    except OSError:
+        return False
+    os.remove(os.path.join(folder, ".diffshade-probe"))
+    return True

@@ -7,14 +7,17 @@
     diffshade isosurface volume.npy --level 0.0 -o mesh.ply
 
 Every subcommand has `--help`. Bad input (a missing or unreadable file, an unknown parameter
-path, a value out of range) ends with one line `diffshade <command>: error: ...` naming the
-culprit and exit status 2; outputs are written atomically.
+path, a value out of range, an output path that cannot be written) ends with one line
+`diffshade <command>: error: ...` naming the culprit and exit status 2, before any work; outputs
+are written atomically, and their folders are created. `fit` exits 3 when its fitted model does
+not explain the target.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -43,6 +46,10 @@ class InputError(click.ClickException):
 
 def _fail(message: str):
     raise InputError(message)
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
 
 
 def _echo(message: str) -> None:
@@ -75,6 +82,13 @@ def _writable(path: str, what: str, suffixes: tuple[str, ...] | None = None) -> 
         parent = parent.parent
     if not parent.is_dir():
         _fail(f"{what} {path!r}: {str(parent)!r} is not a folder")
+    # before any work: the folder is created (as the writers would) and must take a file
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=p.parent, prefix=f".{p.name}.probe-"):
+            pass
+    except OSError as err:
+        _fail(f"{what} {path!r} cannot be written: {err.strerror or err}")
     return p
 
 
@@ -165,7 +179,7 @@ def demo(out, only):
 @cli.command(context_settings=_CONTEXT)
 @click.argument("scene", metavar="SCENE")
 @click.option("-o", "--output", default=None, metavar="PNG",
-              help="Image to write (default: SCENE with .png).")
+              help="Image to write (default: SCENE with .png; folders are created).")
 @click.option("--shading", type=click.Choice(list(SHADINGS)), default=None,
               help="Override the scene's shading.")
 @click.option("--x64/--no-x64", default=False, show_default=True,
@@ -343,6 +357,9 @@ def _check_levels(level, levels, field, what="--level"):
     if finite.size == 0:
         _fail("the field has no finite values")
     lo, hi = float(finite.min()), float(finite.max())
+    for lv in level:
+        if not lo < lv < hi:
+            _fail(f"{what} {lv:g} lies outside the field's range ({lo:g} to {hi:g}): no contour")
     if levels is not None:
         if lo == hi:
             _fail(f"--levels {levels}: the field is constant ({lo:g}), no range to divide")
@@ -359,7 +376,8 @@ def _check_levels(level, levels, field, what="--level"):
               help="N evenly spaced levels strictly between the field's min and max.")
 @click.option("--key", default=None, metavar="NAME", help="The array to read from a .npz file.")
 @click.option("-o", "--output", default=None, metavar="JSON|CSV",
-              help="Polylines as .json or .csv (default: FIELD_contours.json).")
+              help="Polylines as .json or .csv (default: FIELD_contours.json; folders are "
+                   "created).")
 @click.option("--overlay", default=None, metavar="PNG",
               help="The overlay figure (default: the output's name with .png).")
 def contour(field, level, levels, key, output, overlay):
@@ -404,10 +422,12 @@ def contour(field, level, levels, key, output, overlay):
                 rows += [f"{lv!r},{i},{j},{r!r},{cc!r}"
                          for j, (r, cc) in enumerate(np.asarray(c).tolist())]
         save_text(out, "\n".join(rows) + "\n")
-    save_figure(contour_overlay(f, lines, lvls, title=f"{Path(field).name}: {n} contours at "
-                                                      f"{len(lvls)} level(s)"),
+    save_figure(contour_overlay(f, lines, lvls, title=f"{Path(field).name}: "
+                                                      f"{_plural(n, 'contour')} at "
+                                                      f"{_plural(len(lvls), 'level')}"),
                 ov, dpi=100, bbox_inches="tight")
-    _echo(f"{n} contours at {len(lvls)} level(s) in {time.perf_counter() - t:.2f} s; "
+    _echo(f"{_plural(n, 'contour')} at {_plural(len(lvls), 'level')} in "
+          f"{time.perf_counter() - t:.2f} s; "
           f"wrote {out} and {ov}")
 
 
@@ -419,7 +439,8 @@ def contour(field, level, levels, key, output, overlay):
               metavar="DZ DY DX", help="Voxel size along the three axes.")
 @click.option("--key", default=None, metavar="NAME", help="The array to read from a .npz file.")
 @click.option("-o", "--output", default=None, metavar="MESH",
-              help="Mesh file, .ply / .obj / .stl / .off (default: VOLUME with .ply).")
+              help="Mesh file, .ply / .obj / .stl / .off (default: VOLUME with .ply; folders are "
+                   "created).")
 def isosurface(volume, level, spacing, key, output):
     """Triangle mesh of the isosurface VOLUME == level by marching cubes (.npy or .npz, 3-D)."""
     import numpy as np

@@ -1,7 +1,9 @@
 """Output that is never left half-written: PNG images (imageio), JSON results, matplotlib figures.
 
-Every writer creates the folder, writes a temporary file beside the target and renames it into
-place (`os.replace`), so an interrupted run leaves either the old file or the new one.
+Every writer creates the folder, writes a hidden temporary file beside the target
+(`.<name>.tmp-<pid>-<random>`) and renames it into place (`os.replace`), so an interrupted run
+leaves either the old file or the new one; a temporary file left by a killed writer is removed
+by the next write to that folder (`sweep_temporary`).
 
 Images are (H, W), (H, W, 3) or (H, W, 4) float arrays, row 0 at the top, linear values where 1.0
 is full intensity. `to_uint8` clips to [0, 1] and rounds (no gamma: OpenGL without sRGB does the
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 
 import numpy as np
@@ -21,12 +24,51 @@ __all__ = ["to_uint8", "save_png", "load_png", "save_json", "save_figure", "save
            "save_npy", "save_mesh", "load_field"]
 
 
+_TMP = re.compile(r"^\..+\.tmp-(\d+)-[A-Za-z0-9_]+(\.[A-Za-z0-9]+)?$")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True                     # someone else's live process
+    return True
+
+
+def sweep_temporary(folder: str | os.PathLike) -> list[str]:
+    """Remove the temporary files that writers killed mid-write left in `folder`
+    (`.<name>.tmp-<pid>-<random>` whose process is gone); returns their paths. A live writer's
+    file is left alone."""
+    removed = []
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return removed
+    for name in names:
+        m = _TMP.match(name)
+        if m and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
+            path = os.path.join(folder, name)
+            try:
+                os.remove(path)
+                removed.append(path)
+            except OSError:
+                pass
+    return removed
+
+
 def _atomic(path: str | os.PathLike, write, suffix: str) -> str:
-    """Call `write(tmp_path)`, then rename the temporary file to `path` (same folder)."""
+    """Call `write(tmp_path)`, then rename the temporary file to `path` (same folder).
+
+    The temporary file is hidden, `.<name>.tmp-<pid>-<random><suffix>`; the ones that writers
+    killed before their rename left behind are swept first."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=suffix, dir=folder)
+    sweep_temporary(folder)
+    fd, tmp = tempfile.mkstemp(suffix=suffix, dir=folder,
+                               prefix=f".{os.path.basename(path)}.tmp-{os.getpid()}-")
     os.close(fd)
     try:
         write(tmp)
