@@ -257,9 +257,9 @@ def _expanded(m, ndim):
 
 
 def _host_field(x, axis, i, shape):
-    """Problem i's value of a target field, broadcast to one target's `shape` (host)."""
-    v = np.asarray(x if axis is None else x[i])
-    return np.broadcast_to(_expanded(v, len(shape)), shape)
+    """Problem i's value of a noise or censoring field, broadcast to one target's `shape`
+    (host)."""
+    return np.broadcast_to(np.asarray(x if axis is None else x[i]), shape)
 
 
 def _stack_targets(items):
