@@ -172,7 +172,15 @@ def main():
     ap.add_argument("--step-sizes", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--rev-sizes", type=int, nargs="*", default=[32])
     ap.add_argument("--reps", type=int, default=3, help="interleaved repetitions (--step)")
+    ap.add_argument("--checks", action="store_true",
+                    help="only the cost of the eager value checks (render, shade, fit)")
     args = ap.parse_args()
+    if args.checks:
+        summary = {"checks": check_costs(args)}
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(summary, fh, indent=2)
+        return
     if args.step:
         summary = {"step": step_costs(args)}
         if args.json:
@@ -388,6 +396,111 @@ def step_costs(args):
         for dtype in (jnp.float64, jnp.float32):
             cases += _step_case(size, dtype, args)
     return {"device": str(jax.devices()[0]), "reps": args.reps, "cases": cases}
+
+
+def check_costs(args):
+    """`--checks` (only this section): the cost of the eager value checks (every leaf of the
+    parameters finite and in its domain, `diffshade._validate.check_values`; in `fit`, the
+    fixed leaves in `check_start` as well) against what they guard, on the zero-channel scene
+    (icosphere(3), per-fragment shading, `--size`, float64):
+
+    * the check of the whole scene alone (median of 200 calls);
+    * an eager `ds.render(scene)` with and without the checks (`nested_checks_done()` skips
+      them), interleaved, `--reps` x 5 repetitions; and an eager `ds.shade` of the analytic
+      sphere's G-buffer at the same size;
+    * one compiled 100-step zero-channel fit (as section 1) with the time spent in the checks
+      counted by timed wrappers around every check the fit calls.
+
+    Measured (2-core CPU shared with other jobs, load ~2, 256x256, float64): the scene check
+    0.07-0.09 ms; eager render ~6.6 ms, the checks ~1% of it (within the noise of the
+    interleaved medians); the checks in the fit ~0.3 ms of several seconds (< 0.01%; the
+    budget is 2%).
+
+        .venv/bin/python benchmarks/bench_fit.py --checks [--size 256] [--reps 3] [--json f]
+    """
+    import statistics
+
+    from diffshade._validate import check_values, nested_checks_done
+    from diffshade.fitting import least_squares, multistart
+    from diffshade.raster import renderer, scene as scene_module
+    from diffshade.shading import lighting
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import fit_zero_channels as zc
+
+    size = args.size
+    truth = zc.make_scene(size, zc.LIGHT, zc.TRUE_MAT)
+    light0 = ds.PointLight(position=zc.START_POS, ambient=zc.LIGHT.ambient,
+                           diffuse=zc.LIGHT.diffuse, specular=zc.LIGHT.specular,
+                           attenuation=zc.LIGHT.attenuation)
+    start = zc.make_scene(size, light0, zc.START_MAT)
+    out = {"device": str(jax.devices()[0]), "size": size}
+    print(f"eager value checks, {size}x{size} ({jax.devices()[0]}):", flush=True)
+
+    check_values(("", truth))
+    ts = []
+    for _ in range(200):
+        t0 = time.perf_counter()
+        check_values(("", truth))
+        ts.append(time.perf_counter() - t0)
+    out["scene_check_ms"] = statistics.median(ts) * 1e3
+    print(f"  check of the scene's {len(jax.tree_util.tree_leaves(truth))} leaves: "
+          f"{out['scene_check_ms']:.3f} ms", flush=True)
+
+    def unchecked(fn):
+        def run():
+            with nested_checks_done():
+                return fn()
+        return run
+
+    g = sphere_gbuffer(size, size, center=(0.0, 0.0, -3.0))
+    mat, lights = zc.TRUE_MAT, list(truth.lights)
+    cases = {"render": lambda: ds.render(truth),
+             "shade": lambda: ds.shade(g.points, g.normals, lights, mat, local_viewer=True)}
+    for name, fn in cases.items():
+        med = interleaved_ms({"checked": fn, "unchecked": unchecked(fn)}, reps=5 * args.reps,
+                             warmup=2)
+        extra = med["checked"] - med["unchecked"]
+        out[name] = {"checked_ms": med["checked"], "unchecked_ms": med["unchecked"],
+                     "check_share": out["scene_check_ms"] / med["unchecked"]}
+        print(f"  eager {name:6s}: checked {med['checked']:.2f} ms, unchecked "
+              f"{med['unchecked']:.2f} ms (difference {extra:+.2f} ms); the check alone is "
+              f"{100 * out[name]['check_share']:.2f}% of it", flush=True)
+
+    spent = [0.0]
+
+    def timed(fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[0] += time.perf_counter() - t0
+        return wrapper
+
+    target = ds.render(truth)[..., :3]
+    kw = dict(free=zc.FREE, max_steps=100, progress=False, uncertainty=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        fit(start, target, **kw)                                  # compile
+        patched = [(m, n, getattr(m, n)) for m, n in (
+            (least_squares, "check_start"), (multistart, "check_start"),
+            (renderer, "check_values"), (scene_module, "check_values"),
+            (lighting, "check_values")) if hasattr(m, n)]
+        for m, n, f in patched:
+            setattr(m, n, timed(f))
+        try:
+            t0 = time.perf_counter()
+            r = fit(start, target, **kw)
+            total = time.perf_counter() - t0
+        finally:
+            for m, n, f in patched:
+                setattr(m, n, f)
+    out["fit"] = {"seconds": total, "steps": r.steps, "check_ms": spent[0] * 1e3,
+                  "check_share": spent[0] / total}
+    print(f"  fit ({r.steps} steps): {total:.2f} s, of which checks {spent[0] * 1e3:.3f} ms "
+          f"({100 * spent[0] / total:.4f}%; budget 2%)", flush=True)
+    return out
 
 if __name__ == "__main__":
     main()

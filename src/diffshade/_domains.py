@@ -102,8 +102,16 @@ def leaf_names(params) -> list[str]:
     return out
 
 
-def _show(v: np.ndarray) -> str:
-    return str(v.item()) if v.ndim == 0 else str(v)
+def _show(v: np.ndarray, bad=None) -> str:
+    """The value for a message: whole when small; else the first bad element, its index and
+    how many are bad (a vertex array or a G-buffer would fill the screen)."""
+    if v.ndim == 0:
+        return str(v.item())
+    if v.size <= 16 or bad is None or not bad.any():
+        return str(v)
+    where = tuple(int(i) for i in np.argwhere(bad)[0])
+    return (f"{v[where]} at index {list(where)} ({int(bad.sum())} of {v.size} values bad, "
+            f"shape {v.shape})")
 
 
 def domain_error(value, name: str, domain: str) -> str | None:
@@ -115,19 +123,22 @@ def domain_error(value, name: str, domain: str) -> str | None:
         return None
     if not np.issubdtype(v.dtype, np.floating):
         v = v.astype(np.float64)
-    if not np.isfinite(v).all():
-        return f"`{name}` must be finite, got {_show(v)}"
+    finite = np.isfinite(v)
+    if not finite.all():
+        return f"`{name}` must be finite, got {_show(v, ~finite)}"
     if domain in ("nonnegative", "positive", "attenuation"):
         if (v < 0).any():
-            return f"`{name}` must be >= 0, got {_show(v)}"
+            return f"`{name}` must be >= 0, got {_show(v, v < 0)}"
         if domain == "attenuation" and not (np.atleast_1d(v).sum(-1) > 0).all():
             return f"`{name}` (kc, kl, kq) must not all be 0, got {_show(v)}"
     elif domain == "cutoff":
-        if (((v < 0) | (v > 90)) & (v != 180)).any():
-            return f"`{name}` must be in [0, 90] or 180 (degrees), got {_show(v)}"
+        bad = ((v < 0) | (v > 90)) & (v != 180)
+        if bad.any():
+            return f"`{name}` must be in [0, 90] or 180 (degrees), got {_show(v, bad)}"
     elif domain == "unit_interval":
-        if ((v < 0) | (v > 1)).any():
-            return f"`{name}` must be in [0, 1], got {_show(v)}"
+        bad = (v < 0) | (v > 1)
+        if bad.any():
+            return f"`{name}` must be in [0, 1], got {_show(v, bad)}"
     elif domain == "unit_vector":
         if v.ndim and ((v * v).sum(-1) == 0).any():
             return f"`{name}` must be a non-zero direction, got {_show(v)}"
