@@ -422,7 +422,8 @@ def check_costs(args):
 
     from diffshade._validate import check_values, nested_checks_done
     from diffshade.fitting import least_squares, multistart
-    from diffshade.raster import renderer, scene as scene_module
+    from diffshade.raster import renderer
+    from diffshade.raster import scene as scene_module
     from diffshade.shading import lighting
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
