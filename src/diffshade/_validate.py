@@ -2,6 +2,12 @@
 
 Checks run only on concrete values: inside `jit`/`vmap`/`grad` the arguments are tracers and the
 checks that need values are skipped (shapes are still checked), so validation never breaks tracing.
+
+`check_values` is the check of whole parameter trees that the public entries (`shade`,
+`render`, `shade_fragments`, `rasterize_scene`) run before any work: every leaf, however it was
+set (constructor, `eqx.tree_at`, `Scene.replace`), finite and in the domain its class declares
+(`diffshade._domains`), named by its path (`lights[0].position`). `fit` checks its start the
+same way (`diffshade.fitting.domains.check_start`, fixed leaves included).
 """
 
 from __future__ import annotations
@@ -94,8 +100,9 @@ def check_choice(value, name: str, choices) -> None:
 # Value checks of whole parameter trees (the public entries: shade, render, shade_fragments, fit)
 
 # Leaves of at least this many elements (geometry, G-buffers) are checked one by one; the small
-# ones (lights, materials, matrices, colours) are concatenated and checked by a few NumPy
-# operations on one vector: about 40 us for a whole scene, against ~60 us leaf by leaf.
+# ones (lights, materials, matrices, colours, small meshes) are concatenated and checked by a few
+# NumPy operations on one vector: measured 0.07-0.09 ms for a whole scene (18 leaves, CPU),
+# against 0.13-0.15 ms leaf by leaf with `domain_error` (numpy's per-call overhead dominates).
 _BIG = 4096
 # Domains with more than a box to check (180 = no cone; rows not all zero): leaf by leaf.
 _SPECIAL = ("cutoff", "attenuation", "unit_vector")
@@ -189,7 +196,7 @@ def check_values(*trees) -> None:
     One host pass over the leaves: on the CPU each leaf is read in place (`np.asarray`), on an
     accelerator all are fetched with one `jax.device_get`; the small leaves are checked as one
     concatenated vector, large ones (vertices, G-buffers: >= 4096 elements) one by one. About
-    60 us for a whole scene on the CPU (see benchmarks/bench_fit.py --checks).
+    0.08 ms for a whole mesh scene on the CPU (see benchmarks/bench_fit.py --checks).
     Nothing is checked when any leaf is a tracer (under jit, vmap, grad the values do not
     exist yet: `diffshade.check_params` checks at run time there), nor inside
     `nested_checks_done()` (an outer entry, e.g. `render` around `shade_fragments`, has checked

@@ -13,7 +13,9 @@ meaning "no cone") and its `exponent` shapes the falloff `max(-l.s, 0)^exponent`
 Lights are `equinox.Module`s: pytrees whose float fields are the differentiable leaves. Fields may
 carry leading batch axes (e.g. `position` of shape (k, 3)), in which case one object stands for k
 lights of that type; a scalar colour broadcasts to grey. Values are validated on construction when
-they are concrete (inside `jit`/`vmap` only shapes are checked).
+they are concrete (inside `jit`/`vmap` only shapes are checked). A value set otherwise
+(`eqx.tree_at`, `Scene.replace`) is checked by the eager calls that use it (`shade`, `render`,
+`shade_fragments`, `fit`): every leaf finite and in the domain declared in `domains` below.
 """
 
 from __future__ import annotations

@@ -3,6 +3,10 @@
 A material has nine reflection coefficients, RGB `ambient` (ka), `diffuse` (kd) and `specular` (ks),
 plus an RGB `emission`, the specular `shininess` exponent and an opacity `alpha`. Defaults are
 OpenGL's (`glMaterial`): ka = 0.2, kd = 0.8, ks = 0, emission 0, shininess 0, alpha 1.
+
+Values are checked on construction when concrete, and, however they were set (`eqx.tree_at`
+too), by the eager `shade`, `render`, `shade_fragments` and `fit`: finite and in the domain
+declared in `Material.domains` (colours >= 0, shininess >= 0, alpha in [0, 1]).
 """
 
 from __future__ import annotations
