@@ -1,7 +1,9 @@
 """fit_texels and woodham: per-texel photometric stereo.
 
-References: the maps that generated each synthetic image set (known by construction) and images
-rendered with `diffshade.shade` (the lighting equation's own tests hold it to OpenGL); Woodham's
+References: the maps that generated each synthetic image set (known by construction), images
+rendered with `diffshade.shade` (the lighting equation's own tests hold it to OpenGL) and
+images of a glossy height field rendered by Mesa's llvmpipe with a per-fragment GLSL shader
+(`diffshade.reference.glsl`, nobody here wrote the rasterizer or the interpolation); Woodham's
 closed form is checked for exactness on Lambertian data. All problems share one light count,
 image size and layout, so that the compiled solve is reused.
 """
@@ -10,6 +12,7 @@ import numpy as np
 import pytest
 
 import diffshade as ds
+import gl_reference as glr
 
 H = W = 16
 
@@ -44,6 +47,34 @@ def ring_lights(k=12):
 
 
 LIGHTS = ring_lights()
+
+
+def spiral_lights(k=12):
+    """k directional lights on a spiral (azimuth steps of 137.5 degrees, elevation 80 down to
+    42 degrees), as in experiments/photometric_stereo.py."""
+    out = []
+    for i in range(k):
+        a = np.radians(137.5) * i
+        t = np.tan(np.radians(10.0 + 38.0 * i / (k - 1)))
+        out.append(ds.DirectionalLight(direction=(t * np.cos(a), t * np.sin(a), 1.0)))
+    return out
+
+
+SPIRAL = spiral_lights()
+
+
+def height_field(gx, gy):
+    """A glossy test surface: a sine pattern and a bump (heights (n,), normals (n, 3))."""
+    g = 0.2 * np.exp(-((gx - 0.3) ** 2 + (gy + 0.2) ** 2) / 0.1)
+    zx = 0.45 * np.cos(3 * gx + 0.5) * np.cos(2.5 * gy) - 20 * (gx - 0.3) * g
+    zy = -0.375 * np.sin(3 * gx + 0.5) * np.sin(2.5 * gy) - 20 * (gy + 0.2) * g
+    z = 0.15 * np.sin(3 * gx + 0.5) * np.cos(2.5 * gy) + g
+    n = np.stack([-zx, -zy, np.ones_like(zx)], -1)
+    return z, n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+HF_NORMALS = height_field(GX, GY)[1]
+HF_KD = np.stack([0.6 + 0.1 * GX, 0.45 + 0 * GX, 0.3 + 0.1 * GY], -1)
 
 
 def images(lights, kd=KD, ks=KS, s=SHININESS, normals=NORMALS, points=POINTS, model="blinn"):
@@ -86,6 +117,8 @@ def test_recovers_the_maps_noise_free(noise_free):
     assert r.diffuse.shape == (H, W, 3) and r.shininess.shape == (H, W)
     assert r.loss[m].max() < 1e-20
     assert np.isfinite(r.diffuse_stderr[m]).all() and r.diffuse_stderr[m].max() < 1e-8
+    assert r.explained[m].all() and r.specular_determined[m].all()
+    assert not r.explained[~m].any() and np.isnan(r.noise_floor[~m]).all()
 
 
 def test_zero_specular_is_reached_exactly():
@@ -181,6 +214,9 @@ def test_grey_specular_has_equal_channels():
     (dict(model="cook"), "`model`"),
     (dict(specular_colour="blue"), "`specular_colour`"),
     (dict(camera=ds.Camera.orthographic(width=8, height=8)), "`camera`"),
+    (dict(noise=np.ones((5, H, W))), "`noise`"),
+    (dict(noise=-1.0), "`noise`"),
+    (dict(restarts=3), "`restarts`"),
 ])
 def test_errors_name_the_argument(kwargs, match):
     args = dict(images=IMAGES, lights=LIGHTS)
@@ -192,3 +228,162 @@ def test_errors_name_the_argument(kwargs, match):
 def test_woodham_needs_three_lights():
     with pytest.raises(ValueError, match="at least 3"):
         ds.woodham(IMAGES[:2], LIGHTS[:2])
+
+
+# ----------------------------------------------------------------------------------------------
+# Wrong basins, the noise floor, restarts, determined and undetermined specular
+
+
+def angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1.0, 1.0)))
+
+
+def assert_no_wrong_basins(r, normals, mask):
+    """The issue's target: 95% of texels within 0.05 degrees, at most 1% over 1 degree, and
+    every texel's loss at its noise floor."""
+    ang = angle_deg(r.normals, normals)[mask]
+    assert np.mean(ang <= 0.05) >= 0.95, np.sort(ang)[-10:]
+    assert np.mean(ang > 1.0) <= 0.01, np.sort(ang)[-10:]
+    assert r.explained[mask].all()
+    assert r.converged[mask].all()
+
+
+GLOSSY = images(SPIRAL, kd=HF_KD, ks=0.35, s=20.0, normals=HF_NORMALS)
+ALL = np.ones((H, W), bool)
+
+
+@pytest.fixture(scope="module")
+def glossy_fits():
+    return {rs: ds.fit_texels(GLOSSY, SPIRAL, progress=False, restarts=rs) for rs in (False, True)}
+
+
+def test_glossy_height_field_wrong_basins_are_restarted(glossy_fits):
+    plain, fixed = glossy_fits[False], glossy_fits[True]
+    # without restarts: the reported symptom, texels in a narrow-highlight basin that say
+    # converged; the noise floor (estimated from the population) flags them
+    ang = angle_deg(plain.normals, HF_NORMALS)
+    wrong = ang > 1.0
+    assert wrong.mean() > 0.02, "the case should reproduce the wrong basins"
+    assert plain.converged[wrong].all() and not plain.explained[wrong].any()
+    assert np.all(plain.shininess[wrong] > 40) and np.all(plain.loss[wrong] > 1e-4)
+    assert plain.explained.mean() > 0.9 and not plain.restarted.any()
+    # with restarts: exactly the unexplained texels are restarted, and none stay wrong
+    assert np.array_equal(fixed.restarted, ~plain.explained)
+    assert_no_wrong_basins(fixed, HF_NORMALS, ALL)
+    assert np.all(fixed.loss <= plain.loss)
+    assert fixed.loss.max() < 1e-20
+    assert np.max(np.abs(fixed.shininess - 20.0)) < 1e-6
+    assert fixed.specular_determined.all() and np.isfinite(fixed.shininess_stderr).all()
+    assert 0.0 < fixed.noise_estimate < 1e-28
+
+
+@pytest.fixture(scope="module")
+def mesa_height_field():
+    """16 x 16 images of the glossy height field rendered by Mesa (GLSL per-fragment
+    Blinn-Phong, float32 framebuffer): a mesh with a vertex at every pixel centre (and one ring
+    beyond), so that the interpolated normal at each pixel centre is that vertex's normal."""
+    glr.require_gl()
+    x = (np.arange(-1, W + 1) + 0.5) / W * 2 - 1
+    vx, vy = np.meshgrid(x, -x)
+    z, nv = height_field(vx, vy)
+    verts = np.stack([vx, vy, 0.3 * z - 2.0], -1).reshape(-1, 3)
+    idx = np.arange((W + 2) * (H + 2)).reshape(H + 2, W + 2)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
+    faces = np.concatenate([np.stack([a, d, c], -1).reshape(-1, 3),
+                            np.stack([a, c, b], -1).reshape(-1, 3)])
+    mat = ds.Material(ambient=0.0, diffuse=(0.6, 0.45, 0.3), specular=0.35, shininess=20.0)
+    proj = glr.ortho(-1, 1, -1, 1, 0.5, 10.0)
+    imgs = np.stack([glr.render_glsl(verts, nv.reshape(-1, 3), faces, [lt], mat, np.eye(4),
+                                     proj, W, H, shading="phong", global_ambient=0.0)[..., :3]
+                     for lt in SPIRAL]).astype(np.float64)
+    return imgs, nv[1:-1, 1:-1]
+
+
+def test_mesa_glossy_height_field_no_wrong_basins(mesa_height_field):
+    imgs, normals = mesa_height_field
+    # the Mesa images are the lighting equation up to float32 rounding and interpolation
+    assert np.max(np.abs(imgs - images(SPIRAL, kd=(0.6, 0.45, 0.3), ks=0.35, s=20.0,
+                                       normals=normals))) < 1e-5
+    r = ds.fit_texels(imgs, SPIRAL, progress=False)
+    assert_no_wrong_basins(r, normals, ALL)
+    assert r.restarted.any(), "the first solve should leave some texels in a wrong basin"
+    # the population's floor is float32 rounding, far below a wrong basin's 1e-2
+    assert 1e-18 < r.noise_estimate < 1e-12 and r.loss.max() < 1e-10
+    assert np.max(np.abs(r.shininess - 20.0)[r.specular_determined]) < 0.1
+
+
+def test_noise_floor_given_and_estimated_under_one_percent_noise():
+    sigma = 0.01 * GLOSSY.max()
+    noisy = GLOSSY + sigma * np.random.default_rng(3).standard_normal(GLOSSY.shape)
+    truth = 0.5 * np.sum((noisy - GLOSSY) ** 2, (0, 3))
+    given = ds.fit_texels(noisy, SPIRAL, noise=sigma, progress=False)
+    estimated = ds.fit_texels(noisy, SPIRAL, progress=False)
+    for r in (given, estimated):
+        # the global minimum is at or below the truth's loss: no wrong basins left
+        assert np.mean(r.loss <= truth * (1 + 1e-9)) >= 0.98
+        assert r.explained.mean() >= 0.97 and r.converged.all()
+        assert np.all(r.steps < 200)
+    assert given.noise_estimate is None
+    assert abs(estimated.noise_estimate / sigma**2 - 1) < 0.2
+    # the floor: 0.5 sigma^2 (M - P) for M = 36 samples and P = 9 unknowns
+    assert np.allclose(given.noise_floor, 0.5 * sigma**2 * (36 - 9))
+    # at the noise floor most texels stop there, not at a tolerance of the rounding floor
+    assert np.mean(given.reason == ds.fitting.texels.REASONS.index("noise_floor")) > 0.5
+
+
+FAN = [ds.DirectionalLight(direction=(np.tan(np.radians(25 + 12.5 * (i % 3))) * np.cos(a),
+                                      np.tan(np.radians(25 + 12.5 * (i % 3))) * np.sin(a), 1.0))
+       for i, a in enumerate(np.radians(np.linspace(-60, 60, 12)))]
+
+
+def test_specular_determined_and_undetermined():
+    """Lights on the +x side only: on the -x side of the sphere no highlight reaches a light
+    (ks c^s is all the data say), and where ks = 0 the shininess is anything."""
+    ks = np.where((GY > 0.5)[..., None], 0.0, 0.35)
+    sigma = 0.002
+    clean = images(FAN, kd=KD, ks=ks, s=20.0)
+    noisy = clean + sigma * np.random.default_rng(1).standard_normal(clean.shape)
+    r = ds.fit_texels(noisy, FAN, mask=MASK, noise=sigma, progress=False)
+    peak = images(FAN, kd=0.0, ks=ks, s=20.0).max((0, 3))   # the true highlight peak
+    visible, hidden, zero = MASK & (peak > 15 * sigma), MASK & (peak < sigma / 2), MASK & (GY > 0.5)
+    assert visible.sum() > 30 and hidden.sum() > 30 and zero.sum() > 20
+    assert r.specular_determined[visible].all()
+    assert np.isfinite(r.shininess_stderr[visible]).all()
+    assert np.max(np.abs(r.shininess[visible] - 20.0) / r.shininess_stderr[visible]) < 5
+    assert r.specular_determined[hidden].mean() < 0.05 and not r.specular_determined[zero].any()
+    und = MASK & ~r.specular_determined
+    assert np.isinf(r.shininess_stderr[und]).all() and np.isinf(r.specular_stderr[und]).all()
+    assert np.median(r.specular_peak[hidden]) < 0.1 * np.median(r.specular_peak[visible])
+    # undetermined texels stop at the noise floor, well before max_steps
+    assert r.converged[MASK].all() and r.steps[und].max() < 100
+    assert np.isfinite(r.normal_stderr[MASK]).all() and np.isfinite(r.diffuse_stderr[MASK]).all()
+
+
+def test_target_mask_noise_and_censored_samples():
+    """A Target: its mask and its censored (clipped) samples get weight 0, its noise is the
+    floor. The clipped highlights must not pull the fit: the result is that of the unclipped
+    samples alone."""
+    from diffshade.fitting.targets import Target
+
+    clip = 0.6
+    clipped = np.minimum(IMAGES, clip)
+    censored = (IMAGES >= clip).astype(np.int8)
+    assert 0 < censored.mean() < 0.1
+    sample_mask = np.ones(IMAGES.shape[:3], bool)
+    sample_mask[0, MASK] = False                        # image 0 unusable everywhere
+    target = Target(image=clipped, mask=sample_mask, noise=1e-3, censored=censored)
+    r = ds.fit_texels(target, LIGHTS, mask=MASK, progress=False, restarts=False)
+    weights = sample_mask[..., None] & (censored == 0)
+    ref = ds.fit_texels(IMAGES, LIGHTS, mask=MASK, weights=weights, noise=1e-3,
+                        progress=False, restarts=False)
+    ok = MASK & r.converged
+    assert ok.sum() == MASK.sum()
+    for name in ("normals", "diffuse", "loss"):
+        np.testing.assert_array_equal(getattr(r, name)[ok], getattr(ref, name)[ok])
+    assert r.noise_estimate is None and np.isnan(r.normals[~MASK]).all()
+    # (noise-free data: stopped at the stated floor, far closer than its noise allows)
+    assert np.max(angle_deg(r.normals, NORMALS)[MASK]) < 1e-2
+    # a Target's (H, W) mask leaves texels unsolved
+    part = Target(image=IMAGES, mask=MASK & (GX > 0))
+    r2 = ds.fit_texels(part, LIGHTS, progress=False, restarts=False)
+    assert np.array_equal(r2.mask, MASK & (GX > 0))
