@@ -152,6 +152,14 @@ def _entry(item):
 _MAX = np.finfo(np.float64).max
 
 
+def _numeric(x):
+    """`x`, or None for a leaf with no numeric values to check (a PRNG key, an object)."""
+    dtype = getattr(x, "dtype", None)
+    if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.extended):
+        return None
+    return x
+
+
 def _layout(values, domains, layouts):
     """(small, special, lower, upper): the leaves checked in one concatenated vector against
     the bounds `lower <= x <= upper` per element (infinite bounds as +-float64 max, so that
@@ -210,6 +218,7 @@ def check_values(*trees) -> None:
     for x in leaves:
         if isinstance(x, jax.core.Tracer):
             return
+    leaves = [_numeric(x) for x in leaves]
     if jax.default_backend() == "cpu":
         values = [np.asarray(x) for x in leaves]
     else:

@@ -123,7 +123,8 @@ def check_start(leaves, is_free, domains, names, lo, hi):
     every leaf, fixed or free (a fixed NaN would otherwise surface only as a non-finite loss
     after the solve); free leaves must also lie within their bounds (`lo`, `hi`: the domain
     intersected with the user's `bounds`)."""
-    fixed = [i for i, f in enumerate(is_free) if not f]
+    fixed = [i for i, f in enumerate(is_free) if not f
+             and not jax.dtypes.issubdtype(getattr(leaves[i], "dtype", float), jax.dtypes.extended)]
     if fixed and not any(isinstance(leaves[i], jax.core.Tracer) for i in fixed):
         values = jax.device_get([leaves[i] for i in fixed])      # one host transfer
         for i, v in zip(fixed, values, strict=True):
