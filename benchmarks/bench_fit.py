@@ -30,8 +30,17 @@ stated; the machine is shared, so read the ratios):
    mode, so that compile times are real.
 
     .venv/bin/python benchmarks/bench_fit.py [--size 256] [--solvers] [--json out.json]
+6. With `--texels` (only this section): `fit_texels` with and without restarts on the glossy
+   height field of experiments/photometric_stereo.py (12 spiral lights, kd (0.6, 0.45, 0.3),
+   ks 0.35, s 20, rendered with `ds.shade`, float64, noise-free and 1% noise given as
+   `noise=`) at `--texels-size` (default 64): seconds after compilation (best of `--reps`
+   calls after one compiling call), the fraction of texels restarted, explained and more than
+   1 degree off.
+
     .venv/bin/python benchmarks/bench_fit.py --step [--step-sizes 128 256] [--rev-sizes 32]
         [--reps 3] [--json out.json]
+    .venv/bin/python benchmarks/bench_fit.py --texels [--texels-size 64] [--reps 2]
+        [--json out.json]
 """
 
 from __future__ import annotations
@@ -502,6 +511,58 @@ def check_costs(args):
     print(f"  fit ({r.steps} steps): {total:.2f} s, of which checks {spent[0] * 1e3:.3f} ms "
           f"({100 * spent[0] / total:.4f}%; budget 2%)", flush=True)
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# 6. fit_texels with and without restarts
+
+
+def texels_restarts(size, reps):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import photometric_stereo as ps
+
+    lights = ps.lights12()
+    x = (np.arange(size) + 0.5) / size * 2 - 1
+    gx, gy = np.meshgrid(x, -x)
+    _, normals = ps.height_field(gx, gy)
+    pts = np.stack([gx, gy, np.zeros_like(gx)], -1)
+    mat = ds.Material(ambient=0.0, **ps.GLOSSY)
+    shade = jax.jit(lambda lt: ds.shade(pts, normals, lt, mat, global_ambient=0.0))
+    clean = np.stack([np.asarray(shade(lt)) for lt in lights])
+    sigma = 0.01 * float(clean.max())
+    noisy = clean + sigma * np.random.default_rng(0).standard_normal(clean.shape)
+    print(f"fit_texels, glossy height field {size}x{size}, 12 lights ({jax.devices()[0]}); "
+          f"seconds after compilation, best of {reps}", flush=True)
+    rows = []
+    for label, data, noise in (("noise-free", clean, None), ("1% noise", noisy, sigma)):
+        base = None
+        for restarts in (False, True):
+            call = lambda d=data, n=noise, rs=restarts: ds.fit_texels(  # noqa: E731
+                d, lights, noise=n, restarts=rs, progress=False)
+            t = time.perf_counter()
+            r = call()
+            first = time.perf_counter() - t
+            best = float("inf")
+            for _ in range(reps):
+                t = time.perf_counter()
+                r = call()
+                best = min(best, time.perf_counter() - t)
+            ang = np.degrees(np.arccos(np.clip(np.sum(r.normals * normals, -1), -1, 1)))
+            row = {"size": size, "data": label, "restarts": restarts, "seconds": best,
+                   "first_call_seconds": first, "restarted": r.restarted_fraction,
+                   "explained": r.explained_fraction, "over_1deg": float(np.mean(ang > 1)),
+                   "over_0p05deg": float(np.mean(ang > 0.05)),
+                   "max_steps": int(r.steps.max())}
+            base = best if not restarts else base
+            row["ratio_to_no_restarts"] = best / base
+            rows.append(row)
+            print(f"  {label:10s} restarts={restarts!s:5s}: {best:7.2f} s "
+                  f"({row['ratio_to_no_restarts']:.2f}x), first call {first:6.1f} s, restarted "
+                  f"{100 * row['restarted']:.1f}%, explained {100 * row['explained']:.1f}%, "
+                  f"> 1 deg {100 * row['over_1deg']:.2f}%, > 0.05 deg "
+                  f"{100 * row['over_0p05deg']:.2f}%", flush=True)
+    return rows
+
 
 if __name__ == "__main__":
     main()

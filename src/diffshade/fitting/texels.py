@@ -35,13 +35,50 @@ The pipeline, per texel:
 
 Stopping, per texel: the loss falls to the dtype's rounding floor, or an accepted step decreases
 it by less than `ftol` relative (never below a few eps: in float32 a smaller decrease is no
-decrease), or the step is below `xtol` relative, or the damping grows without an acceptable step.
-`converged` is False only for texels that reached `max_steps` or ended with a non-finite loss.
+decrease), or the step is below `xtol` relative, or the damping grows without an acceptable step,
+or the texel is at its noise floor (below) and a step decreased the loss by less than
+`noise_ftol` times that floor: what is left to move then (typically ks and s sliding along the
+valley ks c^s = const when no highlight reaches a light) is not determined by the data, and the
+texel no longer creeps on to `max_steps`. `converged` is False only for texels that reached
+`max_steps` or ended with a non-finite loss: it says the solver stopped properly, not that the
+texel is in the right basin.
+
+4. The noise floor. A texel at its true minimum has a loss of about
+   0.5 sum_j w_j sigma_j^2 (M - P) / M over its M used samples (P free parameters): 2 loss /
+   sigma^2 is chi^2 with M - P degrees of freedom. The per-sample sigma comes from `noise=`
+   (scalar or broadcastable to the images) or from a `diffshade.Target`'s noise; without either
+   it is estimated from the population: each texel's loss gives an estimate of sigma^2 and their
+   median (over the chi^2 median) is robust to up to half the texels sitting in wrong basins;
+   the tolerance is then widened by the robust spread (1.4826 x the median absolute deviation)
+   of the log ratios, so that noise-free images, whose losses are rounding errors spread over a
+   decade or more, are judged on their own scale. A texel is `explained` when its loss is at
+   most floor (1 + z sqrt(2 / (M - P))) with z = `explain_z` (or the spread's exp(z spread)),
+   never below the solver's rounding floor.
+5. Restarts. Per-texel Blinn-Phong has narrow-highlight local minima: a large s and ks near its
+   bound put the lobe on one bright sample, the normal tilts 5-15 degrees to meet it, and the
+   solver stops there properly at a loss ten orders of magnitude above the rest (a glossy
+   height field under 12 lights: ~5% of the texels). Started from the true normal the same
+   texels converge to the truth: the start is at fault. So the texels that are not explained
+   are solved again from other starts and keep their best: stage 0 pairs the current normal
+   and Woodham's normals with 0, 1 and 2 brightest samples dropped (the highlight sample
+   dropped and not dropped) with a shininess grid (3 ... 300), kd and ks the linear
+   least-squares ones at each; stage 1, for those still unexplained, the current normal tilted
+   by 3 and 8 degrees in 6 directions, with the same grid. A texel's loss can only go down.
+6. Determined specular. At the final solution, ks (grey) and s are `specular_determined` when
+   the highlight peak (the largest specular term of any sample) is above 3 sigma and their
+   standard errors under the noise (sigma^2 (J^T J)^-1, not the residual variance) are below
+   `determined_rtol` of their values; elsewhere the data say only that ks c^s is below the
+   noise (or ks = 0, and s is anything), and their `specular_stderr` and `shininess_stderr`
+   are inf.
 
 Standard errors come from the Gauss-Newton covariance at the solution, sigma^2 (J^T J)^-1 with
 sigma^2 = 2 loss / (3K - P) (the residual variance); texels with no degrees of freedom get NaN,
-parameters held at a bound get 0, and an unidentified parameter (e.g. the shininess where ks = 0)
-gets a very large value.
+parameters held at a bound get 0, and an unidentified parameter gets a very large value (and ks
+and s get inf where they are not determined, above).
+
+Inputs may be a `diffshade.Target` ((K, H, W, 3) image): its mask (per sample, or (H, W) per
+texel) and its censored samples (clipped: only a bound on the true value, so a clipped highlight
+must not pull the fit) get weight 0, and its noise sets the floor.
 
 Scale. Texels are solved in chunks of `chunk_size` (bounded memory: the working set is that of one
 chunk, whatever the image size). With `mesh=` (a `jax.sharding.Mesh`) each chunk is split along the
