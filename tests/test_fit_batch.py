@@ -229,7 +229,10 @@ def test_capacity_and_tile_side_do_not_change_the_coverage():
 
 
 def test_batched_leaves_where_b_equals_a_colour_length():
-    # B = 3 light positions (3, 3) beside a shared (3,) diffuse: inferred, or said by `batched`
+    # B = 3 light positions (3, 3) beside a shared (3,) diffuse. Both have a leading 3 and the
+    # (3, 3) positions even render one target's shape, so the batch is said: batched=True takes
+    # the largest set of free leaves whose slices render (the positions: a diffuse sliced to a
+    # scalar does not), or `batched` selects them.
     pos = np.array([[2.0, 2.0, 1.0], [1.0, 2.5, 1.5], [-1.0, 2.0, 2.0]])
     lights = [ds.PointLight(position=pos, ambient=0.2, diffuse=(1.0, 0.9, 0.8), specular=1.0)]
     truth = ds.Material(diffuse=KD[0], specular=0.5, shininess=15.0)
@@ -238,12 +241,15 @@ def test_batched_leaves_where_b_equals_a_colour_length():
                         for p in pos])
     fr = lambda p: (p[0][0].position, p[1].diffuse)  # noqa: E731
     p0 = (lights, P0[1])
-    r = ds.fit_batch(render, p0, targets, free=fr)
+    r = ds.fit_batch(render, p0, targets, free=fr, batched=True)
     r2 = ds.fit_batch(render, p0, targets, free=fr, batched=lambda p: p[0][0].position)
-    assert r.params[1].diffuse.shape == (3, 3)
+    assert r.converged.all() and r.params[1].diffuse.shape == (3, 3)
     np.testing.assert_allclose(r.params[1].diffuse, np.broadcast_to(KD[0], (3, 3)), rtol=1e-7)
     np.testing.assert_allclose(r.params[0][0].position, pos, rtol=1e-7)
     np.testing.assert_array_equal(r2.params[0][0].position, r.params[0][0].position)
+    with pytest.raises(ValueError, match="`batched` selects leaves that `free` does not"):
+        ds.fit_batch(render, p0, targets, free=lambda p: p[1].diffuse,
+                     batched=lambda p: p[0][0].position)
 
 
 def test_targets_with_noise_give_each_problem_its_goodness_of_fit():

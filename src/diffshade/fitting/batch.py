@@ -77,13 +77,9 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, PyTree
 
 from ..raster.scene import Scene
-from .least_squares import solve
+from .least_squares import _prepare_target, solve
 from .scene_problem import SceneRender, batch_scene_render, capacity_note, check_target_shape
-
-try:  # the Target class (diffshade.fitting.targets); batches of plain arrays need none
-    from .targets import Target
-except ImportError:  # pragma: no cover
-    Target = None
+from .targets import Target
 
 __all__ = ["BatchFitResult", "fit_batch"]
 
@@ -151,10 +147,10 @@ def _is_array(x):
 def _batch_axes(render_fn, params0, b, single, free, batched):
     """in_axes for params0: None (shared) or 0 on the free leaves that carry the batch.
 
-    `batched`: None (inferred: when params0 does not render one target's shape, the free
-    leaves with a leading B carry it; where B equals a leaf's own length, e.g. B = 3 and a
-    (3,) colour, the largest set of them whose slices render one target's shape), a bool, or
-    a function selecting the leaves that carry B (like `free`)."""
+    `batched`: None (True when params0 does not render one target's shape), a bool (True: the
+    free leaves with a leading B carry it; where B equals a leaf's own length, e.g. B = 3 and a
+    (3,) colour, the largest set of them whose slices render one target's shape), or a
+    function selecting the leaves that carry B (like `free`)."""
     mask = _free_mask(params0, free)
     shape_of = lambda p: tuple(jax.eval_shape(render_fn, p).shape)  # noqa: E731
     if callable(batched):
@@ -166,8 +162,8 @@ def _batch_axes(render_fn, params0, b, single, free, batched):
         if not any(a == 0 for a in jax.tree_util.tree_leaves(axes)):
             raise ValueError(f"`batched` selects no leaf with a leading batch axis of size "
                              f"B = {b}")
-        if jax.tree_util.tree_leaves(jax.tree_util.tree_map(
-                lambda a, m: a == 0 and not m, axes, mask)).count(True):
+        if any(jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+                lambda c, m: c and not m, chosen, mask))):
             raise ValueError("`batched` selects leaves that `free` does not: only free leaves "
                              "may differ between the problems")
         renders = shape_of(_take(params0, axes, 0))
@@ -290,8 +286,8 @@ def _batch_target(targets, noise):
     """(images (B, ...), Target or None, its in_axes or None): the stack of targets; a
     `Target` (given, stacked from a list, or made for `noise=`) carries the per-problem or
     shared mask, noise and censoring."""
-    is_target = Target is not None and isinstance(targets, Target)
-    if (Target is not None and isinstance(targets, list | tuple) and targets
+    is_target = isinstance(targets, Target)
+    if (isinstance(targets, list | tuple) and targets
             and all(isinstance(t, Target) for t in targets)):
         targets, is_target = _stack_targets(targets), True
     images = targets.image if is_target else targets
@@ -303,8 +299,6 @@ def _batch_target(targets, noise):
         images = np.asarray(images, dtype=jnp.result_type(float))
     if not is_target and noise is None:
         return images, None, None
-    if Target is None:  # pragma: no cover
-        raise TypeError("a known `noise` needs diffshade.fitting.targets")
     b, single = int(images.shape[0]), tuple(images.shape[1:])
     mask, censored = (targets.mask, targets.censored) if is_target else (None, None)
     noise = noise if noise is not None else (targets.noise if is_target else None)
@@ -454,8 +448,11 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
         mesh: a `jax.sharding.Mesh`: split the batch across its devices (see the module
             docstring); `axis` names the mesh axis (default its first).
         batched: whether `params0` (the scene) carries the batch on its free leaves (default:
-            inferred from the render's shape), or a function selecting the free leaves that
-            carry it (where B equals a leaf's own length, e.g. B = 3 with (3,) colours).
+            True when params0 does not render one target's shape), or a function selecting
+            the free leaves that carry it. With True, the free leaves with a leading B carry
+            it, or where B equals a leaf's own length (B = 3 and (3,) colours) the largest set
+            of them whose slices render one target's shape. Say it when a batched start
+            happens to render one target's shape too.
         mask, weights: shared, or with a leading B (a mask is and-ed with a Target's own).
         noise: the per-sample standard deviation (overrides a Target's): shared (a scalar or
             broadcastable to one target), one per problem ((B,), unless that also broadcasts
@@ -538,8 +535,6 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
         out = (p_dyn, loss, stats["num_steps"], sol.result, ok, reason)
         if known_noise:
             # the residuals and whitening at the solution, as `fit` forms them
-            from .least_squares import _prepare_target
-
             img, scale, censor, _ = _prepare_target(target, m_i, w_i, None, image.shape)
             raw = _censored_residual(fn(params) - img, censor)
             out = out + (raw, scale)
