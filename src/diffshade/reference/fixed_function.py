@@ -49,7 +49,12 @@ def _fixed_function_in_subprocess() -> bool:
     if os.environ.get("PYOPENGL_PLATFORM") != "egl":
         return True
     platform = getattr(sys.modules.get("OpenGL.platform"), "PLATFORM", None)
-    return platform is not None and type(platform).__name__ != "EGLPlatform"
+    if platform is None or type(platform).__name__ == "EGLPlatform":
+        return False
+    # PyOpenGL >= 3.1.10 binds one LinuxPlatform that serves GLX and EGL contexts alike (it asks
+    # EGL for the current context when PYOPENGL_PLATFORM=egl): usable in this process.
+    return not (type(platform).__name__ == "LinuxPlatform"
+                and getattr(platform, "EGL", None) is not None)
 
 
 class _Compat:
