@@ -183,7 +183,16 @@ def main():
     ap.add_argument("--reps", type=int, default=3, help="interleaved repetitions (--step)")
     ap.add_argument("--checks", action="store_true",
                     help="only the cost of the eager value checks (render, shade, fit)")
+    ap.add_argument("--texels", action="store_true",
+                    help="only fit_texels with and without restarts (glossy height field)")
+    ap.add_argument("--texels-size", type=int, default=64)
     args = ap.parse_args()
+    if args.texels:
+        summary = {"texels": texels_restarts(args.texels_size, max(1, args.reps))}
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(summary, fh, indent=2)
+        return
     if args.checks:
         summary = {"checks": check_costs(args)}
         if args.json:
