@@ -539,9 +539,12 @@ def render(
     Value checks: an eager call checks every leaf of its arguments (of the scene), however it
     was set (constructor, `eqx.tree_at`, `scene.replace`): finite and in its domain, raising a
     ValueError that names the leaf, e.g. "`lights[0].position` must be finite, got
-    [nan  1.  2.]". One host pass over the parameters and the mesh's vertices (never over the
-    pixels), about 0.1 ms: ~1% of an eager 256x256 render on the CPU. Under jit, vmap or grad
-    nothing is checked (`diffshade.check_params` adds run-time checks there).
+    [nan  1.  2.]". One host pass over the leaves (lights, materials, colours, camera, the
+    mesh's vertices), not over the rendered pixels: about 0.1 ms for a mesh scene, ~1% of an
+    eager 256x256 render on the CPU (a G-buffer scene's per-pixel points and normals add
+    ~0.1 ms at 256x256). It reads the values, so an eager call waits for the computation that
+    produced them. Under jit, vmap or grad nothing is checked (`diffshade.check_params` adds
+    run-time checks there).
     """
     from .scene import Scene, render_scene  # the scene module builds on this one
 
