@@ -429,10 +429,11 @@ def check_costs(args):
     * one compiled 100-step zero-channel fit (as section 1) with the time spent in the checks
       counted by timed wrappers around every check the fit calls.
 
-    Measured (2-core CPU shared with other jobs, load ~2, 256x256, float64): the scene check
-    0.07-0.09 ms; eager render ~6.6 ms, the checks ~1% of it (within the noise of the
-    interleaved medians); the checks in the fit ~0.3 ms of several seconds (< 0.01%; the
-    budget is 2%).
+    Measured (2-core CPU shared with other jobs, 256x256, float64): the scene check (18
+    leaves) 0.08-0.10 ms; an eager render 6.6 ms on a quiet machine (16-40 ms at load 6), so
+    the check is 0.2-1.4% of it (the interleaved checked/unchecked medians differ by less than
+    their noise, +-1-2 ms); an eager shade of the G-buffer 35-130 ms, its check 0.065 ms; the
+    checks inside a 13-step fit 0.75-0.86 ms of 1.4-3.9 s (0.02-0.06%; the budget is 2%).
 
         .venv/bin/python benchmarks/bench_fit.py --checks [--size 256] [--reps 3] [--json f]
     """
