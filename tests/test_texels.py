@@ -387,3 +387,29 @@ def test_target_mask_noise_and_censored_samples():
     part = Target(image=IMAGES, mask=MASK & (GX > 0))
     r2 = ds.fit_texels(part, LIGHTS, progress=False, restarts=False)
     assert np.array_equal(r2.mask, MASK & (GX > 0))
+
+
+def test_restart_starts_tilt_the_normal_and_span_the_shininess_grid():
+    import jax.numpy as jnp
+
+    from diffshade.fitting import texels
+
+    n = np.array([[0.0, 0.0, 1.0], [0.3, -0.2, 0.9]])
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    tilted = np.asarray(texels._tilted(jnp.asarray(n), (3.0, 8.0), 6))      # (2, 12, 3)
+    ang = angle_deg(tilted, n[:, None, :])
+    np.testing.assert_allclose(ang[:, :6], 3.0, atol=1e-9)
+    np.testing.assert_allclose(ang[:, 6:], 8.0, atol=1e-9)
+    assert len({tuple(np.round(v, 9)) for v in tilted[1]}) == 12        # 12 distinct starts
+    layout = texels._Layout(diffuse=True, specular=True, shininess=True, normals=True,
+                            grey=False)
+    table = texels._light_table(LIGHTS, jnp.float64)
+    o = jnp.asarray(np.moveaxis(IMAGES, 0, 2)[MASK][:2])
+    args = (o, jnp.ones_like(o), jnp.asarray(POINTS[MASK][:2]), table,
+            jnp.asarray(NORMALS[MASK][:2]), jnp.zeros((2, 3)), jnp.zeros((2, 3)), jnp.ones(2))
+    for stage, normals in ((0, 4), (1, 12)):
+        theta, fixed = texels._restart_starts_jit(layout, "blinn", 0.02, stage, *args)
+        grid = len(texels._RESTART_SHININESS)
+        assert theta.shape == (2, normals * grid, layout.size)
+        assert set(np.asarray(fixed[0, :, 6])) == set(texels._RESTART_SHININESS)
+        assert np.all(np.asarray(theta[..., :6]) >= 0) and np.isfinite(np.asarray(theta)).all()

@@ -1285,8 +1285,8 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
                                                     -1))[:sel.size]
 
     # Stage 3: the solve
-    out, stop = solve_rows(idx, theta0_all, fixed_all,
-                           None if s2w is None else stop_of(idx, None))
+    out, _ = solve_rows(idx, theta0_all, fixed_all,
+                        None if s2w is None else stop_of(idx, None))
 
     def estimate():
         if s2w is not None:
@@ -1304,7 +1304,7 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
             break
         t_c = time.perf_counter()
         restarted[bad] = True
-        stop_bad = stop_of(idx[bad], est) if stop is not None else None
+        stop_bad = stop_of(idx[bad], est)
         n_start = None
         for g0 in range(0, bad.size, max(1, chunk // 16)):
             grp = bad[g0:g0 + max(1, chunk // 16)]
@@ -1315,7 +1315,7 @@ def fit_texels(images: Float[Array, "K H W 3"], lights: Sequence, *, normals=Non
                 jnp.asarray(ks_f_all[grp]), jnp.asarray(s_f_all[grp]))
             n_start = th_s.shape[1]
             rows = np.repeat(idx[grp], n_start)
-            st = None if stop_bad is None else np.repeat(stop_bad[g0:g0 + grp.size], n_start, 0)
+            st = np.repeat(stop_bad[g0:g0 + grp.size], n_start, 0)
             res, _ = solve_rows(rows, np.asarray(th_s).reshape(rows.size, -1),
                                 np.asarray(fx_s).reshape(rows.size, -1), st,
                                 label=f"restart stage {stage}")
