@@ -349,7 +349,9 @@ def test_gradients_match_float64_finite_differences(shading, model, options):
     flat, unravel = ravel_pytree(params)
     value, grads = jax.value_and_grad(loss)(params)
     g = np.asarray(ravel_pytree(grads)[0])
-    f = lambda x: loss(unravel(x))       # shade_fragments itself is jit-compiled
+    # under jit: a central difference steps just outside the domain (an ambient of 0 - h),
+    # which the eager value checks would rightly refuse
+    f = jax.jit(lambda x: loss(unravel(x)))
     np.testing.assert_allclose(value, f(flat), rtol=1e-12)
     assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
     rng = np.random.default_rng(1)
