@@ -61,6 +61,7 @@ problems are independent, so no communication is needed at all.
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import time
 import warnings
@@ -72,16 +73,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, PyTree
 
 from ..raster.scene import Scene
+from . import least_squares as _ls
+from . import uncertainty as _unc
 from .least_squares import _prepare_target, solve
-from .scene_problem import SceneRender, batch_scene_render, capacity_note, check_target_shape
+from .scene_problem import (
+    SceneRender,
+    UserRender,
+    batch_scene_render,
+    capacity_note,
+    check_target_shape,
+)
 from .targets import Target
 
-__all__ = ["BatchFitResult", "fit_batch"]
+__all__ = ["BatchFitResult", "fit_batch", "initialize_distributed"]
 
 
 class BatchFitResult(eqx.Module):
@@ -107,6 +117,16 @@ class BatchFitResult(eqx.Module):
             the solve, else None; `limits` (B,) each problem's own capacity.
         notes: (problem index, sentence) for every problem whose fitted scene needs at least
             95% of its slot capacity (the fit may have stopped at that limit).
+        covariance: (B, n, n) each problem's Gauss-Newton covariance of its free parameters,
+            as `FitResult.covariance` of its separate `fit` (same order, units, inf rows of
+            undetermined parameters, inflation); NaN for a problem whose loss is not finite.
+            None with `uncertainty=False`.
+        stderr: a pytree like `params` (leading B): standard errors on the free leaves, 0 on
+            the fixed ones, as `FitResult.stderr`; None with `uncertainty=False`.
+        stderr_inflated: (B,) bool: `covariance` and `stderr` of that problem were scaled by
+            its reduced chi^2 (known noise, model not explaining the target), as `fit`.
+        identifiability: a tuple of B `Identifiability` (None entries for non-finite losses),
+            else None.
     """
 
     params: PyTree
@@ -123,6 +143,10 @@ class BatchFitResult(eqx.Module):
     capacity: int | None = None
     limits: np.ndarray | None = None
     notes: tuple = ()
+    covariance: np.ndarray | None = None
+    stderr: PyTree | None = None
+    stderr_inflated: np.ndarray | None = None
+    identifiability: tuple | None = None
 
     def __getitem__(self, i):
         """The parameters of problem `i` (a pytree like `params0`)."""
@@ -370,6 +394,51 @@ def _mesh_of(targets, mesh, axis):
     return None, None
 
 
+def _spans_processes(mesh: Mesh) -> bool:
+    """Whether `mesh` holds devices of other processes (a multi-process run)."""
+    me = jax.process_index()
+    return any(d.process_index != me for d in mesh.devices.flat)
+
+
+def _global_array(x, sharding):
+    """A global array of `sharding` (spanning several processes) from `x`, the same full
+    value in every process: each process places its own devices' slices."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return x if x.sharding == sharding else jax.device_put(x, sharding)
+    host = np.asarray(x)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+
+def initialize_distributed(coordinator: str | None = None, num_processes: int | None = None,
+                           process_id: int | None = None, *, timeout: int = 300,
+                           local_device_ids=None) -> tuple[int, int]:
+    """Join JAX's distributed runtime: (process index, process count).
+
+    Calls `jax.distributed.initialize(coordinator, num_processes, process_id,
+    initialization_timeout=timeout)` before anything else touches a device. With all three
+    None, JAX finds them in the environment: SLURM (`srun`), Open MPI, TPU pods, or
+    `JAX_COORDINATOR_ADDRESS` with the others given. `coordinator` is "host:port" of process
+    0 (which serves it); every process passes the same one. `timeout` (seconds) bounds the
+    wait for the other processes at start-up. A second call in a process that is already
+    initialized returns its index and count unchanged. CPU processes communicate through
+    gloo (JAX's default CPU collectives, set here unless another was chosen).
+
+    After it, `jax.devices()` lists every process's devices: pass
+    `mesh=jax.sharding.Mesh(jax.devices(), ("batch",))` to `fit_batch` in every process, with
+    the same arguments in the same order (see the module docstring)."""
+    if jax.distributed.is_initialized():
+        return jax.process_index(), jax.process_count()
+    if jax.config.jax_cpu_collectives_implementation is None:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    kwargs = {}
+    if local_device_ids is not None:
+        kwargs["local_device_ids"] = local_device_ids
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes,
+                               process_id=process_id, initialization_timeout=int(timeout),
+                               **kwargs)
+    return jax.process_index(), jax.process_count()
+
+
 class _SceneProblem(eqx.Module):
     """The render of one problem of a scene batch: params are (scene, (fragments, limit)), the
     shared coverage or None and the problem's own slot limit or None. Hashable (static)."""
@@ -412,8 +481,9 @@ def _censored_residual(r, censor):
     return jnp.where(((censor > 0) & (r > 0)) | ((censor < 0) & (r < 0)), 0.0, r)
 
 
-def _goodness(raw, scale, tgt, t_axes, p):
-    """One `Goodness` per problem from its residuals and whitening at the solution."""
+def _goodness(raw, scale, tgt, t_axes, ps):
+    """One `Goodness` per problem from its residuals and whitening at the solution; `ps[i]`
+    the determined parameters of problem i (its dof is samples - p, as in `fit`)."""
     from .goodness import goodness_of_fit
 
     out = []
@@ -424,14 +494,96 @@ def _goodness(raw, scale, tgt, t_axes, p):
         if tgt.censored is not None:
             censor = _host_field(tgt.censored, t_axes.censored, i, shape)
             contributes = ~((censor != 0) & (raw[i] == 0))
-        out.append(goodness_of_fit(raw[i], scale[i], sigma, contributes, p))
+        out.append(goodness_of_fit(raw[i], scale[i], sigma, contributes, ps[i]))
     return tuple(out)
+
+
+_SOLVE_DEFAULTS = {k: v.default for k, v in inspect.signature(solve).parameters.items()
+                   if v.default is not inspect.Parameter.empty}
+
+
+def _problem_target(images, tgt, t_axes, i):
+    """Problem i's target: its image, or a `Target` with its mask, noise and censoring."""
+    if tgt is None:
+        return images[i]
+    pick = lambda x, a: None if x is None else (x[i] if a == 0 else x)  # noqa: E731
+    return Target(image=images[i], mask=pick(tgt.mask, t_axes.mask),
+                  noise=pick(tgt.noise, t_axes.noise),
+                  censored=pick(tgt.censored, t_axes.censored))
+
+
+def _error_bars(core, extra, params, free, images, tgt, t_axes, mask, m_axis, weights, w_axis,
+                loss, solve_kwargs, known_noise):
+    """Per problem, on the host, what `fit` computes after its solve: ([(covariance, stderr,
+    Identifiability) or None], [p]) with p the determined directions (the goodness's dof).
+
+    Each problem is set up as its separate fit sets it up (`least_squares._setup`, at the
+    fitted values instead of the start), so its Jacobian, covariance and error bars are that
+    fit's; the compiled Jacobian is shared by all problems (same shapes and static structure),
+    so each costs one Jacobian evaluation."""
+    opts = {**_SOLVE_DEFAULTS, **solve_kwargs}
+    solver = _ls._default_solver(opts["solver"], opts["rtol"], opts["atol"], opts["jacobian"],
+                                 opts["linear_solver"])
+    b = int(loss.shape[0])
+    out, ps = [], []
+    for i in range(b):
+        p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], params)
+        n_free = sum(int(np.size(v)) for v in jax.tree_util.tree_leaves(free(p_i)))
+        if not np.isfinite(loss[i]):
+            out.append(None)
+            ps.append(n_free)
+            continue
+        setup = _ls._setup(core, extra, p_i, _problem_target(images, tgt, t_axes, i), free,
+                           None if mask is None else (mask[i] if m_axis == 0 else mask),
+                           None if weights is None else (weights[i] if w_axis == 0 else weights),
+                           opts["loss"], opts["huber_delta"], opts["bounded_colours"],
+                           opts["bounds"], solver, False)
+        cov, stderr, ident = _unc.uncertainty(setup, setup.y0, float(loss[i]),
+                                              sigma2=1.0 if known_noise else None)
+        out.append((cov, stderr, ident))
+        ps.append(int(np.sum(ident.relative > ident.tolerance)))
+    return out, ps
+
+
+def _stack_error_bars(bars, params, free, good):
+    """(covariance (B, n, n), stderr pytree with leading B, identifiabilities, inflated (B,))
+    from the per-problem error bars (None for a non-finite loss: NaN on its free parameters);
+    inflated by the reduced chi^2 where the known noise does not explain the target, as `fit`
+    (scipy's curve_fit(absolute_sigma=False) scaling)."""
+    b = len(bars)
+    first = jax.tree_util.tree_map(lambda x: x[0], params)
+    n = sum(int(np.size(v)) for v in jax.tree_util.tree_leaves(free(first)))
+    inflated = np.zeros((b,), bool)
+    covs, errs, idents = [], [], []
+    for i, item in enumerate(bars):
+        if item is None:
+            p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], params)
+            covs.append(np.full((n, n), np.nan))
+            errs.append(jax.tree_util.tree_map(
+                lambda m, x: np.full(np.shape(x), np.nan if m else 0.0),
+                _free_mask(p_i, free), p_i))
+            idents.append(None)
+            continue
+        cov, se, ident = item
+        g = None if good is None else good[i]
+        if g is not None and g.explained is False and np.isfinite(g.reduced_chi2):
+            cov = cov * g.reduced_chi2
+            root = float(np.sqrt(g.reduced_chi2))
+            se = jax.tree_util.tree_map(lambda e, root=root: e * root, se)
+            inflated[i] = True
+        covs.append(cov)
+        errs.append(se)
+        idents.append(ident)
+    stderr = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]),
+                                    *errs)
+    return np.stack(covs), stderr, tuple(idents), inflated
 
 
 def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=None, *, free,
               mesh: Mesh | None = None, axis: str | None = None, batched: bool | None = None,
               mask=None, weights=None, noise=None, capacity: int | None = None,
-              progress: bool = False, **solve_kwargs) -> BatchFitResult:
+              progress: bool = False, uncertainty: bool = True,
+              **solve_kwargs) -> BatchFitResult:
     """Fit B targets at once: `fit_batch(render_fn, params0, targets, free=...)` or
     `fit_batch(scene, targets, free=...)`.
 
@@ -460,12 +612,18 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
         capacity: chunk slots of a mesh scene batch whose free leaves move coverage, every
             problem's limit (default: each problem's own, twice its start's count); as `fit`.
         progress: print one line when the batch is done.
+        uncertainty: compute each problem's `covariance`, `stderr` and `identifiability` at its
+            solution, as its separate `fit` does (on the host after the solve: one Jacobian per
+            problem, compiled once for the batch); the goodness of fit then counts the
+            determined directions of each problem, as `fit`.
         **solve_kwargs: passed to `diffshade.fitting.solve` (`bounds`, `solver`, `loss`,
             `huber_delta`, `bounded_colours`, `max_steps`, `rtol`, `atol`, ...).
 
     Returns:
         A `BatchFitResult` (leading B on every field). Each problem's result equals its
-        separate `fit` (to rounding, with the same step count).
+        separate `fit` (to rounding, with the same step count), error bars and goodness of fit
+        included. In a multi-process run (a `mesh` over several processes' devices) every
+        process gets every result.
     """
     t0 = time.perf_counter()
     if "return_solution" in solve_kwargs:
@@ -574,10 +732,14 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
            None if tgt is None else (jax.tree_util.tree_structure(tgt), repr(t_axes)))
     entry = _compiled(key, lambda: (render_fn, free, build()))
     runner = entry[2]
+    multi = dev_mesh is not None and _spans_processes(dev_mesh)
     if dev_mesh is not None:
         sharding = NamedSharding(dev_mesh, P(dev_axis))
         replicated = NamedSharding(dev_mesh, P())
-        put = lambda x, a: jax.device_put(x, sharding if a == 0 else replicated)  # noqa: E731
+
+        def put(x, a):
+            where = sharding if a == 0 else replicated
+            return _global_array(x, where) if multi else jax.device_put(x, where)
         args = (put(args[0], 0) if tgt is None else
                 jax.tree_util.tree_map(put, args[0], t_axes),
                 jax.tree_util.tree_map(lambda x: put(x, None), args[1]) if p_axes is None else
@@ -585,6 +747,10 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
                 None if mask is None else put(args[2], m_axis),
                 None if weights is None else put(args[3], w_axis))
     outs = runner(*args)
+    if multi:
+        # global arrays spanning other processes' devices: every process gathers the whole
+        # (a collective: every process reaches this point in the same order)
+        outs = jax.tree_util.tree_map(jnp.asarray, multihost_utils.process_allgather(outs, tiled=True))
     p_dyn, loss, steps, result, ok, reason = outs[:6]
     params = eqx.combine(jax.tree_util.tree_map(lambda x: x[:b], p_dyn), static)
     if scene_form:
@@ -595,16 +761,31 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
     reason = np.asarray(reason)[:b]
     result = jax.tree_util.tree_map(lambda x: x[:b], result)
 
+    bars = None
+    if uncertainty:
+        if scene_form:
+            core, extra = plan.render, plan.fragments
+        else:
+            core, extra = UserRender(render_fn), None
+        bars, ps = _error_bars(core, extra, params, free, images, tgt, t_axes, mask, m_axis,
+                               weights, w_axis, loss, solve_kwargs, known_noise)
+    else:
+        first = jax.tree_util.tree_map(lambda x: x[0], params)
+        ps = [sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(free(first)))] * b
+
     red = explained = good = None
     if known_noise:
         raw, scale = (np.asarray(x, dtype=np.float64)[:b] for x in outs[6:8])
-        first = jax.tree_util.tree_map(lambda x: x[0], params)
-        p_free = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(free(first)))
-        good = _goodness(raw, scale, tgt, t_axes, p_free)
+        good = _goodness(raw, scale, tgt, t_axes, ps)
         red = np.array([g.reduced_chi2 for g in good])
         flags = [g.explained for g in good]
         explained = (np.array(flags, bool) if all(f is not None for f in flags)
                      else np.array(flags, object))
+
+    cov = stderr = ident = None
+    inflated = np.zeros((b,), bool)
+    if bars is not None:
+        cov, stderr, ident, inflated = _stack_error_bars(bars, params, free, good)
 
     notes = ()
     if plan is not None and plan.limits is not None:
@@ -623,4 +804,6 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
                           devices=n_dev, reduced_chi2=red, explained=explained, goodness=good,
                           capacity=None if plan is None or plan.limits is None else
                           plan.render.capacity,
-                          limits=None if plan is None else plan.limits, notes=notes)
+                          limits=None if plan is None else plan.limits, notes=notes,
+                          covariance=cov, stderr=stderr, stderr_inflated=inflated,
+                          identifiability=ident)
