@@ -1,8 +1,9 @@
-"""The `diffshade` command: demo, render, fit, contour and isosurface.
+"""The `diffshade` command: demo, render, fit, fit-batch, contour and isosurface.
 
     diffshade demo --out out
     diffshade render scene.toml -o image.png
     diffshade fit target.png scene.toml --free material.diffuse --free 'lights[0].position' -o fitted.toml
+    diffshade fit-batch targets/ scene.toml --free material.diffuse -o fits/ --batch-size 8
     diffshade contour field.npy --level 0.5 -o lines.json
     diffshade isosurface volume.npy --level 0.0 -o mesh.ply
 
@@ -345,6 +346,129 @@ def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
             f"against noise {good.rms_noise:.3g} (reduced chi^2 {good.reduced_chi2:.4g}); "
             f"{good.where}{inflate}")
     _echo("the model explains the target (residuals consistent with its noise)")
+
+
+_FIT_BATCH_EPILOG = """\b
+Writes, as each target finishes (nothing finished is lost if the run dies):
+  OUT_DIR/results.jsonl        one JSON object per line: target, params, stderr,
+                               loss, steps, converged, explained, reduced_chi2
+  OUT_DIR/fitted/<stem>.toml   the fitted scene (folders are created)
+  OUT_DIR/summary.json         counts and time per target, at the end
+Running the same command again skips the targets already in results.jsonl (a
+partial last line left by a killed run is repaired). A second run on the same
+OUT_DIR while one is alive refuses (OUT_DIR/.lock names the other process).
+
+\b
+Several processes or hosts (JAX's distributed runtime): start the same command
+in every process with --coordinator HOST:PORT --num-processes N --process-id I,
+or with none of them under SLURM (its environment is read). Each batch is split
+over all processes' devices; process 0 writes.
+
+\b
+Exit status:
+  0  every target fitted; none that the model does not explain
+  3  every target fitted, some not explained by the model (see results.jsonl)
+  2  bad input: a missing folder, an unreadable image, a target of another size,
+     OUT_DIR in use by another run, ...
+"""
+
+
+@cli.command("fit-batch", context_settings=_CONTEXT, epilog=_FIT_BATCH_EPILOG)
+@click.argument("target_dir", metavar="TARGET_DIR")
+@click.argument("scene", metavar="SCENE")
+@click.option("--free", "free_paths", multiple=True, required=True, metavar="PATH",
+              help="A parameter to fit, as for `diffshade fit` (repeatable).")
+@click.option("-o", "--output", "out_dir", required=True, metavar="OUT_DIR",
+              help="Folder for results.jsonl, fitted/ and summary.json.")
+@click.option("--batch-size", default=8, show_default=True, type=click.IntRange(min=1),
+              help="Targets per batched solve.")
+@click.option("--max-steps", default=100, show_default=True, type=click.IntRange(min=1),
+              help="Levenberg-Marquardt step limit.")
+@click.option("--encoding", type=click.Choice(["auto", "linear", "srgb"]), default="auto",
+              show_default=True, help="How the targets' integer values encode linear light.")
+@click.option("--mask", default=None, metavar="IMAGE",
+              help="Usable pixels, shared by every target (non-zero = use).")
+@click.option("--noise", type=float, default=None, metavar="SIGMA",
+              help="Per-sample noise (linear units); default: 8-bit quantisation noise.")
+@click.option("--coordinator", default=None, metavar="HOST:PORT",
+              help="Address of process 0, for a run over several processes.")
+@click.option("--num-processes", type=click.IntRange(min=1), default=None, metavar="N")
+@click.option("--process-id", type=click.IntRange(min=0), default=None, metavar="I")
+@click.option("--progress/--no-progress", default=True, show_default=True,
+              help="A progress bar with the ETA on stderr.")
+def fit_batch(target_dir, scene, free_paths, out_dir, batch_size, max_steps, encoding, mask,
+              noise, coordinator, num_processes, process_id, progress):
+    """Fit every PNG and .npy image in TARGET_DIR (sorted by name) to the start SCENE.
+
+    Each target is fitted as `diffshade fit TARGET SCENE --free ...` would fit it, a batch of
+    targets at a time in one compiled solve; the run can be interrupted and resumed.
+    """
+    if noise is not None and not (math.isfinite(noise) and noise > 0):
+        _fail(f"--noise {noise!r} must be a positive number")
+    distributed = [coordinator, num_processes, process_id]
+    if any(v is not None for v in distributed) and coordinator is None:
+        _fail("--num-processes and --process-id need --coordinator HOST:PORT")
+    from .fitting.dataset import FolderBusy, check_targets, list_targets
+
+    try:
+        files = list_targets(target_dir)
+    except (OSError, ValueError) as err:
+        _fail(str(err))
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        _fail(f"-o/--output {out_dir!r} is a file, not a folder")
+    _writable(str(out / "results.jsonl"), "-o/--output")
+    if mask is not None:
+        _existing(mask, "--mask")
+    _x64(True)
+    sc = _load_scene(scene)
+    from .scene_file import leaf_selector
+
+    for path in free_paths:
+        try:
+            leaf_selector(sc, path)
+        except ValueError as err:
+            _fail(f"--free {path!r}: {err}")
+    h, w = sc.size
+    try:
+        check_targets(files, h, w)
+    except ValueError as err:
+        _fail(str(err))
+    mesh = None
+    if coordinator is not None or _slurm():
+        import jax
+
+        from .fitting.batch import initialize_distributed
+
+        initialize_distributed(coordinator, num_processes, process_id)
+        mesh = jax.sharding.Mesh(jax.devices(), ("batch",))
+        _echo(f"process {jax.process_index()} of {jax.process_count()}, "
+              f"{len(jax.devices())} devices in all")
+    from .fitting.dataset import fit_dataset
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)   # per target: in results.jsonl
+            summary = fit_dataset(files, sc, free_paths, out, batch_size=batch_size,
+                                  encoding=None if encoding == "auto" else encoding, mask=mask,
+                                  noise=noise, max_steps=max_steps, mesh=mesh,
+                                  progress=progress)
+    except FolderBusy as err:
+        _fail(str(err))
+    except ValueError as err:
+        _fail(str(err))
+    _echo(f"{summary.line()}; wrote {summary.results}")
+    if summary.not_explained:
+        raise _NotExplained(f"{summary.not_explained} of {summary.fitted} fitted targets are "
+                            f"not explained by the model (\"explained\": false in "
+                            f"{summary.results})")
+
+
+def _slurm() -> bool:
+    """Under a SLURM job step with several tasks (jax.distributed reads its environment)."""
+    import os
+
+    return int(os.environ.get("SLURM_NTASKS", "1") or 1) > 1 and "SLURM_PROCID" in os.environ
 
 
 def _check_levels(level, levels, field, what="--level"):
