@@ -37,6 +37,12 @@ stated; the machine is shared, so read the ratios):
    calls after one compiling call), the fraction of texels restarted, explained and more than
    1 degree off.
 
+7. With `--goodness` (only this section): the cost of the goodness-of-fit test inside a fit
+   of an 8-bit target at `--size` (the tour sphere; see `goodness_costs`). Measured: 2.0 ms
+   of a 0.31 s 10-step fit at 256x256 (0.66%; 30 ms, 6%, before the test took its residuals
+   from the error bars' Jacobian instead of a render of its own).
+8. With `--checks` (only this section): the cost of the eager value checks (`check_costs`).
+
     .venv/bin/python benchmarks/bench_fit.py --step [--step-sizes 128 256] [--rev-sizes 32]
         [--reps 3] [--json out.json]
     .venv/bin/python benchmarks/bench_fit.py --texels [--texels-size 64] [--reps 2]
@@ -186,7 +192,15 @@ def main():
     ap.add_argument("--texels", action="store_true",
                     help="only fit_texels with and without restarts (glossy height field)")
     ap.add_argument("--texels-size", type=int, default=64)
+    ap.add_argument("--goodness", action="store_true",
+                    help="only the cost of the goodness-of-fit test in a 256^2 fit")
     args = ap.parse_args()
+    if args.goodness:
+        summary = {"goodness": goodness_costs(args)}
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(summary, fh, indent=2)
+        return
     if args.texels:
         summary = {"texels": texels_restarts(args.texels_size, max(1, args.reps))}
         if args.json:
@@ -572,6 +586,68 @@ def texels_restarts(size, reps):
                   f"> 1 deg {100 * row['over_1deg']:.2f}%, > 0.05 deg "
                   f"{100 * row['over_0p05deg']:.2f}%", flush=True)
     return rows
+
+
+
+def goodness_costs(args):
+    """`--goodness` (only this section): the cost of the goodness-of-fit test (one render of the
+    fitted scene's residuals, the chi-squared sums and quantile, where the residual concentrates:
+    `least_squares._goodness`) inside `ds.fit` of an 8-bit target (`ds.load_target`: noise
+    known, clipped highlight censored). Scene: the README's tour sphere (tetra_sphere(3),
+    per-fragment Phong, one point light) at `--size`, float64, kd and the light position free
+    (6). The fit is called once (compilation), then `--reps` times with the time inside
+    `_goodness` counted by a timed wrapper; medians.
+
+        .venv/bin/python benchmarks/bench_fit.py --goodness [--size 256] [--reps 3] [--json f]
+    """
+    import statistics
+    import tempfile
+    import warnings
+
+    import diffshade.fitting.least_squares as ls
+    from diffshade.io import save_png
+
+    size = args.size
+    light = ds.PointLight(position=(1.5, 2.0, 3.0), ambient=0.2, diffuse=1.0, specular=1.0)
+    mat = ds.Material(ambient=0.2, diffuse=(0.8, 0.2, 0.2), specular=0.5, shininess=20.0)
+    cam = ds.Camera.look_at(eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0),
+                            fov_y=45.0, width=size, height=size, near=0.1, far=10.0)
+    start = ds.Scene(ds.tetra_sphere(3), [light], mat, cam, shading="phong")
+    truth = eqx.tree_at(lambda s: (s.material.diffuse, s.lights[0].position), start,
+                        (jnp.array([0.3, 0.6, 0.4]), jnp.array([-1.0, 1.5, 2.5])))
+    with tempfile.TemporaryDirectory() as tmp:
+        target = ds.load_target(save_png(f"{tmp}/t.png", ds.render(truth)[..., :3]))
+    free = lambda s: (s.material.diffuse, s.lights[0].position)  # noqa: E731
+    spent = []
+    inner = ls._goodness
+
+    def timed(*a, **k):
+        t = time.perf_counter()
+        out = inner(*a, **k)
+        spent.append(time.perf_counter() - t)
+        return out
+
+    ls._goodness = timed
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds.fit(start, target, free=free, progress=False)          # compiles
+            totals, parts = [], []
+            for _ in range(max(1, args.reps)):
+                spent.clear()
+                r = ds.fit(start, target, free=free, progress=False)
+                totals.append(r.seconds + sum(spent))
+                parts.append(sum(spent))
+    finally:
+        ls._goodness = inner
+    fit_s, good_s = statistics.median(totals), statistics.median(parts)
+    out = {"size": size, "steps": r.steps, "explained": r.explained,
+           "reduced_chi2": r.reduced_chi2, "fit_seconds": fit_s, "goodness_seconds": good_s,
+           "goodness_fraction": good_s / fit_s}
+    print(f"goodness of fit at {size}x{size}: {1e3 * good_s:.2f} ms of a {r.steps}-step fit of "
+          f"{fit_s:.3f} s ({100 * good_s / fit_s:.2f}%); reduced chi^2 {r.reduced_chi2:.4f}, "
+          f"explained {r.explained}", flush=True)
+    return out
 
 
 if __name__ == "__main__":

@@ -45,7 +45,8 @@ class Goodness:
         explained: reduced_chi2 <= limit (None when dof <= 0).
         rms_residual: RMS of model - target over the usable samples, in the target's units.
         rms_noise: RMS of the noise sigma over the same samples.
-        where: a sentence saying where chi^2 concentrates (pixels, channels).
+        where: a sentence saying where chi^2 concentrates (pixels, channels); empty when the
+            fit is explained (the sort it needs is skipped).
     """
 
     chi2: float
@@ -126,6 +127,7 @@ def goodness_of_fit(residual, scale, noise, contributes, p: int,
         red, limit, explained = float("nan"), float("nan"), None
     rms_r = float(np.sqrt(np.mean(r[use] ** 2))) if n else float("nan")
     rms_s = float(np.sqrt(np.mean(sig[use] ** 2))) if n else float("nan")
+    # where the residual concentrates: worth its sort only when the fit is rejected
     return Goodness(chi2=chi2, samples=n, dof=dof, reduced_chi2=red, limit=limit,
                     explained=explained, rms_residual=rms_r, rms_noise=rms_s,
-                    where=_where(contrib))
+                    where=_where(contrib) if explained is False else "")

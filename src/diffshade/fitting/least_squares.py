@@ -729,12 +729,13 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     cov = stderr = ident = None
     noise_known = setup.noise is not None
     p = sum(int(np.size(v)) for v in y)
+    whitened = None
     if uncertainty and np.isfinite(final):
         # with a known noise the residuals are whitened: their variance is 1 if the model holds
-        cov, stderr, ident = _unc.uncertainty(setup, y, final,
-                                              sigma2=1.0 if noise_known else None)
+        cov, stderr, ident, whitened = _unc.uncertainty(
+            setup, y, final, sigma2=1.0 if noise_known else None, return_residuals=True)
         p = int(np.sum(ident.relative > ident.tolerance))
-    good = _goodness(setup, y, p) if noise_known and np.isfinite(final) else None
+    good = _goodness(setup, y, p, whitened) if noise_known and np.isfinite(final) else None
     inflated = False
     if good is not None and good.explained is False:
         message = f"{message}; {good.describe()}"
@@ -763,13 +764,20 @@ def _raw_residuals(problem, y, args):
     return problem.raw_residuals(y, args)
 
 
-def _goodness(setup, y, p):
-    """The chi-squared test (`diffshade.fitting.goodness`) of a fit with known noise at y."""
+def _goodness(setup, y, p, whitened=None):
+    """The chi-squared test (`diffshade.fitting.goodness`) of a fit with known noise at y, from
+    the whitened residuals there (`whitened`, as the uncertainty's Jacobian gives them; else
+    one render). A loss other than l2 is tested on its plain residuals (one render)."""
     args = setup.args
-    raw = np.asarray(_raw_residuals(setup.problem, y, args), dtype=np.float64)
+    scale = np.asarray(args[2], dtype=np.float64)
+    if whitened is None or setup.problem.loss != "l2":
+        raw = np.asarray(_raw_residuals(setup.problem, y, args), dtype=np.float64)
+    else:
+        w = np.asarray(whitened, dtype=np.float64)
+        raw = np.divide(w, scale, out=np.zeros_like(w), where=scale != 0)
     censor = args[4]
     contributes = True if censor is None else ~((np.asarray(censor) != 0) & (raw == 0))
-    return goodness_of_fit(raw, np.asarray(args[2]), np.asarray(setup.noise), contributes, p)
+    return goodness_of_fit(raw, scale, np.asarray(setup.noise), contributes, p)
 
 
 def _noise_summary(noise):

@@ -126,13 +126,20 @@ def _describe(w, x, names):
 
 @eqx.filter_jit
 def _natural_jacobian(problem, natural, args):
-    """(m, n) Jacobian of the flat residuals with respect to the flat free values."""
-    jac = jax.jacfwd(lambda nat: problem.residuals(nat, args).ravel())(natural)
-    return jnp.concatenate([j.reshape(j.shape[0], -1) for j in jac], axis=1)
+    """((m, n) Jacobian of the flat residuals with respect to the flat free values, (m,) the
+    residuals themselves)."""
+    def res(nat):
+        r = problem.residuals(nat, args).ravel()
+        return r, r
+
+    jac, r = jax.jacfwd(res, has_aux=True)(natural)
+    return jnp.concatenate([j.reshape(j.shape[0], -1) for j in jac], axis=1), r
 
 
-def uncertainty(setup, y, loss, sigma2=None):
-    """(covariance (n, n), stderr pytree like params, Identifiability) at the solution `y`.
+def uncertainty(setup, y, loss, sigma2=None, return_residuals=False):
+    """(covariance (n, n), stderr pytree like params, Identifiability) at the solution `y`;
+    with `return_residuals`, also the (weighted, whitened) residuals there, shaped like the
+    target (computed with the Jacobian, at no extra cost).
 
     `sigma2`: the variance of the (whitened) residuals; None estimates it from the fit,
     2 loss / (m - p). A fit with a known noise has whitened residuals and passes 1.0."""
@@ -148,7 +155,8 @@ def uncertainty(setup, y, loss, sigma2=None):
                                       checked=False)
     flat, _ = ravel_pytree(natural)
     dtype = flat.dtype
-    jac = np.asarray(_natural_jacobian(nat_problem, natural, args), dtype=float)
+    jac, resid = _natural_jacobian(nat_problem, natural, args)
+    jac = np.asarray(jac, dtype=float)
     m_eff = int(np.count_nonzero(np.asarray(args[2])))
     n = flat.shape[0]
     names = component_names([problem.names[i] for i in idx], natural)
@@ -212,4 +220,6 @@ def uncertainty(setup, y, loss, sigma2=None):
     out = [np.asarray(next(it), dtype=float) if f else np.zeros_like(np.asarray(leaf))
            for leaf, f in zip(leaves, problem.free_mask, strict=True)]
     stderr = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(params), out)
+    if return_residuals:
+        return cov, stderr, ident, np.asarray(resid).reshape(np.shape(args[0]))
     return cov, stderr, ident
