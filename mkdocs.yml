@@ -6,6 +6,7 @@ strict: true
 
 theme:
   name: material
+  font: false          # the system's fonts: the site works offline (no font downloads)
   features:
     - navigation.sections
     - navigation.top

@@ -140,15 +140,19 @@ def render_section(out: Path, log: Callable[[str], None] = print, *, size: int =
                       shininess=40.0)
     cam = ds.Camera.look_at((0.0, 0.0, 3.2), fov_y=40.0, width=size, height=size, near=0.5,
                             far=20.0)
-    images, titles, times = [], [], {}
+    images, titles, first, warm = [], [], {}, {}
     for k in (2, 4):
         mesh = ds.tetra_sphere(k)
         frags = ds.rasterize_scene(ds.Scene(mesh, lights, mat, cam))
         for shading in ("flat", "gouraud", "phong"):
             scene = ds.Scene(mesh, lights, mat, cam, shading=shading, background=BACKGROUND)
-            t = time.perf_counter()
+            key = f"{shading}_{mesh.n_faces}"
+            t = time.perf_counter()           # the first call compiles (or loads the cache)
             images.append(jax.block_until_ready(ds.render(scene, fragments=frags)))
-            times[f"{shading}_{mesh.n_faces}"] = round(1e3 * (time.perf_counter() - t), 1)
+            first[key] = round(1e3 * (time.perf_counter() - t), 1)
+            t = time.perf_counter()
+            jax.block_until_ready(ds.render(scene, fragments=frags))
+            warm[key] = round(1e3 * (time.perf_counter() - t), 2)
             titles.append(f"{shading}, {mesh.n_faces} triangles")
     figures = [_save(image_grid(images, titles, 3, "Flat vs Gouraud vs Phong shading"),
                      out / "flat_gouraud_phong.png")]
@@ -209,7 +213,9 @@ def render_section(out: Path, log: Callable[[str], None] = print, *, size: int =
             "captions": ["Flat, Gouraud and Phong shading of a 64- and a 1024-triangle sphere",
                          f"The teapot ({pot.n_faces} triangles) with nine materials, one vmap",
                          "A spotlight on a plane: per-pixel vs per-vertex, three attenuations"],
-            "sphere_render_ms": times, "teapot_triangles": pot.n_faces,
+            "sphere_shading_ms_first_call": first,     # compilation (or cache load) included
+            "sphere_shading_ms_warm": warm,            # a second call: the shading alone
+            "teapot_triangles": pot.n_faces,
             "spot_attenuations": [c[3] for c in cases]}
 
 
