@@ -1,6 +1,7 @@
 """Scene files: `save_scene` then `load_scene` gives back an equal scene, leaf by leaf (and the
 same static configuration); bad files raise errors that name the file and the key."""
 
+import re
 from pathlib import Path
 
 import jax
@@ -228,3 +229,183 @@ def test_leaf_selector(tmp_path):
                       ("geometry.faces", "'faces'"), ("", "invalid")]:
         with pytest.raises(ValueError, match=part):
             leaf_selector(scene, bad)
+
+
+# ----------------------------------------------------------------------------------------------
+# Resource limits: refused, named, before anything is built
+
+
+def _refuse_building(monkeypatch):
+    """Every builder of geometry raises: a refusal must come before any of them runs."""
+    import functools
+
+    from diffshade import scene_file
+
+    def forbid(fn):
+        @functools.wraps(fn)              # keeps the signature the limits read defaults from
+        def built(*args, **kwargs):
+            raise AssertionError(f"{fn.__name__} ran: the limit was checked too late")
+        return built
+
+    for name, fn in list(scene_file.PRIMITIVES.items()):
+        monkeypatch.setitem(scene_file.PRIMITIVES, name, forbid(fn))
+    monkeypatch.setattr(scene_file, "load_mesh", forbid(scene_file.load_mesh))
+    monkeypatch.setattr(scene_file, "sphere_gbuffer", forbid(scene_file.sphere_gbuffer))
+    monkeypatch.setattr(scene_file, "Mesh", forbid(scene_file.Mesh))
+
+
+def _geometry(text):
+    return PRIMITIVE.replace('type = "tetra_sphere"\nsubdivisions = 2\nradius = 1.25', text)
+
+
+OVER_LIMITS = [   # (scene file, the key the message names, the limit it names)
+    (_geometry('type = "tetra_sphere"\nsubdivisions = 40'), "`geometry.subdivisions` is 40",
+     "subdivisions = 7"),
+    (_geometry('type = "icosphere"\nsubdivisions = 8'), "`geometry.subdivisions` is 8",
+     "subdivisions = 7"),
+    (_geometry('type = "teapot"\nn = 5000'), "`geometry.n` is 5,000", "resolution = 4,096"),
+    (_geometry('type = "teapot"\nn = 300'), "`geometry` asks for 2,536,828 vertices",
+     "vertices = 2,097,152"),
+    (_geometry('type = "uv_sphere"\nn_lon = 100000'), "`geometry.n_lon` is 100,000",
+     "resolution = 4,096"),
+    (_geometry('type = "uv_sphere"\nn_lat = 4096\nn_lon = 4096'),
+     "`geometry` asks for 16,773,122 vertices", "vertices = 2,097,152"),
+    (_geometry('type = "torus"\nn_major = 2048\nn_minor = 1024'),
+     "`geometry` asks for 4,194,304 faces", "faces = 2,097,152"),
+    (_geometry('type = "plane"\nnx = 4096\nny = 4096'), "`geometry` asks for 16,785,409 vertices",
+     "vertices = 2,097,152"),
+    (_geometry('type = "plane"\nny = 4097'), "`geometry.ny` is 4,097", "resolution = 4,096"),
+    (PRIMITIVE.replace("width = 24", "width = 1000000000"), "`camera.width` is 1,000,000,000",
+     "image_side = 8,192"),
+    (PRIMITIVE.replace("height = 20", "height = 8193"), "`camera.height` is 8,193",
+     "image_side = 8,192"),
+    (PRIMITIVE.replace("width = 24\nheight = 20", "width = 8000\nheight = 8000"),
+     "`camera.width * camera.height` asks for 64,000,000 pixels", "pixels = 16,777,216"),
+    (_geometry('type = "sphere_gbuffer"\nwidth = 100000\nheight = 10'),
+     "`geometry.width` is 100,000", "image_side = 8,192"),
+]
+
+
+@pytest.mark.parametrize(("text", "key", "limit"), OVER_LIMITS)
+def test_limits_refuse_before_building(tmp_path, monkeypatch, text, key, limit):
+    import time
+
+    _refuse_building(monkeypatch)
+    p = _write(tmp_path, text, "big.toml")
+    t0 = time.perf_counter()
+    with pytest.raises(SceneFileError) as err:
+        load_scene(p)
+    assert time.perf_counter() - t0 < 0.5          # immediate (the builders would take minutes)
+    message = str(err.value)
+    assert "big.toml" in message and key in message and limit in message, message
+    assert "nothing was built" in message and "SceneLimits(" in message
+
+
+def test_subdivisions_40_is_refused_at_once_without_mocks(tmp_path):
+    """The issue's file, with the real builders in place: before, it never returned."""
+    import time
+
+    p = _write(tmp_path, _geometry('type = "tetra_sphere"\nsubdivisions = 40'))
+    t0 = time.perf_counter()
+    with pytest.raises(SceneFileError, match=r"`geometry.subdivisions` is 40, over the "
+                                             r"scene-file limit subdivisions = 7"):
+        load_scene(p)
+    assert time.perf_counter() - t0 < 0.5
+
+
+def test_limits_are_inclusive_and_can_be_raised(tmp_path):
+    from diffshade.scene_file import SceneLimits
+
+    p = _write(tmp_path, PRIMITIVE)                  # tetra_sphere(2): 34 vertices, 64 faces
+    exact = SceneLimits(vertices=34, faces=64, image_side=24, pixels=24 * 20)
+    assert load_scene(p, limits=exact).geometry.n_faces == 64
+    for field, value, key in [("faces", 63, "`geometry` asks for 64 faces"),
+                              ("vertices", 33, "`geometry` asks for 34 vertices"),
+                              ("subdivisions", 1, "`geometry.subdivisions` is 2"),
+                              ("pixels", 479, "asks for 480 pixels (24 x 20)"),
+                              ("image_side", 23, "`camera.width` is 24"),
+                              ("file_bytes", 10, "the scene file is")]:
+        with pytest.raises(SceneFileError, match=rf"{re.escape(key)}.*{field} = {value}"):
+            load_scene(p, limits=SceneLimits(**{field: value}))
+    tall = _write(tmp_path, PRIMITIVE.replace("height = 20\n", ""), "tall.toml")  # height 256
+    with pytest.raises(SceneFileError, match=r"asks for 6,144 pixels \(24 x 256\)"):
+        load_scene(tall, limits=SceneLimits(pixels=6143))
+    big = _write(tmp_path, _geometry('type = "icosphere"\nsubdivisions = 8'), "big.toml")
+    with pytest.raises(SceneFileError, match="subdivisions"):
+        load_scene(big)
+    with pytest.raises(SceneFileError, match="faces = 100"):    # raised one, hit the next
+        load_scene(big, limits=SceneLimits(subdivisions=8, faces=100))
+    with pytest.raises(ValueError, match="SceneLimits.faces"):
+        SceneLimits(faces=-1)
+
+
+@pytest.mark.parametrize("ext", ["ply", "obj", "stl", "off"])
+def test_mesh_file_counts_are_read_before_parsing(tmp_path, monkeypatch, ext):
+    from diffshade.scene_file import SceneLimits, _mesh_file_counts
+
+    sphere = ds.tetra_sphere(2)
+    mesh_path = tmp_path / f"ball.{ext}"
+    save_mesh(mesh_path, sphere.vertices, sphere.faces)
+    p = _write(tmp_path, _geometry(f'type = "file"\npath = "ball.{ext}"'))
+    loaded = load_scene(p).geometry              # the counts read ahead are the loaded ones
+    assert _mesh_file_counts(mesh_path) == (loaded.n_vertices, loaded.n_faces)
+    _refuse_building(monkeypatch)
+    with pytest.raises(SceneFileError, match=r"`geometry.path` asks for 64 faces .*ball\."
+                                             rf"{ext}.*faces = 63"):
+        load_scene(p, limits=SceneLimits(faces=63))
+    with pytest.raises(SceneFileError, match=r"`geometry.path` names a file that is [0-9,]+ "
+                                             r"bytes .*file_bytes = 1,000"):
+        load_scene(p, limits=SceneLimits(file_bytes=1000))   # the scene file is smaller
+
+
+def test_a_mesh_header_that_declares_a_billion_faces_is_refused_unread(tmp_path):
+    import time
+
+    (tmp_path / "huge.ply").write_text("ply\nformat binary_little_endian 1.0\n"
+                                       "element vertex 500000000\nproperty float x\n"
+                                       "property float y\nproperty float z\n"
+                                       "element face 1000000000\n"
+                                       "property list uchar int vertex_indices\nend_header\n")
+    p = _write(tmp_path, _geometry('type = "file"\npath = "huge.ply"'))
+    t0 = time.perf_counter()
+    with pytest.raises(SceneFileError, match=r"`geometry.path` asks for 500,000,000 vertices"):
+        load_scene(p)
+    assert time.perf_counter() - t0 < 0.5
+
+
+def test_loaded_mesh_counts_are_checked_for_formats_without_a_header(tmp_path):
+    from diffshade.scene_file import SceneLimits
+
+    sphere = ds.tetra_sphere(2)
+    save_mesh(tmp_path / "ball.glb", sphere.vertices, sphere.faces)
+    p = _write(tmp_path, _geometry('type = "file"\npath = "ball.glb"'))
+    assert load_scene(p).geometry.n_faces == 64
+    with pytest.raises(SceneFileError, match=r"asks for 64 faces .*loaded.*faces = 63"):
+        load_scene(p, limits=SceneLimits(faces=63))
+
+
+def test_inline_mesh_and_gbuffer_sizes_are_limited(tmp_path, monkeypatch):
+    from diffshade.scene_file import SceneLimits, scene_from_dict
+
+    _refuse_building(monkeypatch)
+    tri = {"type": "mesh", "vertices": [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+           "faces": [[0, 1, 2]] * 5}
+    base = {"material": {}, "lights": [{"type": "point"}]}
+    with pytest.raises(SceneFileError, match=r"`geometry.faces` asks for 5 faces.*faces = 4"):
+        scene_from_dict({**base, "geometry": tri}, limits=SceneLimits(faces=4))
+    with pytest.raises(SceneFileError, match=r"`geometry.vertices` asks for 3 vertices"):
+        scene_from_dict({**base, "geometry": tri}, limits=SceneLimits(vertices=2))
+    g = {"type": "gbuffer", "points": [[[0.0, 0.0, -1.0]] * 30] * 2,
+         "normals": [[[0.0, 0.0, 1.0]] * 30] * 2, "mask": [[True] * 30] * 2}
+    with pytest.raises(SceneFileError, match=r"`geometry.points.width` is 30.*image_side = 29"):
+        scene_from_dict({**base, "geometry": g}, limits=SceneLimits(image_side=29))
+
+
+def test_documented_limits_are_the_code_s():
+    import dataclasses
+
+    from diffshade.scene_file import SceneLimits
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "scene-files.md").read_text()
+    for f in dataclasses.fields(SceneLimits):
+        assert f"| `{f.name}` | {f.default:,} |" in doc, f.name

@@ -54,10 +54,18 @@ A mesh that came from a primitive or a mesh file through `load_scene` is written
 form (when its arrays are unchanged); any other mesh is written inline. A camera is written in
 its `look_at` / `orthographic` form when its `recipe` still reproduces its matrices, else as
 matrices.
+
+Loading has resource limits (`SceneLimits`): sphere subdivisions, every integer resolution of a
+primitive, the vertex and face counts of the geometry (predicted from a primitive's arguments, read
+from a mesh file's header or counted in its text before it is parsed, and checked again once
+loaded), image sizes and file sizes. A file over a limit raises `SceneFileError` naming the key,
+its value and the limit before any geometry is built; `load_scene(path,
+limits=SceneLimits(faces=...))` raises a limit on purpose.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import os
 import re
@@ -80,7 +88,7 @@ from .shading.lights import DirectionalLight, Light, PointLight, SpotLight
 from .shading.materials import Material
 
 __all__ = ["load_scene", "save_scene", "scene_to_dict", "scene_from_dict", "SceneFileError",
-           "leaf_selector", "PRIMITIVES"]
+           "SceneLimits", "leaf_selector", "PRIMITIVES"]
 
 #: Primitives a scene file may name, with the functions that build them.
 PRIMITIVES = {
@@ -111,6 +119,47 @@ FORMAT_VERSION = 1
 
 class SceneFileError(ValueError):
     """A scene file that cannot be read: the message names the file and the key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneLimits:
+    """Resource limits of `load_scene` / `scene_from_dict`, checked before any work is done.
+
+    A scene file names sizes, and a size is a cost: a `tetra_sphere` of 10 subdivisions takes
+    about a minute and 2 GB to build, a camera 10^9 pixels wide asks for petabytes at render
+    time. Every size a file gives is checked against these limits before the geometry is built;
+    a value over a limit raises `SceneFileError` naming the key, the value and the limit. Pass
+    `load_scene(path, limits=SceneLimits(faces=10_000_000))` to allow a larger scene.
+
+    Attributes:
+        subdivisions: most recursive subdivisions of `tetra_sphere` and `icosphere`
+            (7: an icosphere of 327,680 faces, about 2 s to build).
+        resolution: most of each integer resolution argument of a primitive (`teapot`'s `n`,
+            `uv_sphere`'s `n_lat` and `n_lon`, `torus`'s `n_major` and `n_minor`, `plane`'s
+            `nx` and `ny`).
+        vertices: most vertices of the geometry: a primitive's (predicted from its arguments),
+            a mesh file's (read from its header or counted in its text before it is parsed,
+            then checked again once loaded) or an inline mesh's.
+        faces: most triangles of the geometry, counted the same way.
+        image_side: most pixels of an image side: the camera's `width` and `height`, a
+            G-buffer's.
+        pixels: most pixels of an image, `width * height`.
+        file_bytes: largest scene file or mesh file, in bytes.
+    """
+
+    subdivisions: int = 7
+    resolution: int = 4096
+    vertices: int = 2_097_152
+    faces: int = 2_097_152
+    image_side: int = 8192
+    pixels: int = 16_777_216
+    file_bytes: int = 268_435_456
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"SceneLimits.{f.name} must be an integer >= 0, got {v!r}")
 
 
 # Meshes and G-buffers built by `load_scene`, with the form they were read in, so that
@@ -155,8 +204,9 @@ def _source_of(g) -> dict | None:
 
 
 class _Reader:
-    def __init__(self, where: str):
+    def __init__(self, where: str, limits: SceneLimits | None = None):
         self.where = where
+        self.limits = SceneLimits() if limits is None else limits
 
     def fail(self, key: str, message: str):
         message = " ".join(message.split())
@@ -202,6 +252,17 @@ class _Reader:
             self.fail(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
         return value
 
+    def limit(self, key: str, value: int, name: str, what: str = "") -> None:
+        """Refuse `value`, the size that `key` gives (`what`: the size it asks for, when it is
+        not the key's own value), when it is over `limits.<name>`."""
+        top = getattr(self.limits, name)
+        if value > top:
+            said = f"asks for {value:,} {what}" if what else f"is {value:,}"
+            raise SceneFileError(
+                f"{self.where}: `{key}` {said}, over the scene-file limit {name} = {top:,}; "
+                f"nothing was built (raise the limit on purpose with load_scene(path, "
+                f"limits=SceneLimits({name}=...)))")
+
     def build(self, key: str, fn, *args, **kwargs):
         """Call a constructor; its ValueError/TypeError becomes a SceneFileError naming `key`."""
         try:
@@ -220,6 +281,103 @@ def _kind(value) -> str:
     if isinstance(value, list):
         return "a list" + (" containing non-numbers" if value else " (empty)")
     return f"{type(value).__name__} ({value!r})"
+
+
+# (vertices, faces) of each primitive from its integer arguments (the formulas of its docstring)
+_PRIMITIVE_SIZES = {
+    "teapot": lambda n: (28 * (n + 1) ** 2, 56 * n * n),
+    "tetra_sphere": lambda subdivisions: (2 + 2 * 4 ** subdivisions, 4 * 4 ** subdivisions),
+    "icosphere": lambda subdivisions: (2 + 10 * 4 ** subdivisions, 20 * 4 ** subdivisions),
+    "uv_sphere": lambda n_lat, n_lon: (2 + (n_lat - 1) * n_lon, 2 * n_lon * (n_lat - 1)),
+    "cube": lambda: (24, 12),
+    "torus": lambda n_major, n_minor: (n_major * n_minor, 2 * n_major * n_minor),
+    "plane": lambda nx, ny: ((nx + 1) * (ny + 1), 2 * nx * ny),
+}
+
+
+def _check_primitive(r: _Reader, kind: str, kwargs: dict) -> None:
+    """Refuse a primitive whose arguments ask for more than the limits, before building it."""
+    size = _PRIMITIVE_SIZES[kind]
+    args = {}
+    for name, param in inspect.signature(size).parameters.items():
+        value = kwargs.get(name, inspect.signature(PRIMITIVES[kind]).parameters[name].default)
+        if not isinstance(value, int) or value < 0:
+            return                       # the primitive itself refuses it, naming the key
+        r.limit(f"geometry.{name}", value,
+                "subdivisions" if name == "subdivisions" else "resolution")
+        args[name] = value
+    vertices, faces = size(**args)
+    given = f" with {', '.join(f'{k} = {v}' for k, v in args.items())}" if args else ""
+    r.limit("geometry", vertices, "vertices", f"vertices (a {kind}{given})")
+    r.limit("geometry", faces, "faces", f"faces (a {kind}{given})")
+
+
+def _check_image(r: _Reader, key: str, width: int, height: int) -> None:
+    r.limit(f"{key}.width", width, "image_side")
+    r.limit(f"{key}.height", height, "image_side")
+    r.limit(f"{key}.width * {key}.height", width * height, "pixels",
+            f"pixels ({width:,} x {height:,})")
+
+
+def _check_file_size(r: _Reader, key: str | None, path: Path) -> None:
+    """A scene file (`key` None) or the mesh file that `key` names against `file_bytes`."""
+    size, top = path.stat().st_size, r.limits.file_bytes
+    if size > top:
+        subject = "the scene file" if key is None else f"`{key}` names a file that"
+        raise SceneFileError(
+            f"{r.where}: {subject} is {size:,} bytes ({str(path)!r}), over the scene-file "
+            f"limit file_bytes = {top:,}; nothing was read (raise the limit on purpose with "
+            f"load_scene(path, limits=SceneLimits(file_bytes=...)))")
+
+
+def _count(path: Path, patterns: tuple[bytes, ...]) -> list[int]:
+    """How often each of `patterns` occurs in a file, the file read as if a newline preceded it
+    (a C-speed scan in 16 MB chunks, no parsing)."""
+    keep = max(len(p) for p in patterns) - 1     # a match across chunks; too short to hold one
+    counts, tail = [0] * len(patterns), b"\n"
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 24):
+            buf = tail + chunk
+            for i, pat in enumerate(patterns):
+                counts[i] += buf.count(pat)
+            tail = buf[-keep:]
+    return counts
+
+
+def _mesh_file_counts(path: Path) -> tuple[int, int] | None:
+    """(vertices, faces) that a mesh file declares, from its header (PLY, OFF, binary STL) or
+    by counting its lines (OBJ, ASCII STL), without parsing it; None for other formats.
+    Polygons count as one face each (a lower bound of the triangles)."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".ply":
+            with open(path, "rb") as fh:
+                head = fh.read(1 << 16)
+            head = head.split(b"end_header", 1)[0].decode("latin-1")
+            counts = dict(re.findall(r"^element\s+(\w+)\s+(\d+)", head, re.M))
+            return int(counts.get("vertex", 0)), int(counts.get("face", 0))
+        if suffix == ".off":
+            with open(path, "rb") as fh:
+                lines = [ln.split(b"#", 1)[0].strip() for ln in fh.read(1 << 16).splitlines()]
+            words = b" ".join(ln for ln in lines if ln).split()
+            if words and words[0].endswith(b"OFF"):
+                words = words[1:]
+            return int(words[0]), int(words[1])
+        if suffix == ".stl":
+            size = path.stat().st_size
+            with open(path, "rb") as fh:
+                head = fh.read(84)
+            n = int.from_bytes(head[80:84], "little") if len(head) == 84 else -1
+            if size == 84 + 50 * n:                              # binary STL
+                return 3 * n, n
+            (n,) = _count(path, (b"endfacet",))                  # ASCII STL
+            return 3 * n, n
+        if suffix == ".obj":                                     # lines "v x y z", "f a b c"
+            v, f = _count(path, (b"\nv ", b"\nf "))
+            return v, f
+    except (OSError, ValueError, IndexError):
+        return None                                              # the loader says what is wrong
+    return None
 
 
 def _read_geometry(r: _Reader, g: dict, base: Path | None):
@@ -245,6 +403,7 @@ def _read_geometry(r: _Reader, g: dict, base: Path | None):
                 arr = r.numbers(v, f"geometry.{k}")
                 kwargs[k] = float(arr) if arr.ndim == 0 else tuple(arr.tolist())
             spec[k] = v
+        _check_primitive(r, kind, kwargs)
         obj = r.build("geometry", fn, **kwargs)
     elif kind == "file":
         r.keys(g, "geometry", ("type", "path", "keep_normals"))
@@ -259,6 +418,11 @@ def _read_geometry(r: _Reader, g: dict, base: Path | None):
             path = base / path
         if not path.exists():
             r.fail("geometry.path", f"names a file that does not exist: {str(path)!r}")
+        _check_file_size(r, "geometry.path", path)
+        counts = _mesh_file_counts(path)
+        if counts is not None:
+            r.limit("geometry.path", counts[0], "vertices", f"vertices ({str(path)!r})")
+            r.limit("geometry.path", counts[1], "faces", f"faces ({str(path)!r})")
         try:
             obj = load_mesh(path, keep_normals=keep)
         except (ImportError, ValueError, OSError) as err:
@@ -266,6 +430,10 @@ def _read_geometry(r: _Reader, g: dict, base: Path | None):
         except Exception as err:  # trimesh raises assorted errors on malformed files
             r.fail("geometry.path", f"could not be read as a mesh ({str(path)!r}): "
                                     f"{type(err).__name__}: {err}")
+        r.limit("geometry.path", int(obj.vertices.shape[0]), "vertices",
+                f"vertices ({str(path)!r}, loaded)")
+        r.limit("geometry.path", int(obj.faces.shape[0]), "faces",
+                f"faces ({str(path)!r}, loaded)")
         spec = {"type": "file", "path": str(path.resolve())}
         if not keep:
             spec["keep_normals"] = False
@@ -274,6 +442,9 @@ def _read_geometry(r: _Reader, g: dict, base: Path | None):
         for k in ("vertices", "faces"):
             if k not in g:
                 r.fail(f"geometry.{k}", "is missing")
+        for k, name in (("vertices", "vertices"), ("faces", "faces")):
+            if isinstance(g[k], list):
+                r.limit(f"geometry.{k}", len(g[k]), name, k)
         v = r.numbers(g["vertices"], "geometry.vertices")
         f = r.numbers(g["faces"], "geometry.faces")
         if not np.all(f == np.round(f)):
@@ -287,6 +458,7 @@ def _read_geometry(r: _Reader, g: dict, base: Path | None):
             if k not in g:
                 r.fail(f"geometry.{k}", "is missing")
             kwargs[k] = r.integer(g[k], f"geometry.{k}")
+        _check_image(r, "geometry", kwargs["width"], kwargs["height"])
         for k in ("center", "radius", "fovy"):
             if k in g:
                 arr = r.numbers(g[k], f"geometry.{k}")
@@ -300,6 +472,9 @@ def _read_geometry(r: _Reader, g: dict, base: Path | None):
         for k in ("points", "normals", "mask"):
             if k not in g:
                 r.fail(f"geometry.{k}", "is missing")
+        rows = g["points"]
+        if isinstance(rows, list) and rows and isinstance(rows[0], list):
+            _check_image(r, "geometry.points", len(rows[0]), len(rows))
         p = r.numbers(g["points"], "geometry.points")
         n = r.numbers(g["normals"], "geometry.normals")
         m = g["mask"]
@@ -377,19 +552,32 @@ def _read_options(r: _Reader, d) -> RenderOptions:
     return r.build("options", RenderOptions, **d)
 
 
+def _check_camera_size(r: _Reader, cam) -> None:
+    """The camera's image size against the limits, before anything is built."""
+    if not isinstance(cam, dict):
+        return                                    # _read_camera says what is wrong
+    size = {k: r.integer(cam[k], f"camera.{k}") for k in ("width", "height") if k in cam}
+    params = inspect.signature(Camera.look_at).parameters
+    _check_image(r, "camera", size.get("width", params["width"].default),
+                 size.get("height", params["height"].default))
+
+
 def scene_from_dict(data: dict, *, base: str | os.PathLike | None = None,
-                    where: str = "scene") -> Scene:
+                    where: str = "scene", limits: SceneLimits | None = None) -> Scene:
     """Build a `Scene` from the parsed TOML of a scene file.
 
     Args:
         data: the tables of the file (as `tomllib.load` returns them).
         base: folder that relative mesh paths are relative to (default: the working folder).
         where: how error messages name the source (usually the file's path).
+        limits: the resource limits (default `SceneLimits()`), checked before any geometry is
+            built.
 
     Raises:
-        SceneFileError: an unknown key, a missing key or a value of the wrong type, named.
+        SceneFileError: an unknown key, a missing key, a value of the wrong type, or a size
+            over one of `limits`, named.
     """
-    r = _Reader(where)
+    r = _Reader(where, limits)
     r.table(data, "")
     r.keys(data, "", _TOP_KEYS)
     if "version" in data and r.integer(data["version"], "version") > FORMAT_VERSION:
@@ -398,6 +586,8 @@ def scene_from_dict(data: dict, *, base: str | os.PathLike | None = None,
     for k in ("geometry", "material"):
         if k not in data:
             r.fail(k, "is missing")
+    if "camera" in data:
+        _check_camera_size(r, data["camera"])
     geometry = _read_geometry(r, data["geometry"], None if base is None else Path(base))
     if "lights" not in data:
         r.fail("lights", "is missing (add at least one [[lights]] table)")
@@ -419,19 +609,26 @@ def scene_from_dict(data: dict, *, base: str | os.PathLike | None = None,
                    options=options, **kwargs)
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
+def load_scene(path: str | os.PathLike, *, limits: SceneLimits | None = None) -> Scene:
     """Read a scene file (TOML, see the module docstring) into a `Scene`.
 
     Mesh paths in the file are relative to the file's folder.
 
+    Args:
+        path: the scene file.
+        limits: the resource limits (default `SceneLimits()`), checked before any geometry
+            is built.
+
     Raises:
         FileNotFoundError: `path` does not exist.
-        SceneFileError: the file is not valid TOML, or a key is unknown, missing or of the
-            wrong type (the message names the file and the key).
+        SceneFileError: the file is not valid TOML, a key is unknown, missing or of the
+            wrong type, or a size is over one of `limits` (the message names the file, the
+            key and the limit).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"scene file not found: {str(path)!r}")
+    _check_file_size(_Reader(str(path), limits), None, path)
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
@@ -439,7 +636,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
         raise SceneFileError(f"{path}: not a valid TOML file: {err}") from None
     except UnicodeDecodeError as err:
         raise SceneFileError(f"{path}: not a text (TOML) file: {err}") from None
-    return scene_from_dict(data, base=path.parent, where=str(path))
+    return scene_from_dict(data, base=path.parent, where=str(path), limits=limits)
 
 
 # ----------------------------------------------------------------------------------------------
