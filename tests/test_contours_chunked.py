@@ -243,3 +243,31 @@ def test_resegment_errors():
         ds.resegment(f, 0.5, segs.start)
     with pytest.raises(ValueError, match="`level`"):
         ds.resegment(f, jnp.zeros(3), segs)
+
+
+def test_auto_chunks_memory_maps_from_a_lower_size(tmp_path, monkeypatch):
+    """chunk="auto" chunks a memory map from AUTO_MAPPED_SAMPLES (4096^2) on, an in-memory
+    array only above AUTO_SAMPLES (8192^2); the output is the unchunked one."""
+    assert chunks.AUTO_MAPPED_SAMPLES == 4096**2 and chunks.AUTO_SAMPLES == 8192**2
+    assert chunks.resolve_chunk("auto", (4096, 4096), True) == chunks.AUTO_CHUNK
+    assert chunks.resolve_chunk("auto", (4096, 4095), True) is None
+    assert chunks.resolve_chunk("auto", (8192, 8192), False) is None
+    f = ndimage.gaussian_filter(RNG.normal(size=(40, 40)), 2.0)
+    np.save(tmp_path / "f.npy", f)
+    fm = np.load(tmp_path / "f.npy", mmap_mode="r")
+    calls = []
+    real = chunks.find_contours_chunked
+
+    def spy(*a, **k):
+        calls.append(k["chunk"])
+        return real(*a, **k)
+
+    monkeypatch.setattr(chunks, "find_contours_chunked", spy)
+    monkeypatch.setattr(chunks, "AUTO_MAPPED_SAMPLES", 1600)
+    monkeypatch.setattr(chunks, "AUTO_CHUNK", 8)
+    ref = ds.find_contours(f, 0.0, chunk=None)
+    assert_same(ds.find_contours(f, 0.0), ref)  # in memory: not chunked
+    assert calls == []
+    assert_same(ds.find_contours(fm, 0.0), ref)  # the map: chunked
+    assert_same(ds.find_contours(fm[:, :], None), ds.find_contours(f, None, chunk=None))
+    assert calls == [8, 8]

@@ -461,16 +461,17 @@ def find_contours_multi(
     gives ``[]``).  ``chunk`` as in :func:`find_contours` (the blocks are shared by all
     levels).
     """
-    from .chunks import find_contours_chunked, resolve_chunk
+    from .chunks import find_contours_chunked, is_mapped, resolve_chunk
 
     saddle = _check_options(fully_connected, positive_orientation, interpolation, ties, saddle)
+    mapped = is_mapped(image, mask)
     fa, ma = _check_inputs(image, mask)
     lv = np.asarray(levels, dtype=np.float64)
     if lv.ndim != 1:
         raise ValueError(f"`levels` must be a 1-D sequence of levels, got shape {lv.shape}")
     if lv.size == 0:
         return []
-    n = resolve_chunk(chunk, fa.shape)
+    n = resolve_chunk(chunk, fa.shape, mapped)
     if n is not None and n < max(fa.shape) - 1:
         return find_contours_chunked(fa, lv, positive_orientation, mask=ma, saddle=saddle,
                                      interpolation=interpolation, ties=ties, chunk=n)
@@ -550,7 +551,8 @@ def find_contours(
             level counts as below; ``"above"`` counts it as ABOVE, the convention of
             :func:`marching_squares` (only matters when samples equal the level).
         chunk: ``"auto"`` (default): blocks of 2048 x 2048 cells for images of more than
-            ``2**26`` (8192^2) samples, else none; ``None``: never; an int ``n``: blocks of
+            ``2**26`` (8192^2) samples, and for memory maps (``np.memmap``) of at least
+            ``2**24`` (4096^2), else none; ``None``: never; an int ``n``: blocks of
             ``n x n`` cells sharing one row/column of samples with their neighbours (see
             :mod:`diffshade.iso.chunks`).  The output does not depend on it (identical arrays,
             same order); the memory does: one block (about 10 bytes per sample) plus the
@@ -572,11 +574,12 @@ def find_contours(
         TypeError: ``mask`` not boolean, ``image`` not real (scikit-image casts complex
             images to float with a warning; diffshade refuses them).
     """
-    from .chunks import resolve_chunk
+    from .chunks import is_mapped, resolve_chunk
 
     saddle = _check_options(fully_connected, positive_orientation, interpolation, ties, saddle)
+    mapped = is_mapped(image, mask)
     fa, ma = _check_inputs(image, mask)  # errors before the level, as scikit-image
-    n = resolve_chunk(chunk, fa.shape)
+    n = resolve_chunk(chunk, fa.shape, mapped)
     if level is None:
         level = _default_level(fa, n)
     lv = np.asarray(level, dtype=np.float64)

@@ -634,6 +634,42 @@ def interior_test(case: int, word: int) -> tuple[int, int, int]:
     return 2, int(sorted(small)[0]), s
 
 
+# ----------------------------------------------------------------------------------------------
+# scikit-image's decisions at exact ties, probed as a black box (single-cube volumes run through
+# ``skimage.measure.marching_cubes`` 0.26 and matched against the rows of this table; see
+# ``tests/test_skimage_cubes.py``, which re-probes them). Everything else in this module is
+# constructed from the geometry.
+
+# (case, face, corner): on an ambiguous face of ``case`` (method "lewiner"), a sample exactly at
+# the level at ``corner`` (a non-positive corner of ``face``) makes scikit-image separate the
+# face's positive corners, although the bilinear saddle joins them (the saddle value is above
+# the level). All other zero corners leave the saddle's decision.
+LEWINER_ZERO_SEPARATES = (
+    (57, 4, 2), (61, 1, 1), (62, 0, 0), (94, 2, 0), (103, 5, 4), (107, 0, 4), (107, 5, 4),
+    (109, 1, 1), (109, 2, 1), (109, 2, 4), (109, 5, 4), (110, 5, 4), (111, 5, 4), (121, 1, 1),
+    (121, 3, 2), (121, 4, 1), (121, 4, 2), (124, 1, 1), (125, 1, 1), (150, 2, 0), (150, 5, 5),
+    (151, 3, 6), (151, 5, 6), (158, 0, 0), (158, 2, 0), (167, 3, 6), (181, 3, 6), (182, 0, 0),
+    (182, 0, 6), (182, 3, 6), (182, 4, 0), (183, 3, 6), (185, 4, 2), (188, 0, 0), (190, 0, 0),
+    (214, 2, 0), (214, 4, 0), (217, 4, 2), (218, 2, 0), (222, 2, 0), (233, 0, 2), (233, 4, 2),
+    (249, 4, 2),
+)
+
+# (case, face word) -> edge: the reference edge of the kind-2 interior test where the rule of
+# `interior_test` picks one that decides exact ties (a slice corner exactly at 0) otherwise
+# than scikit-image (probed on all integer cubes with values 0..3 at level 1.5).
+LEWINER_REFERENCE_EDGES = {(146, 38): 7, (22, 21): 8, (97, 37): 6, (41, 22): 9,
+                           (227, 1): 8, (211, 2): 9}
+
+
+def zero_rule_table() -> np.ndarray:
+    """(256,) int32: bit ``4 f + p`` set when a sample at the level at corner
+    ``FACE_CORNERS[f][p]`` separates face ``f`` of the case (`LEWINER_ZERO_SEPARATES`)."""
+    out = np.zeros(256, np.int32)
+    for case, f, c in LEWINER_ZERO_SEPARATES:
+        out[case] |= 1 << (4 * f + list(FACE_CORNERS[f]).index(c))
+    return out
+
+
 class MethodTable:
     """A method's table: ``tris`` (32768, MAX, 3) int8 edge ids (12 = centre, -1 = padding),
     ``ntri`` (32768,) int8, ``center`` (32768,) int16 (see `method_triangles`), ``test``
@@ -668,6 +704,8 @@ class MethodTable:
                 canon = (case, word & amb)
                 if canon not in cache:
                     cache[canon] = interior_test(*canon)
+                    if canon in LEWINER_REFERENCE_EDGES and cache[canon][0] == 2:
+                        cache[canon] = (2, LEWINER_REFERENCE_EDGES[canon], cache[canon][2])
                 self.test[key] = cache[canon]
         self.max_tris = mx
 

@@ -185,11 +185,15 @@ def _corner(x, c: int, cshape):
     return x[o[0]:o[0] + cshape[0], o[1]:o[1] + cshape[1], o[2]:o[2] + cshape[2]]
 
 
-def _cell_keys(vol, level, mask, tie_joins: bool = False):
+def _cell_keys(vol, level, mask, tie_joins: bool = False, zero_rule: bool = False):
     """(M-1, N-1, P-1) uint16 key ``case * 64 + face word`` per cell; 0 = emits nothing.
 
     Face word: bit set when the face's bilinear saddle value is above the level (positives
     joined); with ``tie_joins`` also when ``|g00 g11 - g10 g01| < 2.2e-16`` (Lewiner's tie).
+
+    With ``zero_rule`` (lewiner, only where ``level`` is the exact iso value), a sample equal
+    to the level at one of the corners listed in `cube_table.LEWINER_ZERO_SEPARATES` for the
+    cell's case separates the face (scikit-image's decision, probed).
 
     0 also marks cells touching a non-finite sample and, with ``mask``, cells whose far corner
     (offset (1, 1, 1)) is False (scikit-image's rule: one corner per cell).
@@ -232,12 +236,20 @@ def _cell_keys(vol, level, mask, tie_joins: bool = False):
             idx[a] = slice(side, side + cshape[a])
             bit = joined[tuple(idx)].astype(jnp.uint16) << (2 * a + side)
             word = word | bit
+    if zero_rule:
+        zt = jnp.asarray(_t.zero_rule_table())[case.astype(jnp.int32)]
+        zero = vol == level
+        for f in range(6):
+            hit = jnp.zeros(full, bool)
+            for p_, c in enumerate(_t.FACE_CORNERS[f]):
+                hit = hit | (_corner(zero, int(c), cshape) & (((zt >> (4 * f + p_)) & 1) == 1))
+            word = word & ~(hit.astype(jnp.uint16) << f)
     key = (case << 6) | word
     active = valid & (case != 0) & (case != 255)
     return jnp.where(active, key, jnp.uint16(0))
 
 
-def _host_arrays(vol, level, mask, tie_joins=False):
+def _host_arrays(vol, level, mask, tie_joins=False, zero_rule=False):
     """Everything the host path needs from XLA, in one kernel.
 
     keys: (M-1, N-1, P-1) uint16 keys (0 = no triangles); active: keys != 0;
@@ -246,7 +258,7 @@ def _host_arrays(vol, level, mask, tie_joins=False):
     ``max(0, g_c) - min(0, g_c)`` of each cell (``g = vol - level``, scikit-image's per-cell
     value, as in `_window_arrays`).
     """
-    keys = _cell_keys(vol, level, mask, tie_joins)
+    keys = _cell_keys(vol, level, mask, tie_joins, zero_rule)
     cshape = tuple(n - 1 for n in vol.shape)
     g = vol - level
     gmax = gmin = jnp.zeros(cshape, g.dtype)
@@ -271,7 +283,7 @@ def _host_arrays(vol, level, mask, tie_joins=False):
     return keys, keys != 0, code, code != 0, jnp.all(jnp.isfinite(vol)), gmax - gmin
 
 
-_host_arrays_jit = jax.jit(_host_arrays, static_argnums=(3,))
+_host_arrays_jit = jax.jit(_host_arrays, static_argnums=(3, 4))
 
 # host path: blocks of _B^3 cells are screened by the min and max of their (_B + 1)^3 samples
 # on the host; only the windows of blocks that can hold a crossing are classified by XLA
@@ -280,7 +292,7 @@ _DENSE_FRACTION = 0.5  # above this fraction of active blocks, classify all cell
 # a 128^3 sphere with 35 % active blocks classifies faster by blocks)
 
 
-def _window_arrays(win, level, mwin, tie_joins=False):
+def _window_arrays(win, level, mwin, tie_joins=False, zero_rule=False):
     """keys and edge codes (B, B, B, nb) of windows (B+1, B+1, B+1, nb) (windows last: the
     arithmetic vectorizes over them).
 
@@ -288,7 +300,7 @@ def _window_arrays(win, level, mwin, tie_joins=False):
     its corner 0 at window sample (l0, l1, l2); the code of window point p has bit ``a`` set
     when the edge from p to p + e_a is crossed.
     """
-    keys = _cell_keys(win, level, mwin, tie_joins)
+    keys = _cell_keys(win, level, mwin, tie_joins, zero_rule)
     # scikit-image's corner range of each cell (see `_mesh_from_arrays`), float32
     g = win - level
     cshape = (_B,) * 3
@@ -311,7 +323,7 @@ def _window_arrays(win, level, mwin, tie_joins=False):
     return keys, code, gmax - gmin
 
 
-_window_arrays_jit = jax.jit(_window_arrays, static_argnums=(3,))
+_window_arrays_jit = jax.jit(_window_arrays, static_argnums=(3, 4))
 
 
 def _bucket(n: int) -> int:
@@ -369,7 +381,7 @@ _SLAB_MIN = 1 << 22
 _SLAB_SAMPLES = 1 << 19
 
 
-def _dense_arrays(vol, lev32, mask, tie_joins):
+def _dense_arrays(vol, lev32, mask, tie_joins, zero_rule=False):
     """`_host_arrays` on the whole volume (in slabs of S cells along axis 0, S + 1 sample
     planes each, for large volumes): the active cells (C-order flat indices), their keys, the
     (M N P,) uint8 edge codes, the crossed points and the active cells' corner ranges."""
@@ -378,7 +390,8 @@ def _dense_arrays(vol, lev32, mask, tie_joins):
     S = n0 - 1 if vol.size <= _SLAB_MIN else max(1, _SLAB_SAMPLES // plane - 1)
     if S >= n0 - 1:
         out = _host_arrays_jit(jax.device_put(_aligned(vol, np.dtype(np.float32))), lev32,
-                               None if mask is None else jnp.asarray(mask), tie_joins)
+                               None if mask is None else jnp.asarray(mask), tie_joins,
+                               zero_rule)
         keys, active, code, crossed, _, rng = (np.asarray(x) for x in out)
         cells = np.flatnonzero(active)
         return (cells, keys.reshape(-1)[cells], code.reshape(-1), np.flatnonzero(crossed),
@@ -395,7 +408,8 @@ def _dense_arrays(vol, lev32, mask, tie_joins):
             v = np.concatenate([v, np.full((pad, n1, n2), np.nan, np.float32)])
             if m is not None:
                 m = np.concatenate([m, np.zeros((pad, n1, n2), bool)])
-        return _host_arrays_jit(v, lev32, None if m is None else jnp.asarray(m), tie_joins)
+        return _host_arrays_jit(v, lev32, None if m is None else jnp.asarray(m), tie_joins,
+                                zero_rule)
 
     starts = list(range(0, n0 - 1, S))
     codef = np.empty(vol.size, np.uint8)
@@ -419,7 +433,7 @@ def _dense_arrays(vol, lev32, mask, tie_joins):
             np.concatenate(rng_c))
 
 
-def _screened_arrays(vol, lev32, mask, tie_joins):
+def _screened_arrays(vol, lev32, mask, tie_joins, zero_rule=False):
     """Active cells (C-order flat indices into the (M-1, N-1, P-1) cells) and their keys, the
     (M N P,) uint8 edge codes (see `_host_arrays`), the crossed points and the all-finite flag,
     classifying only the blocks whose samples straddle the level (or hold a NaN)."""
@@ -431,7 +445,7 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
     nb = blocks.shape[0]
     if nb > _DENSE_FRACTION * mn.size:
         # most blocks hold a crossing: classifying every cell is cheaper
-        cells, k, codef, pts, rng_c = _dense_arrays(vol, lev32, mask, tie_joins)
+        cells, k, codef, pts, rng_c = _dense_arrays(vol, lev32, mask, tie_joins, zero_rule)
         return cells, k, codef, pts, finite, rng_c
     codef = np.zeros(vol.size, np.uint8)
     if nb == 0:
@@ -469,7 +483,7 @@ def _screened_arrays(vol, lev32, mask, tie_joins):
         if mask is not None:
             mwin[..., ni:nb] = mask[sel] & inside
     kb, cb, rb = (np.asarray(x).reshape(-1) for x in
-                  _window_arrays_jit(win, lev32, mwin, tie_joins))
+                  _window_arrays_jit(win, lev32, mwin, tie_joins, zero_rule))
 
     def nonzero(x):
         nz = np.flatnonzero(x)
@@ -768,8 +782,14 @@ def marching_cubes(
             m = m[::st, ::st, ::st]
         if min(vol.shape) < 2:
             raise NoSurfaceError("No surface found at the given iso value.")
-    cells, k, codef, pts, finite, rng_c = _screened_arrays(vol, np.float32(lev), m,
-                                                           method == "lewiner")
+    # scikit-image compares the float32 samples with the level in float64: v > lev exactly
+    # when v > lev32, the largest float32 not above lev; a sample equals the level only when
+    # lev is a float32
+    lev32 = _float32_below(lev)
+    zero_rule = (method == "lewiner" and float(lev32) == lev
+                 and bool(np.any(vol == lev32)))
+    cells, k, codef, pts, finite, rng_c = _screened_arrays(vol, lev32, m, method == "lewiner",
+                                                           zero_rule)
     verts, faces, normals, values = _mesh_from_arrays(
         vol, lev, cells, k, codef, pts, finite, method, compat, st,
         gradient_direction, sp, m is not None, rng_c)
@@ -778,8 +798,21 @@ def marching_cubes(
     if not allow_degenerate:
         verts, faces, normals, values = _remove_degenerate(verts, faces, normals, values)
     if not np.array_equal(sp, (1.0, 1.0, 1.0)):
-        verts = verts * sp  # float32 * float64: float64, as scikit-image
+        # float32 * float64: float64, as scikit-image; but float32 after
+        # allow_degenerate=False (scikit-image scales before it merges, in float32)
+        verts = verts * sp
+        if not allow_degenerate:
+            verts = verts.astype(np.float32)
     return verts, faces, normals, values
+
+
+def _float32_below(x: float) -> np.float32:
+    """The largest float32 not above ``x`` (a float32 ``v`` is ``> x`` exactly when it is
+    ``> _float32_below(x)``)."""
+    f = np.float32(x)
+    if float(f) > x:
+        f = np.nextafter(f, np.float32(-np.inf))
+    return f
 
 
 def _remove_degenerate(verts, faces, normals, values):
