@@ -14,7 +14,7 @@ Two ways to fit the same problem:
   (the surface point under each fixed pixel, its normal, the eye and light vectors), not the
   silhouettes'; but every trial point is rendered with its own coverage.
 * "start's coverage held fixed": `ds.fit(lambda s: ds.render(s, fragments=frags), scene, ...)`
-  with `frags = ds.rasterize_scene(start)`, what `diffshade fit` (cli.fit_scene) did for
+  with `frags = ds.rasterize_scene(start)`, what `diffshade fit` did for
   geometry or camera leaves before it called `ds.fit(scene, ...)` for them too. The silhouette
   never moves, so the fit explains the target's pixels with the start's triangles.
 

@@ -1,6 +1,6 @@
 """Datasets: `diffshade fit-batch` and `diffshade.fitting.dataset` on a folder of targets.
 
-References: separate `diffshade fit` runs (`cli.fit_scene`, what that command fits) on each
+References: separate `diffshade fit` runs (`fit_scene`, what that command fits) on each
 target; the parameters that rendered each target; a real run of the command killed by SIGKILL
 while it writes; the file system (what is on disk after each step).
 """
@@ -18,6 +18,7 @@ import pytest
 import diffshade as ds
 from diffshade import cli
 from diffshade.fitting.dataset import FolderBusy, _Lock, fit_dataset, read_results
+from diffshade.fitting.scene_fit import fit_scene
 from diffshade.io import save_png
 
 SCENE = """
@@ -66,7 +67,7 @@ def _separate(root, name):
     """What `diffshade fit TARGET start.toml --free material.diffuse` fits."""
     scene = ds.load_scene(root / "start.toml")
     target = ds.load_target(root / "targets" / name)
-    return cli.fit_scene(scene, target, lambda s: s.material.diffuse, progress=False)
+    return fit_scene(scene, target, lambda s: s.material.diffuse, progress=False)
 
 
 def _run(*args):

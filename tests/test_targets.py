@@ -17,6 +17,7 @@ from scipy import optimize, stats
 
 import diffshade as ds
 from diffshade import cli
+from diffshade.fitting.scene_fit import fit_scene
 from diffshade.io import save_png
 
 Q = 1.0 / (255.0 * np.sqrt(12.0))          # the standard deviation of rounding to 1/255
@@ -170,7 +171,7 @@ def scenes():
 def _fit(scene, target):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        return cli.fit_scene(scene, target, lambda s: (s.material.diffuse, s.lights[0].position),
+        return fit_scene(scene, target, lambda s: (s.material.diffuse, s.lights[0].position),
                              progress=False)
 
 

@@ -15,15 +15,13 @@ The public API is re-exported here. The subpackages follow the pipeline, and not
 # `diffshade` command answers `--help` without importing JAX. Every subpackage configures JAX's
 # persistent compilation cache (`diffshade.compilation_cache`) when it is first imported.
 
-from __future__ import annotations
-
-import importlib
-from typing import TYPE_CHECKING
+import importlib as _importlib
+from typing import TYPE_CHECKING as _TYPE_CHECKING
 
 __version__ = "0.1.0"
 
 # public name -> (module relative to this package, attribute; None for the module itself)
-_LAZY: dict[str, tuple[str, str | None]] = {
+_LAZY = {
     'compilation_cache': ('._compilation_cache', None),
     'geometry': ('.geometry', None),
     'BatchFitResult': ('.fitting', 'BatchFitResult'),
@@ -126,7 +124,7 @@ def __getattr__(name: str):
         module, attr = _LAZY[name]
     except KeyError:
         raise AttributeError(f"module 'diffshade' has no attribute {name!r}") from None
-    value = importlib.import_module(module, __name__)
+    value = _importlib.import_module(module, __name__)
     if attr is not None:
         value = getattr(value, attr)
     globals()[name] = value             # later lookups skip __getattr__
@@ -134,14 +132,15 @@ def __getattr__(name: str):
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+    return sorted(n for n in set(globals()) | set(_LAZY) if not n.startswith("_") or
+                  n.startswith("__"))
 
 
 if "jax" in __import__("sys").modules:       # JAX is loaded already: configure its cache now
     from . import _compilation_cache  # noqa: F401
 
 
-if TYPE_CHECKING:      # static analysers and IDEs see the names as plain imports
+if _TYPE_CHECKING:     # static analysers and IDEs see the names as plain imports
     from . import _compilation_cache as compilation_cache  # noqa: F401
     from . import geometry as geometry
     from .fitting import BatchFitResult as BatchFitResult

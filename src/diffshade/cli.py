@@ -29,7 +29,7 @@ import click
 # `--help` must not wait for it (tests/test_cli.py checks that the two agree)
 SHADINGS = ("flat", "gouraud", "phong", "phong_varyings")
 
-__all__ = ["main", "cli", "fit_scene"]
+__all__ = ["main", "cli"]
 
 _CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 _MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".glb")
@@ -113,31 +113,6 @@ def _load_field(path: str, what: str, key: str | None):
         return load_field(p, key=key)
     except (ValueError, OSError) as err:
         _fail(f"{what} {path!r}: {err}")
-
-
-# ----------------------------------------------------------------------------------------------
-# Fitting a scene (shared with the demo)
-
-
-def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100):
-    """`diffshade.fit(scene, target, free=...)` on the RGB channels: fit the leaves `free(scene)`
-    selects so that `render(scene)[..., :3]` matches `target` (an (H, W, 3+) array or a
-    `diffshade.Target`); returns the `FitResult` (`.params` is the fitted Scene, `.stderr` its
-    standard errors, `.explained` whether the model explains a target of known noise)."""
-    import jax.numpy as jnp
-
-    import diffshade as ds
-
-    dtype = scene.material.diffuse.dtype
-    rgb = lambda a: a if a is None or jnp.ndim(a) < 3 else a[..., :3]  # noqa: E731
-    if isinstance(target, ds.Target):
-        target = ds.Target(image=jnp.asarray(target.image, dtype)[..., :3],
-                           mask=rgb(target.mask), noise=rgb(target.noise),
-                           censored=rgb(target.censored))
-    else:
-        target = jnp.asarray(target, dtype)[..., :3]
-    # Free geometry or camera leaves re-rasterize at every evaluation (fit's own slot capacity).
-    return ds.fit(scene, target, free=free, progress=progress, max_steps=max_steps)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -307,6 +282,8 @@ def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
         warnings.simplefilter("ignore", UserWarning)    # not explained: said below, once
+        from .fitting.scene_fit import fit_scene
+
         try:
             result = fit_scene(sc, tgt, free, progress=step, max_steps=max_steps)
         except ValueError as err:

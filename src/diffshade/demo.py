@@ -259,7 +259,7 @@ def contours_section(out: Path, log: Callable[[str], None] = print) -> dict:
     from .plot import draw_contours
 
     y, x = np.mgrid[1.6:-1.6:161j, -2.0:2.0:201j]
-    fig, ax = plt.subplots(figsize=(6, 4.8))
+    fig, ax = plt.subplots(figsize=(6, 3.6), layout="constrained")
     counts = {}
     for b, colour in ((0.8, "tab:blue"), (1.0, "tab:purple"), (1.2, "tab:red")):
         lines = ds.find_contours(cassini(x, y, 1.0, b), 0.0)
@@ -267,7 +267,9 @@ def contours_section(out: Path, log: Callable[[str], None] = print) -> dict:
         draw_contours(ax, lines, color=colour, extent=(-2.0, 2.0, 1.6, -1.6), shape=x.shape,
                       label=f"b = {b:g}: {len(lines)} curve(s)")
     ax.set_aspect("equal")
-    ax.legend(fontsize=8)
+    # below the axes, clear of every curve (inside, it covered the b = 1.2 oval)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncols=3,
+              frameon=False)
     ax.set_title("Ovals of Cassini, a = 1: two ovals, the lemniscate, one oval", fontsize=9)
     figures = [_save(fig, out / "cassini.png")]
     log("  cassini.png")
@@ -283,7 +285,8 @@ def contours_section(out: Path, log: Callable[[str], None] = print) -> dict:
     n = sum(map(len, lines))
     figures.append(_save(contour_overlay(z, lines, levels, background=shade, cmap="terrain",
                                          title=f"Jacksboro DEM: {n} contours at {len(levels)} "
-                                               f"levels over hill shading"),
+                                               f"levels over hill shading",
+                                         label="elevation (m), a contour every 50 m"),
                          out / "contours_dem.png"))
     log("  contours_dem.png")
     return {"figures": figures,
@@ -351,7 +354,7 @@ def isosurface_section(out: Path, log: Callable[[str], None] = print, *, n: int 
 def fit_section(out: Path, log: Callable[[str], None] = print, *, size: int = 96) -> dict:
     """Recover a material and a light position from a rendered image of a sphere mesh."""
     ds = _ds()
-    from .cli import fit_scene
+    from .fitting.scene_fit import fit_scene
     from .plot import comparison_figure
 
     cam = ds.Camera.look_at((0.0, 0.0, 3.0), fov_y=40.0, width=size, height=size, near=0.5,

@@ -235,18 +235,10 @@ class _Lock:
 
 
 def _rgb_target(path, dtype, encoding, mask, noise):
-    import jax.numpy as jnp
+    from .scene_fit import rgb_target
+    from .targets import load_target
 
-    from .targets import Target, load_target
-
-    t = load_target(path, encoding=encoding, mask=mask, noise=noise)
-    rgb = lambda a: a if a is None or np.ndim(a) < 3 else np.asarray(a)[..., :3]  # noqa: E731
-    noise = t.noise
-    if noise is not None and np.ndim(noise) >= 3:
-        noise = np.asarray(noise)[..., :3]
-    return Target(image=jnp.asarray(t.image[..., :3], dtype), mask=rgb(t.mask),
-                  noise=None if noise is None else jnp.asarray(noise, dtype),
-                  censored=rgb(t.censored))
+    return rgb_target(load_target(path, encoding=encoding, mask=mask, noise=noise), dtype)
 
 
 def _integer_file(path: Path) -> bool:
