@@ -18,7 +18,7 @@ import pytest
 import diffshade as ds
 from diffshade import transforms as T
 from diffshade._validate import is_concrete
-from diffshade.fitting.scene_problem import slot_capacity
+from diffshade.fitting.scene_problem import SceneRender, slot_capacity
 from diffshade.geometry.primitives import icosphere
 from diffshade.raster import scene as scene_module
 from diffshade.raster.gbuffer import sphere_gbuffer
@@ -116,11 +116,11 @@ START_M = ds.Material(ambient=0.2, diffuse=0.5, specular=0.3, shininess=10.0)
 FREE_S = lambda s: (s.material.diffuse, s.material.shininess)  # noqa: E731
 
 
-def mesh_scene(material=START_M, translation=(0.0, 0.0, -3.0)):
+def mesh_scene(material=START_M, translation=(0.0, 0.0, -3.0), size=24, subdivisions=2):
     cam = ds.Camera(model_view=T.translate(jnp.asarray(translation)),
-                    projection=T.perspective(40.0, 1.0, 0.5, 10.0), width=24, height=24)
-    return ds.Scene(icosphere(2), [LIGHT_M], material, cam, shading="phong", local_viewer=True,
-                    global_ambient=0.1)
+                    projection=T.perspective(40.0, 1.0, 0.5, 10.0), width=size, height=size)
+    return ds.Scene(icosphere(subdivisions), [LIGHT_M], material, cam, shading="phong",
+                    local_viewer=True, global_ambient=0.1)
 
 
 def gbuffer_scene(material=P0[1]):
@@ -157,6 +157,88 @@ def test_batch_equals_separate_fits(name):
         for got, want in zip(leaves(batch[i]), leaves(f.params), strict=True):
             np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(leaves(batch.params)[1], SHININESS, rtol=1e-6)
+    _assert_error_bars_equal(batch, fits, leaves)
+
+
+def _assert_error_bars_equal(batch, fits, leaves):
+    """Covariance, stderr, identifiability and goodness of each problem equal its fit's."""
+    assert batch.covariance.shape == (len(fits),) + fits[0].covariance.shape
+    np.testing.assert_array_equal(batch.stderr_inflated, [f.stderr_inflated for f in fits])
+    for i, f in enumerate(fits):
+        np.testing.assert_allclose(batch.covariance[i], f.covariance, rtol=1e-9, atol=1e-20)
+        for got, want in zip(leaves(batch.stderr), leaves(f.stderr), strict=True):
+            np.testing.assert_allclose(got[i], want, rtol=1e-9, atol=1e-20)
+        # fixed leaves: 0, as in fit
+        for got, want in zip(jax.tree_util.tree_leaves(batch.stderr),
+                             jax.tree_util.tree_leaves(f.stderr), strict=True):
+            np.testing.assert_allclose(got[i], want, rtol=1e-9, atol=1e-20)
+        assert batch.identifiability[i].undetermined == f.identifiability.undetermined
+        if f.reduced_chi2 is None:
+            assert batch.reduced_chi2 is None
+        else:
+            np.testing.assert_allclose(batch.reduced_chi2[i], f.reduced_chi2, rtol=1e-9)
+            assert batch.explained[i] == f.explained
+            assert batch.goodness[i].dof == f.goodness.dof
+
+
+# Error bars with a known noise: tiny scenes, two problems, the second with a step its model
+# cannot explain (its error bars are inflated by its reduced chi^2). Reference: separate
+# `ds.fit` of each problem (covariance, stderr, reduced chi^2, verdict to 1e-9).
+SIGMA = 0.01
+
+
+def _noisy(clean, seed=3):
+    rng = np.random.default_rng(seed)
+    images = clean + SIGMA * rng.normal(size=clean.shape)
+    images[1] += 0.1 * (np.arange(clean.shape[2])[None, :, None] >= clean.shape[2] // 2)
+    return images
+
+
+def _separate_fits(scene, images, free_fn):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)          # problem 1: not explained
+        return [ds.fit(scene, images[i], free=free_fn, noise=SIGMA, progress=False)
+                for i in range(len(images))]
+
+
+def test_error_bars_equal_separate_fits_gbuffer_scene_underdetermined():
+    # The material's and the light's diffuse colours are both free: only their products are
+    # determined (3 of the 7 free components are not), so the goodness's dof counts the 4
+    # determined directions, as `fit` does, and their rows of the covariance are inf.
+    g = sphere_gbuffer(8, 8, center=(0.0, 0.0, -3.0))
+    scene = ds.Scene(g, [LIGHT], P0[1], global_ambient=0.1, local_viewer=True)
+    fr = lambda s: (s.material.diffuse, s.lights[0].diffuse, s.material.shininess)  # noqa: E731
+    clean = np.stack([np.asarray(ds.render(s))[..., :3] for s in _truths(scene)[:2]])
+    images = _noisy(clean)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        r = ds.fit_batch(scene, images, free=fr, noise=SIGMA)
+        r_off = ds.fit_batch(scene, images, free=fr, noise=SIGMA, uncertainty=False)
+    fits = _separate_fits(scene, images, fr)
+    np.testing.assert_array_equal(r.steps, [f.steps for f in fits])
+    np.testing.assert_array_equal(r.explained, [True, False])
+    np.testing.assert_array_equal(r.stderr_inflated, [False, True])
+    assert [g.dof for g in r.goodness] == [clean[0].size - 4] * 2
+    assert np.isinf(r.stderr.material.diffuse).all() and np.isfinite(r.stderr.material.shininess).all()
+    _assert_error_bars_equal(r, fits, fr)
+    # without error bars: no covariance, and every free component counted (as fit does)
+    assert r_off.stderr is None and r_off.covariance is None and not r_off.stderr_inflated.any()
+    assert [g.dof for g in r_off.goodness] == [clean[0].size - 7] * 2
+    np.testing.assert_array_equal(r_off.loss, r.loss)
+
+
+def test_error_bars_equal_separate_fits_mesh_scene():
+    scene = mesh_scene(size=12, subdivisions=1)
+    clean = np.stack([np.asarray(ds.render(s))[..., :3] for s in _truths(scene)[:2]])
+    images = _noisy(clean)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        r = ds.fit_batch(scene, images, free=FREE_S, noise=SIGMA)
+    fits = _separate_fits(scene, images, FREE_S)
+    np.testing.assert_array_equal(r.steps, [f.steps for f in fits])
+    np.testing.assert_array_equal(r.explained, [True, False])
+    np.testing.assert_array_equal(r.stderr_inflated, [False, True])
+    _assert_error_bars_equal(r, fits, lambda s: (s.material.diffuse, s.material.shininess))
 
 
 def test_mesh_scene_with_fixed_coverage_rasterizes_once_on_the_host(monkeypatch):
@@ -178,27 +260,33 @@ _LO, _HI = np.eye(4), np.eye(4)
 _LO[:3, 3], _HI[:3, 3] = -np.inf, np.inf
 PIN = [(lambda s: s.camera.model_view, _LO, _HI)]
 FREE_MOVE = lambda s: (s.material.diffuse, s.camera.model_view)  # noqa: E731
-# problem 0 starts far away and its truth needs more slots than its own capacity (its fit
-# stops at that limit); the others start near, with larger capacities.
-T_STARTS = [(0.2, -0.15, -8.0), (0.0, 0.1, -4.0)]
-T_TRUTHS = [(0.1, -0.05, -3.0), (0.05, 0.0, -4.2)]
+# Problem 0 starts far away and its truth needs more slots than its own capacity (its fit
+# stops at that limit, below the batch's static capacity); problem 1 starts as far, with the
+# same capacity, and converges within it (so the two separate fits share one compiled solve);
+# problem 2 starts near, with twice the capacity: the batch's.
+T_STARTS = [(0.2, -0.15, -8.0), (0.0, 0.1, -7.5), (0.0, 0.1, -4.0)]
+T_TRUTHS = [(0.1, -0.05, -3.0), (0.05, 0.0, -7.2), (0.05, 0.0, -4.2)]
 
 
 def test_mesh_scene_moving_coverage_counts_every_start_and_equals_separate_fits():
     starts = [mesh_scene(START_M, t) for t in T_STARTS]
-    targets = np.stack([np.asarray(ds.render(mesh_scene(
-        eqx.tree_at(lambda m: m.diffuse, START_M, jnp.asarray(KD[i])), t)))
+    own = [slot_capacity(s) for s in starts]
+    assert len({c for c, _ in own}) == 1       # one tile side: the limits are the fits' own
+    assert own[0] == own[1] and own[2][1] > own[0][1]
+    # the targets through one compiled render (eagerly, every frame's slot count would
+    # compile its own operations); spare slots do not change a frame that fits
+    draw = jax.jit(SceneRender(4, own[2][1], own[2][0]))
+    targets = np.stack([np.asarray(draw(mesh_scene(
+        eqx.tree_at(lambda m: m.diffuse, START_M, jnp.asarray(KD[i])), t), None))
         for i, t in enumerate(T_TRUTHS)])
     scene = eqx.tree_at(lambda s: s.camera.model_view, starts[0],
                         jnp.stack([s.camera.model_view for s in starts]))
-    own = [slot_capacity(s) for s in starts]
-    assert len({c for c, _ in own}) == 1       # one tile side: the limits are the fits' own
     with pytest.warns(RuntimeWarning, match="problem 0: the fitted scene needs"):
-        r = ds.fit_batch(scene, targets, free=FREE_MOVE, bounds=PIN)
+        r = ds.fit_batch(scene, targets, free=FREE_MOVE, bounds=PIN, uncertainty=False)
     np.testing.assert_array_equal(r.limits, [cap for _, cap in own])
     assert r.capacity == max(cap for _, cap in own) > own[0][1]
     assert [i for i, _ in r.notes] == [0]
-    for i, s in enumerate(starts):
+    for i, s in enumerate(starts[:2]):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)   # problem 0 ends at its capacity
             f = ds.fit(s, targets[i], free=FREE_MOVE, bounds=PIN, progress=False,
@@ -209,14 +297,16 @@ def test_mesh_scene_moving_coverage_counts_every_start_and_equals_separate_fits(
                                    rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(r.params.material.diffuse[i], f.params.material.diffuse,
                                    rtol=1e-9, atol=1e-12)
+    assert r.loss[0] > 1.0                                     # stopped at its limit
     assert r.converged[1:].all() and r.loss[1:].max() < 1e-12     # within their capacities
     np.testing.assert_allclose(r.params.camera.model_view[1:, :3, 3], T_TRUTHS[1:], atol=1e-7)
+    np.testing.assert_allclose(r.params.material.diffuse[1:], KD[1:3], atol=1e-7)
 
 
 def test_capacity_and_tile_side_do_not_change_the_coverage():
     # the batch's shared capacity (and tile side) against each problem's own: the fragments of
     # a frame that fits, and so its render, are the same to the bit
-    scene = mesh_scene(START_M, T_STARTS[1])
+    scene = mesh_scene(START_M, T_STARTS[2])
     chunk, cap = slot_capacity(scene)
     want = ds.rasterize_scene(scene)
     for c, k in [(chunk, 4 * cap), (8, 2 * cap)]:

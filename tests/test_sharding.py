@@ -33,7 +33,9 @@ SCRIPT = textwrap.dedent('''
     out["batch_diff"] = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
                             for a, b in [(plain.params[1].diffuse, sharded.params[1].diffuse),
                                          (plain.params[1].shininess, sharded.params[1].shininess),
-                                         (plain.loss, sharded.loss)])
+                                         (plain.loss, sharded.loss),
+                                         (plain.covariance, sharded.covariance),
+                                         (plain.stderr[1].shininess, sharded.stderr[1].shininess)])
     out["batch_err"] = float(np.max(np.abs(np.asarray(sharded.params[1].shininess) - s)))
     # inputs already sharded along B select the mesh themselves
     t8 = np.concatenate([targets, targets[:2]])

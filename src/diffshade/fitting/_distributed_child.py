@@ -7,8 +7,9 @@
 joins JAX's distributed runtime (`initialize_distributed`), fits the batch of `problem()`
 over a mesh of every process's devices and writes what it got back (the full results, in
 every process) to `--out` (an .npz). Without `--coordinator` it runs alone, on a mesh of its
-own devices. The problem lives here so that the test's single-process reference fits the
-same numbers.
+own devices. A second fit takes the same batch as a global array that each process builds
+from its own rows (`jax.make_array_from_process_local_data`). The problem lives here so
+that the test's single-process reference fits the same numbers.
 
 The problem: `gbuffer_batch_case(8)` (an 8x8 sphere G-buffer, free diffuse and shininess),
 `batch` targets from `numpy.random.default_rng(seed)` with Gaussian noise of known sigma
@@ -62,7 +63,8 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from jax.sharding import Mesh
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
 
     from .batch import fit_batch, initialize_distributed
 
@@ -74,6 +76,15 @@ def main(argv=None) -> int:
     case, targets, kwargs = problem(args.batch)
     res = fit_batch(case.render, case.p0, targets, mesh=mesh, **kwargs)
     out = summary(res)
+    # the same batch as a global array that each process builds from its own rows only: its
+    # sharding selects the mesh, and the results are the same
+    sharding = NamedSharding(mesh, P("batch"))
+    rows = [ix[0] for ix in sharding.addressable_devices_indices_map(targets.shape).values()]
+    lo, hi = min(r.start or 0 for r in rows), max(r.stop for r in rows)
+    placed = jax.make_array_from_process_local_data(sharding, targets[lo:hi], targets.shape)
+    again = summary(fit_batch(case.render, case.p0, placed, **kwargs))
+    out["presharded_diff"] = np.asarray(max(
+        float(np.max(np.abs(again[k].astype(float) - out[k].astype(float)))) for k in out))
     out.update(process_index=np.asarray(index), process_count=np.asarray(count),
                devices=np.asarray(res.devices), global_devices=np.asarray(len(jax.devices())),
                local_devices=np.asarray(jax.local_device_count()))

@@ -30,11 +30,15 @@ Inside a vmapped while loop every problem keeps stepping until the last one stop
 ones are frozen, their values do not change), so a batch costs about B times the slowest
 problem's steps, in one kernel launch per step instead of B.
 
-Goodness of fit. With a known noise (a `Target` with `noise`, or `noise=`), every problem gets
-`reduced_chi2` and `explained` from `diffshade.fitting.goodness.goodness_of_fit`, as `fit`
-computes them, except that p counts every free parameter component (a batch computes no
-Jacobian at the solution; `fit` counts the determined directions, which differs only for an
-undetermined problem).
+Error bars and goodness of fit. After the solve, each problem's covariance, standard errors
+and identifiability are computed on the host exactly as its separate `fit` computes them
+(`diffshade.fitting.uncertainty`, at its solution, one Jacobian per problem; the compiled
+Jacobian is shared by the batch): `covariance` (B, n, n), `stderr` (a pytree like `params`),
+`identifiability`. With a known noise (a `Target` with `noise`, or `noise=`), every problem
+gets `reduced_chi2` and `explained` from `diffshade.fitting.goodness.goodness_of_fit`, with p
+its determined directions (as `fit`), and a problem its model does not explain has its error
+bars inflated by its reduced chi^2 (`stderr_inflated`). `uncertainty=False` skips the error
+bars (then p counts every free component, as `fit(..., uncertainty=False)`).
 
 Scale. One host, several devices (GPUs, or CPU devices with
 `XLA_FLAGS=--xla_force_host_platform_device_count=8` set before jax is imported):
@@ -49,14 +53,44 @@ already placed with a `NamedSharding` whose first dimension is split (e.g.
 `jax.device_put(targets, NamedSharding(mesh, P("batch")))`) select that mesh without `mesh=`.
 The results equal the unsharded ones: every problem's arithmetic is the same.
 
-Several hosts: start every process with `jax.distributed.initialize(coordinator_address=...,
-num_processes=..., process_id=...)` (on SLURM or TPU pods the arguments are found
-automatically); `jax.devices()` then lists the devices of all hosts and the same `Mesh` spans
-them. Each host passes the full `targets` (or builds a global array with
-`jax.make_array_from_process_local_data` from its own slice); results come back as global
-arrays, of which `fit_batch` fetches the whole (every process gets every result). For very
-large B, give each host its own slice and call `fit_batch` with a host-local mesh instead: the
-problems are independent, so no communication is needed at all.
+Several processes, on one host or several (JAX's distributed runtime). Every process calls
+`initialize_distributed(...)` (a wrapper of `jax.distributed.initialize`) before anything
+touches a device; `jax.devices()` then lists the devices of every process, and the same call
+
+    ds.fit_batch(render_fn, params0, targets, free=free,
+                 mesh=jax.sharding.Mesh(jax.devices(), ("batch",)))
+
+in every process, with the same arguments, splits the batch over all of them. Each process
+passes the full `targets` (every process places its own devices' slices; an input that is
+already a global array, e.g. built with `jax.make_array_from_process_local_data` from each
+process's own rows, is gathered whole first) and gets the full results: they are gathered
+with `jax.experimental.multihost_utils.process_allgather`, a collective, so every process must
+make the same `fit_batch` calls in the same order (a process that skips one leaves the others
+waiting). Results equal a single-process `fit_batch` of the same batch (every problem's
+arithmetic is the same). Writing files is then for one process to do (`jax.process_index() ==
+0`). The error bars are computed by every process for every problem (host work, one Jacobian
+per problem).
+
+* Several GPUs of one host: one process sees them all, so a plain `Mesh(jax.devices(),
+  ("batch",))` needs no distributed runtime. One process per GPU works too:
+  `CUDA_VISIBLE_DEVICES=i` or `initialize_distributed(..., local_device_ids=[i])` per
+  process, with `coordinator="localhost:PORT"`, `num_processes=N`, `process_id=i`.
+* A SLURM cluster: `srun --ntasks=N [--gpus-per-task=1] python script.py`, where the script
+  calls `initialize_distributed()` with no arguments: JAX reads the coordinator (the first
+  node of the step, a port derived from the job id), the process count and each process's
+  id from SLURM's environment (`SLURM_STEP_NODELIST`, `SLURM_NTASKS`, `SLURM_PROCID`,
+  `SLURM_LOCALID`, `SLURM_JOB_ID`). Open MPI's `mpirun` likewise.
+* Elsewhere: give every process `coordinator="HOST:PORT"` (process 0's host, a free port),
+  `num_processes` and its own `process_id` (the `diffshade fit-batch --coordinator HOST:PORT
+  --num-processes N --process-id I` options). `timeout` bounds the wait for the others at
+  start-up.
+* CPU processes (tests, clusters without GPUs): JAX's gloo collectives (the default in JAX
+  0.10); `XLA_FLAGS=--xla_force_host_platform_device_count=K` before jax is imported gives each
+  process K devices. tests/test_distributed.py runs 2 processes x 4 CPU devices on 127.0.0.1.
+
+For very large B there is also the alternative without any communication: give each process
+its own slice of the batch and call `fit_batch` with a mesh of its own devices
+(`jax.local_devices()`), then merge the results; the problems are independent.
 """
 
 from __future__ import annotations
@@ -150,7 +184,13 @@ class BatchFitResult(eqx.Module):
 
     def __getitem__(self, i):
         """The parameters of problem `i` (a pytree like `params0`)."""
-        return jax.tree_util.tree_map(lambda x: x[i], self.params)
+        return _problem(self.params, i)
+
+
+def _problem(params, i):
+    """Problem i of batched results: every array leaf indexed at i (others, static, as
+    they are)."""
+    return jax.tree_util.tree_map(lambda x: x[i] if eqx.is_array(x) else x, params)
 
 
 def _free_mask(params, free):
@@ -400,6 +440,17 @@ def _spans_processes(mesh: Mesh) -> bool:
     return any(d.process_index != me for d in mesh.devices.flat)
 
 
+def _gather_global(tree):
+    """`tree` with every array leaf that spans other processes' devices fetched whole (host
+    numpy, in every process: `process_allgather`, a collective)."""
+    spans = lambda x: isinstance(x, jax.Array) and not x.is_fully_addressable  # noqa: E731
+    if not any(spans(x) for x in jax.tree_util.tree_leaves(tree)):
+        return tree
+    return jax.tree_util.tree_map(
+        lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)) if spans(x)
+        else x, tree)
+
+
 def _global_array(x, sharding):
     """A global array of `sharding` (spanning several processes) from `x`, the same full
     value in every process: each process places its own devices' slices."""
@@ -527,7 +578,7 @@ def _error_bars(core, extra, params, free, images, tgt, t_axes, mask, m_axis, we
     b = int(loss.shape[0])
     out, ps = [], []
     for i in range(b):
-        p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], params)
+        p_i = _problem(params, i)
         n_free = sum(int(np.size(v)) for v in jax.tree_util.tree_leaves(free(p_i)))
         if not np.isfinite(loss[i]):
             out.append(None)
@@ -551,13 +602,13 @@ def _stack_error_bars(bars, params, free, good):
     inflated by the reduced chi^2 where the known noise does not explain the target, as `fit`
     (scipy's curve_fit(absolute_sigma=False) scaling)."""
     b = len(bars)
-    first = jax.tree_util.tree_map(lambda x: x[0], params)
+    first = _problem(params, 0)
     n = sum(int(np.size(v)) for v in jax.tree_util.tree_leaves(free(first)))
     inflated = np.zeros((b,), bool)
     covs, errs, idents = [], [], []
     for i, item in enumerate(bars):
         if item is None:
-            p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], params)
+            p_i = _problem(params, i)
             covs.append(np.full((n, n), np.nan))
             errs.append(jax.tree_util.tree_map(
                 lambda m, x: np.full(np.shape(x), np.nan if m else 0.0),
@@ -645,6 +696,14 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
             raise ValueError("`capacity` applies to fit_batch(scene, targets, ...) with a mesh "
                              "scene; a render_fn sizes its own rasterization")
     images, tgt, t_axes = _batch_target(targets, noise)
+    dev_mesh, dev_axis = _mesh_of(images, mesh, axis)
+    # inputs that are global arrays of a multi-process run: every process gets the whole
+    # (a collective, in the same order in every process); they are placed again below
+    if scene_form:
+        images, tgt, mask, weights, scene = _gather_global((images, tgt, mask, weights, scene))
+    else:
+        images, tgt, mask, weights, params0 = _gather_global((images, tgt, mask, weights,
+                                                              params0))
     b, single = int(images.shape[0]), tuple(images.shape[1:])
     m_axis = _per_problem(mask, "mask", b, single)
     w_axis = _per_problem(weights, "weights", b, single)
@@ -673,7 +732,6 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
         p_axes = _batch_axes(render_fn, params0, b, single, free, batched)
         fn, fn_free, kwargs, key_fn = render_fn, free, solve_kwargs, id(render_fn)
     known_noise = tgt is not None and tgt.noise is not None
-    dev_mesh, dev_axis = _mesh_of(images, mesh, axis)
     n_dev = 1 if dev_mesh is None else int(dev_mesh.shape[dev_axis])
     n = -(-b // n_dev) * n_dev
 
@@ -770,7 +828,7 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
         bars, ps = _error_bars(core, extra, params, free, images, tgt, t_axes, mask, m_axis,
                                weights, w_axis, loss, solve_kwargs, known_noise)
     else:
-        first = jax.tree_util.tree_map(lambda x: x[0], params)
+        first = _problem(params, 0)
         ps = [sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(free(first)))] * b
 
     red = explained = good = None
@@ -791,7 +849,7 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
     if plan is not None and plan.limits is not None:
         notes = tuple((i, note) for i in range(b) if (note := capacity_note(
             SceneRender(plan.render.channels, int(plan.limits[i]), plan.render.chunk),
-            jax.tree_util.tree_map(lambda x, i=i: x[i], params))))
+            _problem(params, i))))
         if notes:
             warnings.warn("fit_batch: " + "; ".join(f"problem {i}: {s}" for i, s in notes),
                           RuntimeWarning, stacklevel=2)
