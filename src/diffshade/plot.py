@@ -45,15 +45,20 @@ def show_image(ax, image, title: str | None = None, *, fontsize: int = 8, **imsh
 def image_grid(images: Sequence, titles: Sequence[str] | None = None, ncols: int = 3,
                suptitle: str | None = None, *, row_labels: Sequence[str] | None = None,
                size: float = 2.2):
-    """A grid of images, `ncols` per row, each with its title; returns the Figure."""
+    """A grid of images, `ncols` per row, each with its title; returns the Figure.
+
+    The layout is matplotlib's constrained layout: every title sits in its own space above its
+    image, clear of the row above, and the suptitle above them all.
+    """
     import matplotlib.pyplot as plt
 
     images = list(images)
     titles = list(titles) if titles is not None else [None] * len(images)
     ncols = max(1, min(ncols, len(images)))
     nrows = int(np.ceil(len(images) / ncols))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(size * ncols, (size + 0.2) * nrows),
-                             squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(size * ncols, (size + 0.35) * nrows
+                                                    + (0.3 if suptitle else 0.0)),
+                             squeeze=False, layout="constrained")
     for ax in axes.flat:
         ax.axis("off")
     for ax, img, title in zip(axes.flat, images, titles, strict=False):
@@ -64,7 +69,6 @@ def image_grid(images: Sequence, titles: Sequence[str] | None = None, ncols: int
             axes[r, 0].set_ylabel(label, fontsize=8)
     if suptitle:
         fig.suptitle(suptitle, fontsize=10)
-    fig.tight_layout()
     return fig
 
 
@@ -74,9 +78,9 @@ def loss_curve(history, ax=None, *, label: str | None = None, xlabel: str = "ste
     import matplotlib.pyplot as plt
 
     if ax is None:
-        fig, ax = plt.subplots(figsize=(4.5, 3.2))
+        fig, ax = plt.subplots(figsize=(4.5, 3.2), layout="constrained")
     else:
-        fig = ax.figure
+        fig = ax.figure                   # the caller's figure keeps the caller's layout
     h = np.asarray(history, dtype=np.float64).reshape(-1)
     steps = np.arange(1, h.size + 1)
     positive = np.where(h > 0, h, np.nan)
@@ -90,7 +94,6 @@ def loss_curve(history, ax=None, *, label: str | None = None, xlabel: str = "ste
         ax.set_title(title)
     if label:
         ax.legend()
-    fig.tight_layout()
     return fig
 
 
@@ -115,30 +118,58 @@ def draw_contours(ax, lines, *, color="tab:red", lw: float = 1.0, extent=None, *
 
 
 def contour_overlay(field, lines_per_level: Sequence, levels: Sequence[float], *,
-                    background=None, cmap: str = "viridis", title: str | None = None):
+                    background=None, cmap: str = "viridis", title: str | None = None,
+                    label: str = "level"):
     """A field (or a given background image, e.g. hill shading) with contour polylines of
-    several levels drawn over it, coloured by level; returns the Figure."""
+    several levels drawn over it, coloured by level, with a colour bar that keys the colours
+    to the levels; returns the Figure.
+
+    Args:
+        field: (H, W) the contoured field (shown in grey when there is no `background`).
+        lines_per_level: one list of (k, 2) polylines per level (`find_contours_multi`).
+        levels: the levels, in the order of `lines_per_level`.
+        background: (H, W) or (H, W, 3) image shown under the contours instead of `field`.
+        cmap: colour map of the levels.
+        title: the title (default: how many contours at how many levels).
+        label: the colour bar's label (the levels' quantity, e.g. "elevation (m)").
+    """
+    import matplotlib as mpl
     import matplotlib.pyplot as plt
 
     f = np.asarray(field, dtype=np.float64)
-    fig, ax = plt.subplots(figsize=(6.0, 6.0 * f.shape[0] / max(f.shape[1], 1) + 0.4))
+    fig, ax = plt.subplots(figsize=(6.8, 6.0 * f.shape[0] / max(f.shape[1], 1) + 0.4),
+                           layout="constrained")
     if background is None:
         ax.imshow(f, cmap="gray", interpolation="nearest")
     else:
         show_image(ax, background)
     colours = plt.get_cmap(cmap)
     lv = np.asarray(levels, dtype=np.float64)
-    span = max(float(lv.max() - lv.min()), 1e-300) if lv.size else 1.0
+    lo = float(lv.min()) if lv.size else 0.0
+    span = max(float(lv.max()) - lo, 1e-300) if lv.size > 1 else 1.0
     for level, lines in zip(lv, lines_per_level, strict=True):
-        colour = colours((level - lv.min()) / span if lv.size > 1 else 0.8)
+        colour = colours((level - lo) / span if lv.size > 1 else 0.8)
         draw_contours(ax, lines, color=colour, lw=0.8)
     ax.set_xlim(-0.5, f.shape[1] - 0.5)
     ax.set_ylim(f.shape[0] - 0.5, -0.5)
     ax.set_xticks([])
     ax.set_yticks([])
+    if lv.size:
+        # the key: one colour band per level, the same colours as the lines
+        order = np.sort(lv)
+        step = float(np.min(np.diff(order))) if lv.size > 1 else 1.0
+        edges = np.concatenate([[order[0] - step / 2], (order[1:] + order[:-1]) / 2,
+                                [order[-1] + step / 2]])
+        band = mpl.colors.ListedColormap([colours((v - lo) / span if lv.size > 1 else 0.8)
+                                          for v in order])
+        sm = mpl.cm.ScalarMappable(mpl.colors.BoundaryNorm(edges, band.N), band)
+        every = max(1, int(np.ceil(lv.size / 12)))          # at most about 12 tick labels
+        bar = fig.colorbar(sm, ax=ax, shrink=0.85, pad=0.02, ticks=order[::every],
+                           format=mpl.ticker.FormatStrFormatter("%g"))
+        bar.set_label(label, fontsize=8)
+        bar.ax.tick_params(labelsize=7)
     n = sum(len(x) for x in lines_per_level)
     ax.set_title(title or f"{n} contours at {len(lv)} level(s)", fontsize=9)
-    fig.tight_layout()
     return fig
 
 
@@ -148,14 +179,14 @@ def comparison_figure(images: Sequence, titles: Sequence[str], history=None, *,
     import matplotlib.pyplot as plt
 
     n = len(images) + (history is not None)
-    fig, axes = plt.subplots(1, n, figsize=(3.0 * n, 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, n, figsize=(3.0 * n, 3.2 + (0.3 if suptitle else 0.0)),
+                             squeeze=False, layout="constrained")
     for ax, img, title in zip(axes[0], images, titles, strict=False):
         show_image(ax, img, title, fontsize=9)
     if history is not None:
         loss_curve(history, axes[0, -1])
     if suptitle:
         fig.suptitle(suptitle, fontsize=10)
-    fig.tight_layout()
     return fig
 
 
