@@ -208,8 +208,9 @@ def load_target(path: str | os.PathLike, *, encoding: str | None = None, mask=No
         samples at the top and bottom of the range; float files: none).
 
     Raises:
-        FileNotFoundError: no such file. ValueError: an empty or unreadable file, an unknown
-        encoding, a mask or noise that does not fit the image.
+        FileNotFoundError: no such file.
+        ValueError: an empty or unreadable file, an unknown encoding, a mask or noise that does
+            not fit the image.
     """
     if encoding is not None and encoding not in ENCODINGS:
         raise ValueError(f"`encoding` must be one of {list(ENCODINGS)} or None (the file's own "

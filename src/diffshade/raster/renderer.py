@@ -470,9 +470,9 @@ def shade_fragments(
         (H, W, 4) float RGBA, row 0 at the top.
 
     Raises:
-        ValueError naming the leaf (`lights[0].position`, `material.shininess`, `model_view`,
-        `mesh.vertices`, ...) when a concrete value is NaN or inf or outside its domain, however
-        it was set (constructor, `eqx.tree_at`); nothing is checked under a trace.
+        ValueError: naming the leaf (`lights[0].position`, `material.shininess`, `model_view`,
+            `mesh.vertices`, ...) when a concrete value is NaN or inf or outside its domain,
+            however it was set (constructor, `eqx.tree_at`); nothing is checked under a trace.
     """
     opts = RenderOptions.build(options, option_kwargs)
     _check_scene_inputs(fragments, mesh, material, back_material)

@@ -314,11 +314,12 @@ def shade(
             (see diffshade.shading.kernel). Values are the same either way.
 
     Raises:
-        ValueError naming the leaf (e.g. "`lights[0].position` must be finite, got [nan 1. 2.]",
-        "`material.shininess` must be >= 0, got -1.0") when a concrete value is NaN or inf or
-        outside its domain, however it was set (constructor, `eqx.tree_at`): every leaf of
-        `lights`, `material`, `back_material`, `global_ambient`, `eye`, `points` and `normals`.
-        Under jit/vmap/grad nothing is checked (use `diffshade.check_params` there).
+        ValueError: naming the leaf (e.g. "`lights[0].position` must be finite, got
+            [nan 1. 2.]", "`material.shininess` must be >= 0, got -1.0") when a concrete value
+            is NaN or inf or outside its domain, however it was set (constructor,
+            `eqx.tree_at`): every leaf of `lights`, `material`, `back_material`,
+            `global_ambient`, `eye`, `points` and `normals`. Under jit/vmap/grad nothing is
+            checked (use `diffshade.check_params` there).
 
     Returns:
         Unclamped linear RGB, shape broadcast(points, normals)[:-1] + (3,). The opacity is
