@@ -21,6 +21,9 @@ plugins:
   - search
   - mkdocs-jupyter:
       include: ["notebooks/*.ipynb"]
+      # the notebooks store their outputs (`python docs/hooks.py --execute-notebooks`, about
+      # 2 min; tests/test_docs.py checks they are current): executing them here would add those
+      # minutes to every build, and the test suite already runs them under nbmake
       execute: false
       include_source: true
   - mkdocstrings:
@@ -59,6 +62,7 @@ nav:
   - Command line: cli.md
   - Scene files: scene-files.md
   - Fitting real images: fitting-real-images.md
+  - Compatibility with scikit-image: skimage-compatibility.md
   - Notebooks:
       - Lighting: notebooks/01_lighting.ipynb
       - Rendering: notebooks/02_rendering.ipynb
