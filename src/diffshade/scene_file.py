@@ -299,8 +299,9 @@ def _check_primitive(r: _Reader, kind: str, kwargs: dict) -> None:
     """Refuse a primitive whose arguments ask for more than the limits, before building it."""
     size = _PRIMITIVE_SIZES[kind]
     args = {}
-    for name, param in inspect.signature(size).parameters.items():
-        value = kwargs.get(name, inspect.signature(PRIMITIVES[kind]).parameters[name].default)
+    defaults = inspect.signature(PRIMITIVES[kind]).parameters
+    for name in inspect.signature(size).parameters:
+        value = kwargs.get(name, defaults[name].default)
         if not isinstance(value, int) or value < 0:
             return                       # the primitive itself refuses it, naming the key
         r.limit(f"geometry.{name}", value,
