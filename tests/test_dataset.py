@@ -203,3 +203,47 @@ def test_bad_input_exits_2_naming_the_culprit(dataset, tmp_path, capsys):
     code = _run(other, start, "--free", "material.colour", "-o", tmp_path / "o")
     assert code == 2 and "material.colour" in capsys.readouterr().err
     assert not (tmp_path / "o" / "results.jsonl").exists()
+
+
+def test_two_processes_write_one_results_file_equal_to_separate_fits(dataset, tmp_path):
+    """`diffshade fit-batch --coordinator ... --num-processes 2 --process-id I` on loopback, two
+    CPU devices per process: one results file, each target once, equal to separate fits."""
+    import shutil
+    import socket
+
+    root, _ = dataset
+    folder = tmp_path / "four"
+    folder.mkdir()
+    for name in ("t01.png", "t03.png", "t05.png", "t07.png"):
+        shutil.copy(root / "targets" / name, folder / name)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "diffshade.cli", "fit-batch", str(folder),
+           str(root / "start.toml"), "--free", "material.diffuse", "-o", str(out),
+           "--batch-size", "4", "--no-progress", "--coordinator", f"127.0.0.1:{port}",
+           "--num-processes", "2"]
+    procs = [subprocess.Popen(cmd + ["--process-id", str(i)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    try:
+        outs = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:                   # a dead peer must not leave the other hanging
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    for p, (_, e) in zip(procs, outs, strict=True):
+        assert p.returncode == 0, e[-3000:]
+    assert "process 0 of 2, 4 devices in all" in outs[0][0]
+    records = read_results(out / "results.jsonl")
+    assert sorted(r["target"] for r in records) == sorted(os.listdir(folder))
+    for r in records:
+        sep = _separate(root, r["target"])
+        np.testing.assert_allclose(r["params"]["material.diffuse"],
+                                   np.asarray(sep.params.material.diffuse), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(r["stderr"]["material.diffuse"],
+                                   np.asarray(sep.stderr.material.diffuse), rtol=1e-9)
+        assert r["steps"] == sep.steps and r["explained"] == sep.explained

@@ -397,6 +397,22 @@ def fit_batch(target_dir, scene, free_paths, out_dir, batch_size, max_steps, enc
     _writable(str(out / "results.jsonl"), "-o/--output")
     if mask is not None:
         _existing(mask, "--mask")
+    _existing(scene, "scene file")
+    mesh = None
+    if coordinator is not None or _slurm():
+        # before anything touches a device (loading the scene makes arrays)
+        import jax
+
+        from .fitting.batch import initialize_distributed
+
+        try:
+            initialize_distributed(coordinator, num_processes, process_id)
+        except Exception as err:           # a bad address, a peer that never came
+            _fail(f"--coordinator {coordinator!r}: could not join the distributed runtime: "
+                  f"{' '.join(str(err).split())[:300]}")
+        mesh = jax.sharding.Mesh(jax.devices(), ("batch",))
+        _echo(f"process {jax.process_index()} of {jax.process_count()}, "
+              f"{len(jax.devices())} devices in all")
     _x64(True)
     sc = _load_scene(scene)
     from .scene_file import leaf_selector
@@ -411,16 +427,6 @@ def fit_batch(target_dir, scene, free_paths, out_dir, batch_size, max_steps, enc
         check_targets(files, h, w)
     except ValueError as err:
         _fail(str(err))
-    mesh = None
-    if coordinator is not None or _slurm():
-        import jax
-
-        from .fitting.batch import initialize_distributed
-
-        initialize_distributed(coordinator, num_processes, process_id)
-        mesh = jax.sharding.Mesh(jax.devices(), ("batch",))
-        _echo(f"process {jax.process_index()} of {jax.process_count()}, "
-              f"{len(jax.devices())} devices in all")
     from .fitting.dataset import fit_dataset
 
     try:

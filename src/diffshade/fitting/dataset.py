@@ -335,12 +335,29 @@ def fit_dataset(targets: Sequence[str | os.PathLike] | str | os.PathLike, scene,
     out = Path(out_dir)
     writer = jax.process_index() == 0
     lock = _Lock(out)
+    busy, done = None, set()
     if writer:
         out.mkdir(parents=True, exist_ok=True)
         (out / "fitted").mkdir(exist_ok=True)
-        lock.acquire()
+        try:
+            lock.acquire()
+            done = {r.get("target") for r in read_results(out / RESULTS, repair=True)}
+        except (FolderBusy, ValueError) as err:
+            busy = err
+    if jax.process_count() > 1:
+        # process 0 alone reads the folder (other hosts may not see it): every process gets
+        # its verdict and its list of finished targets, so all run the same batches
+        from jax.experimental import multihost_utils
+
+        flags = np.array([busy is not None] + [f.name in done for f in files], np.int32)
+        flags = np.asarray(multihost_utils.broadcast_one_to_all(flags))
+        if flags[0] and busy is None:
+            busy = FolderBusy(f"process 0 could not use {os.fspath(out)!r} (see its message)")
+        done = {f.name for f, d in zip(files, flags[1:], strict=True) if d}
+    if busy is not None:
+        lock.release()
+        raise busy
     try:
-        done = {r.get("target") for r in read_results(out / RESULTS, repair=writer)}
         todo = [f for f in files if f.name not in done]
         dtype = scene.material.diffuse.dtype
         bar = None
