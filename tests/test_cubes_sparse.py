@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
-from diffshade.iso import cubes as iso
+from diffshade.iso import cubes_sparse as iso
 from diffshade.iso.cubes import (
     CapacityWarning,
     SparseTriangles,

@@ -440,7 +440,7 @@ def test_block_screening_equals_dense_classification(shape, centre, radius, monk
     """The host path classifies only the windows of 8^3 blocks whose samples straddle the
     level (or hold a NaN); its output is bit-identical to classifying every cell, also with
     blocks cut by the far border or not, NaN samples, a mask, both methods and step_size."""
-    import diffshade.iso.cubes as cubes
+    import diffshade.iso.cubes_host as cubes
 
     rng = np.random.default_rng(3)
     g = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float32) for n in shape], indexing="ij"))
@@ -467,7 +467,7 @@ def test_slab_classification_equals_one_call(slab, monkeypatch):
     in all), NaN samples, a mask and both methods."""
     from scipy import ndimage as ndi
 
-    import diffshade.iso.cubes as cubes
+    import diffshade.iso.cubes_host as cubes
 
     calls = []
     kernel = cubes._host_arrays_jit

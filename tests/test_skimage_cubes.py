@@ -227,3 +227,123 @@ def test_closed_surfaces_are_watertight_with_the_euler_characteristic(method):
         if method != "asymptotic":
             sv, sf, _, _ = sk_mc(vol, 0.0, method=method)
             assert x_ours == euler(sv, sf)[0]
+
+
+# ------------------------------------------------------------------------------------------
+# integer, binary and tie inputs (the differential fuzz of the issue)
+
+
+def mesh_key(out):
+    """Face count and vertex set (float32 coordinates) of a marching_cubes result."""
+    v, f = out[0], out[1]
+    return len(f), {tuple(x) for x in np.round(v.astype(np.float64), 4)}
+
+
+def both(vol, level, method, **kw):
+    res = []
+    for call in (marching_cubes, sk_mc):
+        try:
+            res.append(mesh_key(call(vol, level, method=method, **kw)))
+        except RuntimeError:
+            res.append(None)
+    return res
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_face_saddle_exactly_at_the_level(method):
+    """An int16 cube whose ambiguous face has A C = B D at the default level 1.5 (the saddle
+    exactly at the level): scikit-image joins the positive corners, 9 faces (lorensen 3)."""
+    vol = np.array([[[3, 1], [1, 1]], [[1, 2], [3, 0]]], np.int16)
+    ours, ref = both(vol, None, method)
+    assert ours == ref and ours[0] == (9 if method == "lewiner" else 3)
+
+
+def test_samples_equal_to_the_level_compare_in_float64():
+    """float32 samples against the float64 level, as scikit-image: 0.1 rounds up in float32
+    (a surface), 0.7 rounds down (none), 0.5 is exact (none: equal counts as below)."""
+    for lev, has in ((0.1, True), (0.7, False), (0.5, False), (1 / 3, True)):
+        vol = np.zeros((3, 3, 3))
+        vol[1, 1, 1] = lev
+        ours, ref = both(vol, lev, "lewiner")
+        assert ours == ref and (ours is not None) == has
+        vol = np.ones((3, 3, 3))
+        vol[1, 1, 1], vol[0, 0, 0] = lev, 0.0
+        ours, ref = both(vol, lev, "lewiner")
+        assert ours == ref
+
+
+def test_vertex_dtypes_with_spacing_and_no_degenerate_faces():
+    vol = noise(3, 8)
+    for kw in ({}, {"spacing": (1.0, 2.0, 0.5)}, {"allow_degenerate": False},
+               {"spacing": (1.0, 2.0, 0.5), "allow_degenerate": False}):
+        ours, ref = marching_cubes(vol, 0.0, **kw), sk_mc(vol, 0.0, **kw)
+        assert [x.dtype for x in ours] == [x.dtype for x in ref], kw
+        assert mesh_key(ours) == mesh_key(ref)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_binary_masks_match_skimage_exactly(method):
+    """0/1 volumes at 0.5 (every ambiguous face a tie): all 256 single cubes and 60 random
+    5^3 masks of varying density give scikit-image's face counts and vertex sets."""
+    for k in range(1, 255):
+        vol = np.array([(k >> c) & 1 for c in range(8)], np.uint8).reshape(2, 2, 2)
+        ours, ref = both(vol, 0.5, method)
+        assert ours == ref, k
+    rng = np.random.default_rng(11)
+    for _ in range(60):
+        vol = (rng.random((5, 5, 5)) < rng.uniform(0.2, 0.8)).astype(np.uint8)
+        ours, ref = both(vol, 0.5, method)
+        assert ours == ref
+
+
+def test_lorensen_integer_volumes_match_skimage_exactly():
+    """Seeded fuzz on int16 volumes (5^3, values 0..3 at the default level 1.5 and 0..2 at
+    level 1, i.e. samples equal to the level): lorensen agrees on every volume."""
+    rng = np.random.default_rng(12)
+    for i in range(120):
+        hi, lev = (4, None) if i % 2 else (3, 1.0)
+        vol = rng.integers(0, hi, (5, 5, 5)).astype(np.int16)
+        ours, ref = both(vol, lev, "lorensen")
+        assert ours == ref
+
+
+def test_lewiner_integer_cubes_match_skimage_but_for_interior_test_ties():
+    """Seeded fuzz over single int16 cubes (values 0..3 at level 1.5; 0..2 at level 1, with
+    samples at the level): every cube without an MC33 interior test (cases 6, 7, 12, 13)
+    agrees with scikit-image; with one, exact ties inside the test still differ on a few
+    (measured on all cubes: 22 / 5966 and 80 / 6304), bounded here."""
+    rng = np.random.default_rng(13)
+    bad = {0: 0, 1: 0}
+    for i in range(400):
+        hi, lev = (4, 1.5) if i % 2 else (3, 1.0)
+        vol = rng.integers(0, hi, (2, 2, 2)).astype(np.int16)
+        g = vol.reshape(-1, order="F") - lev  # corner c = (c & 1, c >> 1 & 1, c >> 2)
+        case = int(sum(1 << c for c in range(8) if g[c] > 0))
+        if case in (0, 255):
+            continue
+        ours, ref = both(vol, lev, "lewiner")
+        if T.base_case(case) in (6, 7, 12, 13):
+            bad[i % 2] += ours != ref
+        else:
+            assert ours == ref, vol.tolist()
+    assert bad[1] <= 3 and bad[0] <= 6, bad  # measured 0 and 1 of about 200 each
+
+
+def test_probed_tie_rules_still_hold():
+    """Re-probe the data of cube_table: for each (case, face, corner) of
+    LEWINER_ZERO_SEPARATES in MC33 cases 3 and 6, cubes with that corner at the level and
+    random other magnitudes have scikit-image's face count and vertex set. (In case 7 the
+    cell's interior test, itself at a tie, also decides: about a quarter of the draws differ
+    there; the integer fuzz above bounds what remains.)"""
+    rng = np.random.default_rng(14)
+    bad = []
+    for case, f, c in T.LEWINER_ZERO_SEPARATES:
+        if T.base_case(case) not in (3, 6):
+            continue
+        for _ in range(3):
+            vol = cube(case, rng.uniform(0.2, 1.0, 8))
+            vol[c & 1, (c >> 1) & 1, (c >> 2) & 1] = 0.0
+            ours, ref = both(vol, 0.0, "lewiner")
+            if ours != ref:
+                bad.append((case, f, c))
+    assert not bad, bad

@@ -643,11 +643,13 @@ def interior_test(case: int, word: int) -> tuple[int, int, int]:
 # (case, face, corner): on an ambiguous face of ``case`` (method "lewiner"), a sample exactly at
 # the level at ``corner`` (a non-positive corner of ``face``) makes scikit-image separate the
 # face's positive corners, although the bilinear saddle joins them (the saddle value is above
-# the level). All other zero corners leave the saddle's decision.
+# the level). All other zero corners leave the saddle's decision. Only the triples of MC33
+# cases 3, 6 and 7 are kept: those probed in cases 12 and 13 do not hold for other values of
+# the cell (the interior test, itself at a tie, decides there).
 LEWINER_ZERO_SEPARATES = (
-    (57, 4, 2), (61, 1, 1), (62, 0, 0), (94, 2, 0), (103, 5, 4), (107, 0, 4), (107, 5, 4),
+    (61, 1, 1), (62, 0, 0), (94, 2, 0), (103, 5, 4), (107, 0, 4), (107, 5, 4),
     (109, 1, 1), (109, 2, 1), (109, 2, 4), (109, 5, 4), (110, 5, 4), (111, 5, 4), (121, 1, 1),
-    (121, 3, 2), (121, 4, 1), (121, 4, 2), (124, 1, 1), (125, 1, 1), (150, 2, 0), (150, 5, 5),
+    (121, 3, 2), (121, 4, 1), (121, 4, 2), (124, 1, 1), (125, 1, 1),
     (151, 3, 6), (151, 5, 6), (158, 0, 0), (158, 2, 0), (167, 3, 6), (181, 3, 6), (182, 0, 0),
     (182, 0, 6), (182, 3, 6), (182, 4, 0), (183, 3, 6), (185, 4, 2), (188, 0, 0), (190, 0, 0),
     (214, 2, 0), (214, 4, 0), (217, 4, 2), (218, 2, 0), (222, 2, 0), (233, 0, 2), (233, 4, 2),
