@@ -195,38 +195,26 @@ def main():
     ap.add_argument("--goodness", action="store_true",
                     help="only the cost of the goodness-of-fit test in a 256^2 fit")
     args = ap.parse_args()
-    if args.goodness:
-        summary = {"goodness": goodness_costs(args)}
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump(summary, fh, indent=2)
-        return
-    if args.texels:
-        summary = {"texels": texels_restarts(args.texels_size, max(1, args.reps))}
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump(summary, fh, indent=2)
-        return
-    if args.checks:
-        summary = {"checks": check_costs(args)}
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump(summary, fh, indent=2)
-        return
-    if args.step:
-        summary = {"step": step_costs(args)}
-        if args.json:
-            with open(args.json, "w") as fh:
-                json.dump(summary, fh, indent=2)
-        return
+    # sections that run alone
+    alone = [("goodness", lambda: goodness_costs(args)),
+             ("texels", lambda: texels_restarts(args.texels_size, max(1, args.reps))),
+             ("checks", lambda: check_costs(args)), ("step", lambda: step_costs(args))]
+    for name, run in alone:
+        if getattr(args, name):
+            _write(args.json, {name: run()})
+            return
     print(f"zero channels, {args.size}x{args.size} ({jax.devices()[0]}):", flush=True)
     summary = {"zero_channels": zero_channels(args.size)}
     print("multi-start:", flush=True)
     summary["multistart"] = multistart()
     if args.solvers:
         summary["solvers"] = solvers_table(args)
-    if args.json:
-        with open(args.json, "w") as fh:
+    _write(args.json, summary)
+
+
+def _write(path, summary):
+    if path:
+        with open(path, "w") as fh:
             json.dump(summary, fh, indent=2)
 
 

@@ -208,6 +208,25 @@ Exit status:
 """
 
 
+def _target_options(command):
+    """The options `fit` and `fit-batch` share: the solver's step limit and how targets read."""
+    for option in reversed([
+            click.option("--max-steps", default=100, show_default=True,
+                         type=click.IntRange(min=1), help="Levenberg-Marquardt step limit."),
+            click.option("--encoding", type=click.Choice(["auto", "linear", "srgb"]),
+                         default="auto", show_default=True,
+                         help="How the target's integer values encode linear light."),
+            click.option("--mask", default=None, metavar="IMAGE",
+                         help="Usable pixels: an image or .npy of the target's size (one for "
+                              "every target), non-zero = use."),
+            click.option("--noise", type=float, default=None, metavar="SIGMA",
+                         help="Per-sample noise (standard deviation, linear units); default: "
+                              "an integer image's quantisation noise, unknown for float "
+                              "arrays.")]):
+        command = option(command)
+    return command
+
+
 class _NotExplained(click.ClickException):
     """A finished fit whose model does not explain its target: one line, exit status 3."""
 
@@ -227,15 +246,7 @@ class _NotExplained(click.ClickException):
 @click.option("-o", "--output", default="fitted.toml", show_default=True, metavar="TOML",
               help="The fitted scene file; also writes <name>_comparison.png and "
                    "<name>_loss.png beside it (folders are created).")
-@click.option("--max-steps", default=100, show_default=True, type=click.IntRange(min=1),
-              help="Levenberg-Marquardt step limit.")
-@click.option("--encoding", type=click.Choice(["auto", "linear", "srgb"]), default="auto",
-              show_default=True, help="How TARGET's integer values encode linear light.")
-@click.option("--mask", default=None, metavar="IMAGE",
-              help="Usable pixels: an image or .npy of TARGET's size, non-zero = use.")
-@click.option("--noise", type=float, default=None, metavar="SIGMA",
-              help="Per-sample noise (standard deviation, linear units); default: an integer "
-                   "image's quantisation noise, unknown for float arrays.")
+@_target_options
 def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
     """Fit the --free parameters of SCENE so that its image matches TARGET (PNG or .npy).
 
@@ -359,14 +370,7 @@ Exit status:
               help="Folder for results.jsonl, fitted/ and summary.json.")
 @click.option("--batch-size", default=8, show_default=True, type=click.IntRange(min=1),
               help="Targets per batched solve.")
-@click.option("--max-steps", default=100, show_default=True, type=click.IntRange(min=1),
-              help="Levenberg-Marquardt step limit.")
-@click.option("--encoding", type=click.Choice(["auto", "linear", "srgb"]), default="auto",
-              show_default=True, help="How the targets' integer values encode linear light.")
-@click.option("--mask", default=None, metavar="IMAGE",
-              help="Usable pixels, shared by every target (non-zero = use).")
-@click.option("--noise", type=float, default=None, metavar="SIGMA",
-              help="Per-sample noise (linear units); default: 8-bit quantisation noise.")
+@_target_options
 @click.option("--coordinator", default=None, metavar="HOST:PORT",
               help="Address of process 0, for a run over several processes.")
 @click.option("--num-processes", type=click.IntRange(min=1), default=None, metavar="N")
