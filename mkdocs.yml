@@ -63,7 +63,6 @@ nav:
   - Scene files: scene-files.md
   - Fitting real images: fitting-real-images.md
   - Compatibility with scikit-image: skimage-compatibility.md
-  - Compatibility with scikit-image: skimage-compatibility.md
   - Notebooks:
       - Lighting: notebooks/01_lighting.ipynb
       - Rendering: notebooks/02_rendering.ipynb
