@@ -287,18 +287,24 @@ def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
 
     _echo(f"fitting {', '.join(free_paths)} to {target} ({w}x{h})")
 
-    def step(row):
-        _echo(f"  step {row['step']:4d}  loss {row['loss']:.6e}  best {row['best_loss']:.6e}")
-
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
         warnings.simplefilter("ignore", UserWarning)    # not explained: said below, once
         from .fitting.scene_fit import fit_scene
 
         try:
-            result = fit_scene(sc, tgt, free, progress=step, max_steps=max_steps)
+            # no per-step callback inside the solve: a host callback keeps the compiled solve
+            # out of JAX's persistent cache (every run would compile it again, 5-8 s); the
+            # loss per step is printed from the history once the solve is done
+            result = fit_scene(sc, tgt, free, progress=False, max_steps=max_steps)
         except ValueError as err:
             _fail(str(err))
+    import numpy as np
+
+    best = np.inf
+    for k, loss in enumerate(np.asarray(result.history, dtype=float), start=1):
+        best = min(best, loss)
+        _echo(f"  step {k:4d}  loss {loss:.6e}  best {best:.6e}")
     for w_ in caught:
         _echo(f"warning: {w_.message}")
     fitted = result.params

@@ -109,7 +109,9 @@ def goodness_of_fit(residual, scale, noise, contributes, p: int,
         p: the number of determined parameters.
         quantile: the acceptance quantile of the chi-squared law.
     """
-    from scipy import stats
+    # chi2.ppf(q, k) = 2 P^-1(k/2, q): scipy.special's inverse regularized gamma (importing
+    # scipy.stats for it costs seconds)
+    from scipy.special import gammaincinv
 
     r = np.asarray(residual, dtype=np.float64)
     sc = np.broadcast_to(np.asarray(scale, dtype=np.float64), r.shape)
@@ -121,7 +123,7 @@ def goodness_of_fit(residual, scale, noise, contributes, p: int,
     dof = n - int(p)
     if dof > 0:
         red = chi2 / dof
-        limit = float(stats.chi2.ppf(quantile, dof) / dof)
+        limit = float(2.0 * gammaincinv(0.5 * dof, quantile) / dof)
         explained = bool(red <= limit)
     else:
         red, limit, explained = float("nan"), float("nan"), None
