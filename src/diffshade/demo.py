@@ -370,10 +370,11 @@ def fit_section(out: Path, log: Callable[[str], None] = print, *, size: int = 96
     free = lambda s: (s.material.ambient, s.material.diffuse, s.material.specular,
                       s.material.shininess, s.lights[0].position)
 
-    def step(row):
-        log(f"  step {row['step']:3d}  loss {row['loss']:.4e}")
-
-    result = fit_scene(start, target, free, progress=step)
+    # no per-step callback in the solve (it would keep the solve out of the persistent cache);
+    # the loss per step comes from the history
+    result = fit_scene(start, target, free, progress=False)
+    for k, loss in enumerate(np.asarray(result.history, dtype=float), start=1):
+        log(f"  step {k:3d}  loss {loss:.4e}")
     fitted = result.params
     fig = comparison_figure([ds.render(start), target, ds.render(fitted)],
                             ["start", "target", f"fit ({result.steps} LM steps)"],
