@@ -250,3 +250,14 @@ def test_fitting_domains_api_kept():
 def test_look_at_names_eye_target_up(kwargs, pattern):
     with pytest.raises(ValueError, match=pattern):
         ds.Camera.look_at(**kwargs)
+
+
+def test_a_python_number_set_by_tree_at_is_a_valid_leaf():
+    # eqx.tree_at can put a plain float where the constructor made an array: shading must take
+    # it (the reference: the same light built by the constructor)
+    spot = ds.SpotLight(position=(0.0, 0.0, 2.0), direction=(0.0, 0.0, -1.0), cutoff=30.0)
+    g = ds.sphere_gbuffer(8, 8, center=(0.0, 0.0, -3.0))
+    via_tree_at = eqx.tree_at(lambda light: light.cutoff, spot, 180.0)
+    built = ds.SpotLight(position=(0.0, 0.0, 2.0), direction=(0.0, 0.0, -1.0), cutoff=180.0)
+    np.testing.assert_array_equal(ds.shade(g.points, g.normals, [via_tree_at], ds.Material()),
+                                  ds.shade(g.points, g.normals, [built], ds.Material()))

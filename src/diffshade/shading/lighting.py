@@ -214,6 +214,7 @@ def _flatten_light(light: Light) -> Light:
     n = math.prod(batch)
 
     def flat(name, value):
+        value = jnp.asarray(value)        # a leaf set to a Python number by eqx.tree_at
         core = value.shape[value.ndim - light._core_ndim(name):]
         return jnp.reshape(jnp.broadcast_to(value, batch + core), (n,) + core)
 
