@@ -130,3 +130,14 @@ def test_viewport_and_helpers():
 def test_bad_arguments_raise_value_error(call):
     with pytest.raises(ValueError):
         call()
+
+
+def test_look_at_without_a_camera_frame_names_the_argument():
+    # Reference: gluLookAt needs eye != center and up not parallel to center - eye
+    with pytest.raises(ValueError, match="`eye` and `center` must differ"):
+        T.look_at((1.0, 2.0, 3.0), (1.0, 2.0, 3.0))
+    with pytest.raises(ValueError, match="`up`.*parallel"):
+        T.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 0.0, 2.0))
+    with pytest.raises(ValueError, match="`up` must be a non-zero"):
+        T.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert np.all(np.isfinite(np.asarray(T.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0)))))

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._validate import as_float_array, check_finite, is_concrete
@@ -107,6 +108,19 @@ def look_at(eye: Float[ArrayLike, "3"], center: Float[ArrayLike, "3"],
     (not parallel to the viewing direction) fixes the +y direction.
     """
     eye, center, up = _vec3(eye, "eye"), _vec3(center, "center"), _vec3(up, "up")
+    if all(is_concrete(x) for x in (eye, center, up)):
+        # no camera frame: say which argument, instead of returning a NaN matrix
+        e, c, u = (np.asarray(x, dtype=float) for x in (eye, center, up))
+        view = c - e
+        if not np.any(view):
+            raise ValueError(f"`eye` and `center` must differ (both are {e.tolist()}): no "
+                             f"viewing direction")
+        if not np.any(u):
+            raise ValueError("`up` must be a non-zero vector, got (0, 0, 0)")
+        cos = abs(view @ u) / (np.linalg.norm(view) * np.linalg.norm(u))
+        if cos > 1.0 - 1e-12:
+            raise ValueError(f"`up` {u.tolist()} is parallel to the viewing direction "
+                             f"center - eye = {view.tolist()}: it fixes no +y")
     f = center - eye
     f = f / jnp.linalg.norm(f)
     s = jnp.cross(f, up)
