@@ -179,13 +179,12 @@ def opposite_joined(xp, A, B, C, D):
     return (n >= 3) | (two_ac & (det >= EPS)) | (two_bd & (det < EPS))
 
 
-def interior_tunnel(xp, g, test):
-    """MC33 interior test for cells with corner values ``g`` (n, 8) (level subtracted) and
-    test descriptors ``test`` (n, 3) = (kind, edge, sign); True where the tube is built."""
-    kind, edge, sign = test[:, 0], test[:, 1], test[:, 2]
-    # kind 1: slice normal to axis 0 where A C - B D is extremal
-    A0, B0, C0, D0 = (g[:, i] for i in SLICE0)
-    A1, B1, C1, D1 = (g[:, i] for i in SLICE1)
+def extremal_slice_tunnel(xp, g, sign):
+    """Kind 1 of the interior test: the slice normal to axis 0 where A C - B D is extremal;
+    ``g`` the 8 corner values (level subtracted, each an array of the cells), ``sign`` the
+    tube's sign. True where the tube is built."""
+    A0, B0, C0, D0 = (g[i] for i in SLICE0)
+    A1, B1, C1, D1 = (g[i] for i in SLICE1)
     dA, dB, dC, dD = A1 - A0, B1 - B0, C1 - C0, D1 - D0
     qa = dA * dC - dB * dD
     qb = C0 * dA + A0 * dC - D0 * dB - B0 * dD
@@ -197,7 +196,14 @@ def interior_tunnel(xp, g, test):
     # a positive tube needs the slice's non-negative part to join opposite corners; a
     # non-positive tube is built unless three slice corners are non-negative (Lewiner's test
     # reads the two-diagonal slices as separating for that sign)
-    p1 = inside & xp.where(sign == 1, opposite_joined(xp, At, Bt, Ct, Dt), n_nonneg >= 3)
+    return inside & xp.where(sign == 1, opposite_joined(xp, At, Bt, Ct, Dt), n_nonneg >= 3)
+
+
+def interior_tunnel(xp, g, test):
+    """MC33 interior test for cells with corner values ``g`` (n, 8) (level subtracted) and
+    test descriptors ``test`` (n, 3) = (kind, edge, sign); True where the tube is built."""
+    kind, edge, sign = test[:, 0], test[:, 1], test[:, 2]
+    p1 = extremal_slice_tunnel(xp, [g[:, i] for i in range(8)], sign)
     # kind 2: slice through the crossing on `edge`, normal to it
     e = xp.maximum(edge, 0)
     lo = xp.asarray(_t.EDGE_CORNERS[:, 0])

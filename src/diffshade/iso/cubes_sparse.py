@@ -24,12 +24,10 @@ from .cube_rules import (
     EDGE_LO,
     EPS,
     PARALLEL,
-    SLICE0,
-    SLICE1,
     cell_keys,
     corner,
+    extremal_slice_tunnel,
     is_traced,
-    opposite_joined,
 )
 from .cubes_dense import Triangles
 from .squares import CapacityWarning
@@ -99,17 +97,7 @@ def _interior_tunnel_lanes(g, kind, edge, sign):
     """`interior_tunnel` for JAX on a list of 8 same-shape arrays ``g[c]`` (corner values,
     level subtracted), elementwise (the edge of a kind-2 test picked by selects, not
     gathers): the same arithmetic, so the same decisions."""
-    A0, B0, C0, D0 = (g[i] for i in SLICE0)
-    A1, B1, C1, D1 = (g[i] for i in SLICE1)
-    dA, dB, dC, dD = A1 - A0, B1 - B0, C1 - C0, D1 - D0
-    qa = dA * dC - dB * dD
-    qb = C0 * dA + A0 * dC - D0 * dB - B0 * dD
-    t = -qb / (2 * qa + EPS)
-    inside = (t >= 0) & (t <= 1)
-    At, Bt, Ct, Dt = A0 + dA * t, B0 + dB * t, C0 + dC * t, D0 + dD * t
-    n_nonneg = ((At >= 0).astype(np.int8) + (Bt >= 0).astype(np.int8)
-                + (Ct >= 0).astype(np.int8) + (Dt >= 0).astype(np.int8))
-    p1 = inside & jnp.where(sign == 1, opposite_joined(jnp, At, Bt, Ct, Dt), n_nonneg >= 3)
+    p1 = extremal_slice_tunnel(jnp, g, sign)
 
     def pick(corner_of_edge):  # g at the corner corner_of_edge[edge] (edge -1: edge 0's)
         out = g[int(corner_of_edge[0])]
