@@ -264,3 +264,24 @@ def test_command_exit_status_says_whether_the_target_is_explained(scenes, tmp_pa
                          "--free", "material.diffuse", *bad, "-o", str(tmp_path / "x.toml")])
         _, err = capsys.readouterr()
         assert code == 2 and culprit in err, err
+
+
+def test_real_opengl_8bit_target_is_explained_and_recovered(scenes, tmp_path):
+    """Reference: Mesa llvmpipe's GLSL per-fragment render of the truth, written as an 8-bit
+    PNG the way a GL application would read its framebuffer back (rounded to 1/255, clipped):
+    the fit must recover the truth within its error bars and find the residual to be noise."""
+    import gl_reference as glr
+
+    glr.require_gl()
+    start, truth = scenes
+    m = truth.geometry
+    img = glr.render_glsl(np.asarray(m.vertices), np.asarray(m.normals), np.asarray(m.faces),
+                          truth.lights, truth.material, np.asarray(truth.camera.model_view),
+                          np.asarray(truth.camera.projection), 48, 48, shading="phong",
+                          global_ambient=0.2)
+    assert np.mean(img[..., :3] > 1.0) > 0.005                  # a clipped highlight
+    iio.imwrite(tmp_path / "mesa.png", ds.to_uint8(img[..., :3]))   # no gAMA: linear
+    res = _fit(start, ds.load_target(tmp_path / "mesa.png"))
+    err, se = _errors(res, truth)
+    assert res.explained is True, res.message
+    assert np.all(np.abs(err) <= 4 * se), (err, se)
