@@ -223,17 +223,17 @@ def load_target(path: str | os.PathLike, *, encoding: str | None = None, mask=No
     if ext in (".npy", ".npz"):
         if os.path.getsize(path) == 0:
             raise ValueError(f"target {path!r} is empty (0 bytes)")
-        from ..io import load_field
-
         if ext == ".npy":
             try:
                 raw = np.load(path, allow_pickle=False)
             except Exception as err:
                 raise ValueError(f"target {path!r} cannot be read as .npy: {err}") from None
         else:
-            raw = None
-        if raw is None or not np.issubdtype(raw.dtype, np.number):
-            raw = load_field(path, key=key) if raw is None else raw
+            from ..io import load_field
+
+            raw = load_field(path, key=key)
+        if not (np.issubdtype(raw.dtype, np.number) or raw.dtype == bool):
+            raise ValueError(f"target {path!r} does not hold numbers (dtype {raw.dtype})")
     else:
         raw, meta = _read(path)
     if raw.ndim == 2:
