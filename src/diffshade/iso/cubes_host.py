@@ -38,6 +38,17 @@ from .cube_rules import (
 
 __all__ = ["NoSurfaceError", "marching_cubes"]
 
+def _corner_range(g, cshape):
+    """``max(0, g_c) - min(0, g_c)`` over the 8 corners c of every cell (cells of shape
+    `cshape`, any trailing axes): scikit-image's per-cell value range."""
+    gmax = gmin = jnp.zeros_like(corner(g, 0, cshape))
+    for c in range(8):
+        gc = corner(g, c, cshape)
+        gmax = jnp.maximum(gmax, gc)
+        gmin = jnp.minimum(gmin, gc)
+    return gmax - gmin
+
+
 def _host_arrays(vol, level, mask, tie_joins=False, zero_rule=False):
     """Everything the host path needs from XLA, in one kernel.
 
@@ -48,13 +59,7 @@ def _host_arrays(vol, level, mask, tie_joins=False, zero_rule=False):
     value, as in `_window_arrays`).
     """
     keys = cell_keys(vol, level, mask, tie_joins, zero_rule)
-    cshape = tuple(n - 1 for n in vol.shape)
-    g = vol - level
-    gmax = gmin = jnp.zeros(cshape, g.dtype)
-    for c in range(8):
-        gc = corner(g, c, cshape)
-        gmax = jnp.maximum(gmax, gc)
-        gmin = jnp.minimum(gmin, gc)
+    spread = _corner_range(vol - level, tuple(n - 1 for n in vol.shape))
     pos = vol > level
     ok = jnp.isfinite(vol)
     code = jnp.zeros(vol.shape, jnp.uint8)
@@ -69,7 +74,7 @@ def _host_arrays(vol, level, mask, tie_joins=False, zero_rule=False):
         pad = [(0, 0)] * 3
         pad[a] = (0, 1)
         code = code | (jnp.pad(crossed, pad).astype(jnp.uint8) << a)
-    return keys, keys != 0, code, code != 0, jnp.all(jnp.isfinite(vol)), gmax - gmin
+    return keys, keys != 0, code, code != 0, jnp.all(jnp.isfinite(vol)), spread
 
 
 _host_arrays_jit = jax.jit(_host_arrays, static_argnums=(3, 4))
@@ -91,13 +96,7 @@ def _window_arrays(win, level, mwin, tie_joins=False, zero_rule=False):
     """
     keys = cell_keys(win, level, mwin, tie_joins, zero_rule)
     # scikit-image's corner range of each cell (see `_mesh_from_arrays`), float32
-    g = win - level
-    cshape = (_B,) * 3
-    gmax = gmin = jnp.zeros(g[:_B, :_B, :_B].shape, g.dtype)
-    for c in range(8):
-        gc = corner(g, c, cshape)
-        gmax = jnp.maximum(gmax, gc)
-        gmin = jnp.minimum(gmin, gc)
+    spread = _corner_range(win - level, (_B,) * 3)
     pos = win > level
     ok = jnp.isfinite(win)
     base = (slice(0, _B),) * 3
@@ -109,7 +108,7 @@ def _window_arrays(win, level, mwin, tie_joins=False, zero_rule=False):
         hi = tuple(hi)
         crossed = (p0 != pos[hi]) & o0 & ok[hi]
         code = code | (crossed.astype(jnp.uint8) << a)
-    return keys, code, gmax - gmin
+    return keys, code, spread
 
 
 _window_arrays_jit = jax.jit(_window_arrays, static_argnums=(3, 4))
