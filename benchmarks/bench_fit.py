@@ -595,17 +595,14 @@ def goodness_costs(args):
     import diffshade.fitting.least_squares as ls
     from diffshade.io import save_png
 
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    from fit_real_targets import FREE as free  # the tour scene, its truth, kd + light free
+    from fit_real_targets import scenes
+
     size = args.size
-    light = ds.PointLight(position=(1.5, 2.0, 3.0), ambient=0.2, diffuse=1.0, specular=1.0)
-    mat = ds.Material(ambient=0.2, diffuse=(0.8, 0.2, 0.2), specular=0.5, shininess=20.0)
-    cam = ds.Camera.look_at(eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0),
-                            fov_y=45.0, width=size, height=size, near=0.1, far=10.0)
-    start = ds.Scene(ds.tetra_sphere(3), [light], mat, cam, shading="phong")
-    truth = eqx.tree_at(lambda s: (s.material.diffuse, s.lights[0].position), start,
-                        (jnp.array([0.3, 0.6, 0.4]), jnp.array([-1.0, 1.5, 2.5])))
+    start, truth = scenes(size)
     with tempfile.TemporaryDirectory() as tmp:
         target = ds.load_target(save_png(f"{tmp}/t.png", ds.render(truth)[..., :3]))
-    free = lambda s: (s.material.diffuse, s.lights[0].position)  # noqa: E731
     spent = []
     inner = ls._goodness
 
