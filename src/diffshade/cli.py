@@ -395,7 +395,7 @@ def fit_batch(target_dir, scene, free_paths, out_dir, batch_size, max_steps, enc
     distributed = [coordinator, num_processes, process_id]
     if any(v is not None for v in distributed) and coordinator is None:
         _fail("--num-processes and --process-id need --coordinator HOST:PORT")
-    from .fitting.dataset import FolderBusy, check_targets, list_targets
+    from .fitting.dataset import FolderBusy, list_targets
 
     try:
         files = list_targets(target_dir)
@@ -432,11 +432,7 @@ def fit_batch(target_dir, scene, free_paths, out_dir, batch_size, max_steps, enc
             leaf_selector(sc, path)
         except ValueError as err:
             _fail(f"--free {path!r}: {err}")
-    h, w = sc.size
-    try:
-        check_targets(files, h, w)
-    except ValueError as err:
-        _fail(str(err))
+    # fit_dataset checks every target's size (from its header) before any fit: a ValueError
     from .fitting.dataset import fit_dataset
 
     try:

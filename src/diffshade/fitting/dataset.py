@@ -234,13 +234,6 @@ class _Lock:
 # The run
 
 
-def _rgb_target(path, dtype, encoding, mask, noise):
-    from .scene_fit import rgb_target
-    from .targets import load_target
-
-    return rgb_target(load_target(path, encoding=encoding, mask=mask, noise=noise), dtype)
-
-
 def _integer_file(path: Path) -> bool:
     """Whether `load_target` reads `path` as quantised integers (its noise is then known)."""
     if path.suffix.lower() == ".npy":
@@ -318,6 +311,8 @@ def fit_dataset(targets: Sequence[str | os.PathLike] | str | os.PathLike, scene,
 
     from ..scene_file import leaf_selector, save_scene
     from .batch import fit_batch
+    from .scene_fit import rgb_target
+    from .targets import load_target
 
     t_run = time.perf_counter()
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
@@ -370,12 +365,13 @@ def fit_dataset(targets: Sequence[str | os.PathLike] | str | os.PathLike, scene,
         fit_seconds = 0.0
         # targets of known noise (integer images) and of unknown noise (float arrays) are
         # batched apart: a batch shares one kind of problem, as their separate fits do
-        known = [f for f in todo if noise is not None or _integer_file(f)]
-        chunks = [group[i:i + batch_size] for group in
-                  (known, [f for f in todo if f not in known]) for i in
-                  range(0, len(group), batch_size)]
+        is_known = [noise is not None or _integer_file(f) for f in todo]
+        groups = ([f for f, k in zip(todo, is_known, strict=True) if k],
+                  [f for f, k in zip(todo, is_known, strict=True) if not k])
+        chunks = [g[i:i + batch_size] for g in groups for i in range(0, len(g), batch_size)]
         for chunk in chunks:
-            batch = [_rgb_target(f, dtype, encoding, mask, noise) for f in chunk]
+            batch = [rgb_target(load_target(f, encoding=encoding, mask=mask, noise=noise), dtype)
+                     for f in chunk]
             batch = _uniform(batch + [batch[-1]] * (batch_size - len(batch)))
             t = time.perf_counter()
             res = fit_batch(scene, batch, free=free, max_steps=max_steps, mesh=mesh)
@@ -388,7 +384,7 @@ def fit_dataset(targets: Sequence[str | os.PathLike] | str | os.PathLike, scene,
                                   zip(free_paths, selectors, strict=True)},
                        "stderr": ({p: _value(sel(_index(res.stderr, i))) for p, sel in
                                    zip(free_paths, selectors, strict=True)}
-                                  if getattr(res, "stderr", None) is not None else None),
+                                  if res.stderr is not None else None),
                        "loss": float(res.loss[i]), "steps": int(res.steps[i]),
                        "converged": bool(res.converged[i]), "explained": explained,
                        "reduced_chi2": (None if res.reduced_chi2 is None
