@@ -115,6 +115,7 @@ from jaxtyping import Array, PyTree
 from ..raster.scene import Scene
 from . import least_squares as _ls
 from . import uncertainty as _unc
+from .goodness import goodness_of_fit, inflate
 from .least_squares import _prepare_target, solve
 from .scene_problem import (
     SceneRender,
@@ -123,7 +124,7 @@ from .scene_problem import (
     capacity_note,
     check_target_shape,
 )
-from .targets import Target
+from .targets import Target, censored_residual
 
 __all__ = ["BatchFitResult", "fit_batch", "initialize_distributed"]
 
@@ -523,29 +524,16 @@ def _none_tree(tree):
     return jax.tree_util.tree_map(lambda _: None, tree)
 
 
-def _censored_residual(r, censor):
-    """A censored sample's residual counts only where the model is on its wrong side (as
-    `fit`'s residuals)."""
-    if censor is None:
-        return r
-    censor = jnp.broadcast_to(censor, r.shape)
-    return jnp.where(((censor > 0) & (r > 0)) | ((censor < 0) & (r < 0)), 0.0, r)
-
-
 def _goodness(raw, scale, tgt, t_axes, ps):
     """One `Goodness` per problem from its residuals and whitening at the solution; `ps[i]`
     the determined parameters of problem i (its dof is samples - p, as in `fit`)."""
-    from .goodness import goodness_of_fit
-
     out = []
     shape = raw.shape[1:]
     for i in range(raw.shape[0]):
         sigma = _host_field(tgt.noise, t_axes.noise, i, shape)
-        contributes = True
-        if tgt.censored is not None:
-            censor = _host_field(tgt.censored, t_axes.censored, i, shape)
-            contributes = ~((censor != 0) & (raw[i] == 0))
-        out.append(goodness_of_fit(raw[i], scale[i], sigma, contributes, ps[i]))
+        censor = (None if tgt.censored is None
+                  else _host_field(tgt.censored, t_axes.censored, i, shape))
+        out.append(goodness_of_fit(raw[i], scale[i], sigma, censor, ps[i]))
     return tuple(out)
 
 
@@ -616,12 +604,7 @@ def _stack_error_bars(bars, params, free, good):
             idents.append(None)
             continue
         cov, se, ident = item
-        g = None if good is None else good[i]
-        if g is not None and g.explained is False and np.isfinite(g.reduced_chi2):
-            cov = cov * g.reduced_chi2
-            root = float(np.sqrt(g.reduced_chi2))
-            se = jax.tree_util.tree_map(lambda e, root=root: e * root, se)
-            inflated[i] = True
+        cov, se, inflated[i] = inflate(cov, se, None if good is None else good[i])
         covs.append(cov)
         errs.append(se)
         idents.append(ident)
@@ -752,7 +735,7 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
         if known_noise:
             # the residuals and whitening at the solution, as `fit` forms them
             img, scale, censor, _ = _prepare_target(target, m_i, w_i, None, image.shape)
-            raw = _censored_residual(fn(params) - img, censor)
+            raw = censored_residual(fn(params) - img, censor)
             out = out + (raw, scale)
         return out
 

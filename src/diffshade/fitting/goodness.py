@@ -27,7 +27,7 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["Goodness", "goodness_of_fit", "QUANTILE"]
+__all__ = ["Goodness", "goodness_of_fit", "inflate", "QUANTILE"]
 
 QUANTILE = 0.999
 
@@ -96,7 +96,7 @@ def _where(contrib: np.ndarray) -> str:
     return "; ".join(parts)
 
 
-def goodness_of_fit(residual, scale, noise, contributes, p: int,
+def goodness_of_fit(residual, scale, noise, censor, p: int,
                     quantile: float = QUANTILE) -> Goodness:
     """The chi-squared test of a fit from its residuals at the solution.
 
@@ -105,7 +105,8 @@ def goodness_of_fit(residual, scale, noise, contributes, p: int,
             satisfied), in the target's units; any shape, e.g. (H, W, C).
         scale: sqrt(weight) * mask / sigma per sample (same shape): the whitening of the fit.
         noise: sigma per sample (broadcastable).
-        contributes: bool per sample, False for censored samples the model satisfies.
+        censor: the target's censoring (int8, broadcastable) or None: a censored sample whose
+            residual is 0 (the model on its right side) does not count.
         p: the number of determined parameters.
         quantile: the acceptance quantile of the chi-squared law.
     """
@@ -116,7 +117,9 @@ def goodness_of_fit(residual, scale, noise, contributes, p: int,
     r = np.asarray(residual, dtype=np.float64)
     sc = np.broadcast_to(np.asarray(scale, dtype=np.float64), r.shape)
     sig = np.broadcast_to(np.asarray(noise, dtype=np.float64), r.shape)
-    use = (sc != 0) & np.broadcast_to(np.asarray(contributes, bool), r.shape)
+    use = sc != 0
+    if censor is not None:
+        use &= ~((np.broadcast_to(np.asarray(censor), r.shape) != 0) & (r == 0))
     contrib = np.where(use, (r * sc) ** 2, 0.0)
     chi2 = float(contrib.sum())
     n = int(use.sum())
@@ -133,3 +136,16 @@ def goodness_of_fit(residual, scale, noise, contributes, p: int,
     return Goodness(chi2=chi2, samples=n, dof=dof, reduced_chi2=red, limit=limit,
                     explained=explained, rms_residual=rms_r, rms_noise=rms_s,
                     where=_where(contrib) if explained is False else "")
+
+
+def inflate(covariance, stderr, good: Goodness | None):
+    """(covariance, stderr, inflated): scaled by the reduced chi^2 (stderr by its square root)
+    when `good` says the model does not explain the target (scipy's
+    curve_fit(absolute_sigma=False) scaling: honest only to first order), else unchanged."""
+    if good is None or good.explained is not False or not np.isfinite(good.reduced_chi2):
+        return covariance, stderr, False
+    import jax
+
+    root = float(np.sqrt(good.reduced_chi2))
+    return (covariance * good.reduced_chi2,
+            jax.tree_util.tree_map(lambda e: e * root, stderr), True)

@@ -62,9 +62,9 @@ from .domains import (
     to_constrained,
     to_unconstrained,
 )
-from .goodness import Goodness, goodness_of_fit
+from .goodness import Goodness, goodness_of_fit, inflate
 from .scene_problem import SceneRender, UserRender, capacity_note, scene_render_fn
-from .targets import Target, as_target
+from .targets import Target, as_target, censored_residual
 
 __all__ = ["FitResult", "StartResults", "fit", "solve", "free_leaf_domains"]
 
@@ -210,11 +210,7 @@ class _Problem(eqx.Module):
     def raw_residuals(self, y, args):
         """render - target in the target's units; a censored sample counts only where the
         model is on the wrong side of it (0 elsewhere)."""
-        target, censor = args[0], args[4]
-        r = self.render(y, args) - target
-        if censor is not None:
-            r = jnp.where(((censor > 0) & (r > 0)) | ((censor < 0) & (r < 0)), 0.0, r)
-        return r
+        return censored_residual(self.render(y, args) - args[0], args[4])
 
     def residuals(self, y, args):
         scale = args[2]
@@ -739,13 +735,11 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     inflated = False
     if good is not None and good.explained is False:
         message = f"{message}; {good.describe()}"
-        if cov is not None and np.isfinite(good.reduced_chi2):
-            # scipy's curve_fit(absolute_sigma=False) scaling: honest only to first order
-            cov = cov * good.reduced_chi2
-            root = float(np.sqrt(good.reduced_chi2))
-            stderr = jax.tree_util.tree_map(lambda e: e * root, stderr)
-            inflated = True
-            message += (f"; stderr inflated by sqrt(reduced chi^2) = {root:.3g}")
+        if cov is not None:
+            cov, stderr, inflated = inflate(cov, stderr, good)
+            if inflated:
+                message += (f"; stderr inflated by sqrt(reduced chi^2) = "
+                            f"{np.sqrt(good.reduced_chi2):.3g}")
         warnings.warn(f"fit: {message}", UserWarning, stacklevel=2)
     return FitResult(params=params, loss=final, steps=steps, result=sol.result, converged=ok,
                      message=message, history=history, seconds=seconds, covariance=cov,
@@ -775,9 +769,8 @@ def _goodness(setup, y, p, whitened=None):
     else:
         w = np.asarray(whitened, dtype=np.float64)
         raw = np.divide(w, scale, out=np.zeros_like(w), where=scale != 0)
-    censor = args[4]
-    contributes = True if censor is None else ~((np.asarray(censor) != 0) & (raw == 0))
-    return goodness_of_fit(raw, scale, np.asarray(setup.noise), contributes, p)
+    censor = None if args[4] is None else np.asarray(args[4])
+    return goodness_of_fit(raw, scale, np.asarray(setup.noise), censor, p)
 
 
 def _noise_summary(noise):

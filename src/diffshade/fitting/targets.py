@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-__all__ = ["Target", "load_target", "as_target", "srgb_to_linear", "linear_to_srgb",
+__all__ = ["Target", "load_target", "as_target", "censored_residual", "srgb_to_linear", "linear_to_srgb",
            "quantisation_noise", "ENCODINGS"]
 
 ENCODINGS = ("linear", "srgb")
@@ -89,6 +89,16 @@ def _expand(mask, ndim):
     while mask.ndim < ndim:
         mask = mask[..., None]
     return mask
+
+
+def censored_residual(r, censor):
+    """model - target `r` with censoring: 0 where a censored sample is satisfied (the model
+    above a sample clipped at the top, below one clipped at 0), `r` elsewhere. `censor` int8
+    broadcastable to `r`, or None."""
+    if censor is None:
+        return r
+    censor = jnp.broadcast_to(censor, jnp.shape(r))
+    return jnp.where(((censor > 0) & (r > 0)) | ((censor < 0) & (r < 0)), 0.0, r)
 
 
 def srgb_to_linear(v):
