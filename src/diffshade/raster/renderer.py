@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -71,9 +70,10 @@ from .._validate import as_float_array, check_choice, check_values, nested_check
 from ..geometry.mesh import Mesh
 from ..geometry.normals import face_normals, safe_normalize, vertex_normals
 from ..geometry.transforms import _inverse_transpose_3x3
-from ..shading.lighting import MODELS, _as_light_list, safe_pow, shade, spot_factor
+from ..shading.lighting import MODELS, _as_light_list, shade
 from ..shading.lights import DirectionalLight, Light, SpotLight
 from ..shading.materials import Material
+from ..shading.varyings import components, fragment_colours, single_lights, vertex_varyings
 from .rasterizer import Fragments, _materialize, rasterize
 
 __all__ = ["render", "shade_fragments", "lights_to_eye", "RenderOptions", "SHADINGS"]
@@ -127,110 +127,19 @@ def _take(table, idx):
     return jnp.take(table, idx, axis=0, mode="clip")
 
 
-# ----------------------------------------------------------------------------------------------
-# "phong_varyings": the course's per-fragment shader, N, L, E computed per vertex and interpolated.
-# Vectors are tuples of three component arrays (as in shading.lighting: XLA fuses them into one
-# loop over the pixels).
-
-
-def _unit(v):
-    """v / |v| and |v| per point; the zero vector gives 0 with finite gradients ("double where")."""
-    sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-    nonzero = sq > 0
-    norm = jnp.sqrt(jnp.where(nonzero, sq, 1.0))
-    inv = jnp.where(nonzero, 1.0 / norm, 0.0)
-    return tuple(c * inv for c in v), jnp.where(nonzero, norm, 0.0)
-
-
-def _dot3(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cols(x):
-    return (x[..., 0], x[..., 1], x[..., 2])
-
-
-def _single_lights(lights):
-    """Each light object split into its individual lights (batch axes flattened): (type, fields)."""
-    out = []
-    for light in lights:
-        batch = light.batch_shape
-        count = math.prod(batch)
-        fields = {}
-        for f in dataclasses.fields(light):
-            v = getattr(light, f.name)
-            core = v.shape[v.ndim - light._core_ndim(f.name):]
-            fields[f.name] = jnp.reshape(jnp.broadcast_to(v, batch + core), (count,) + core)
-        out += [(type(light), {k: a[i] for k, a in fields.items()}) for i in range(count)]
-    return out
-
-
-def _varyings_lighting(p, n, e, ls, singles, mat, global_ambient, model):
-    """The lighting equation from interpolated varyings, RGB component tuple per pixel.
-
-    `n`, `e` and each `ls[i]` are used as given (unit only when renormalized by the caller); the
-    half vector is normalize(l + e), the Phong reflection 2 (n.l) n - l. Attenuation and the spot
-    factor use the exact direction and distance from the interpolated position `p` to the light.
-    """
-    ka, kd, ks, em = (_cols(x) for x in (mat.ambient, mat.diffuse, mat.specular, mat.emission))
-    acc = [em[c] + ka[c] * global_ambient[c] for c in range(3)]
-    for (cls, f), l in zip(singles, ls, strict=True):
-        scale = None
-        if cls is not DirectionalLight:
-            to_light, dist = _unit(tuple(f["position"][i] - p[i] for i in range(3)))
-            k = f["attenuation"]
-            scale = 1.0 / (k[0] + k[1] * dist + k[2] * dist * dist)
-            if cls is SpotLight:
-                scale = scale * spot_factor(jnp.stack(to_light, -1), f["direction"], f["cutoff"],
-                                            f["exponent"], f["softness"])
-        ndl = _dot3(n, l)
-        if model == "blinn":
-            base = jnp.maximum(_dot3(n, _unit(tuple(a + b for a, b in zip(l, e, strict=True)))[0]),
-                               0.0)
-        else:
-            base = jnp.maximum(_dot3(e, tuple(2 * ndl * ni - li
-                                              for ni, li in zip(n, l, strict=True))), 0.0)
-        spec = jnp.where(ndl > 0, safe_pow(base, mat.shininess), 0.0)
-        diff = jnp.maximum(ndl, 0.0)
-        for c in range(3):
-            term = (ka[c] * f["ambient"][c] + diff * kd[c] * f["diffuse"][c]
-                    + spec * ks[c] * f["specular"][c])
-            acc[c] = acc[c] + (term if scale is None else scale * term)
-    return acc
-
-
 def _phong_varyings(pe, n_eye, corner, bary, front, lights, material, back_material,
                     global_ambient, *, model, local_viewer, two_sided, normalize, keep):
-    """Colours (P, 3) of the fragments: per-vertex unit N, E, L interpolated with `bary`."""
-    dt = pe.dtype
-    singles = _single_lights(lights)
-    # Per-vertex varyings; directional lights and the infinite viewer give constant vectors,
-    # which interpolation leaves unchanged, so they are not interpolated.
-    columns = [pe, n_eye]
-    if local_viewer:
-        columns.append(jnp.stack(_unit(_cols(-pe))[0], -1))
-    for cls, f in singles:
-        if cls is not DirectionalLight:
-            columns.append(jnp.stack(_unit(_cols(f["position"] - pe))[0], -1))
-    table = _materialize(jnp.concatenate(columns, 1), keep)
+    """Colours (P, 3) of the fragments: the course's shader (`diffshade.shading.varyings`), its
+    per-vertex N, E, L interpolated with `bary`."""
+    singles = single_lights(lights)
+    table = _materialize(jnp.concatenate(
+        vertex_varyings(pe, n_eye, singles, local_viewer=local_viewer), 1), keep)
     att = sum(bary[:, k:k + 1] * _take(table, corner[:, k]) for k in range(3))
     att = _materialize(att, keep)
-    vec = [_cols(att[:, 3 * i:3 * i + 3]) for i in range(att.shape[1] // 3)]
-    p, n = vec[0], vec[1]
-    rest = iter(vec[2:])
-    e = next(rest) if local_viewer else tuple(jnp.asarray(c, dt) for c in (0.0, 0.0, 1.0))
-    ls = [_unit(_cols(f["direction"]))[0] if cls is DirectionalLight else next(rest)
-          for cls, f in singles]
-    if normalize:
-        n, e = _unit(n)[0], _unit(e)[0]
-        ls = [_unit(l)[0] for l in ls]
-    ga = jnp.asarray(global_ambient, dt)
-    rgb = _varyings_lighting(p, n, e, ls, singles, material, ga, model)
-    if two_sided:
-        back = _varyings_lighting(p, tuple(-c for c in n), e, ls, singles,
-                                  back_material if back_material is not None else material,
-                                  ga, model)
-        rgb = [jnp.where(front, a, b) for a, b in zip(rgb, back, strict=True)]
+    vec = [components(att[:, 3 * i:3 * i + 3]) for i in range(att.shape[1] // 3)]
+    rgb = fragment_colours(vec, singles, material, back_material, global_ambient, front,
+                           model=model, local_viewer=local_viewer, two_sided=two_sided,
+                           normalize=normalize)
     # The channels are computed by one loop first (a fusion boundary), then interleaved: fused into
     # the (P, 3) stack, XLA's CPU backend would evaluate the equation once per channel.
     rgb = _materialize([jnp.broadcast_to(c, front.shape) for c in rgb], keep)
