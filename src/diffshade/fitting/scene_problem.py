@@ -37,7 +37,7 @@ import numpy as np
 from .._validate import is_concrete
 from ..raster import scene as scene_module
 from ..raster.gbuffer import GBuffer
-from ..raster.rasterizer import Fragments, _best_chunk, _round_capacity, count_chunks
+from ..raster.rasterizer import Fragments, best_chunk, count_chunks, round_capacity
 from ..raster.scene import Scene
 
 __all__ = ["SceneRender", "UserRender", "scene_render_fn", "slot_capacity", "capacity_note",
@@ -134,10 +134,10 @@ def slot_capacity(scene: Scene, capacity: int | None = None,
     times its slot count, rounded up to the rasterizer's buckets; or the given `capacity`,
     which must hold the start's slots."""
     counts = _slot_counts(scene)
-    chunk = _best_chunk(counts)
+    chunk = best_chunk(counts)
     need = counts[chunk]
     if capacity is None:
-        return chunk, _round_capacity(int(np.ceil(headroom * need)))
+        return chunk, round_capacity(int(np.ceil(headroom * need)))
     if capacity < need:
         raise ValueError(f"`capacity` = {capacity} chunk slots is below the {need} that the start "
                          f"scene needs (tiles of {chunk} pixels); leave it None for "
@@ -255,9 +255,9 @@ def batch_scene_render(starts, target_shape, free, capacity: int | None = None,
                           np.full((b,), capacity, np.int32))
     counts = [_slot_counts(s) for s in starts]
     worst = {c: max(n[c] for n in counts) for c in counts[0]}
-    chunk = _best_chunk(worst)
+    chunk = best_chunk(worst)
     if capacity is None:
-        limits = [_round_capacity(int(np.ceil(headroom * n[chunk]))) for n in counts]
+        limits = [round_capacity(int(np.ceil(headroom * n[chunk]))) for n in counts]
     else:
         i = int(np.argmax([n[chunk] for n in counts]))
         if capacity < worst[chunk]:

@@ -105,7 +105,7 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, Bool, Float, Int
 
 from ..raster.camera import Camera
-from ..shading.lighting import MODELS, _as_light_list, safe_pow, spot_factor
+from ..shading.lighting import MODELS, as_light_list, safe_pow, spot_factor
 from ..shading.lights import DirectionalLight, SpotLight
 
 __all__ = ["TexelMaps", "fit_texels", "woodham"]
@@ -216,7 +216,7 @@ def _check_images(images):
 
 
 def _check_lights(lights, k):
-    lights = _as_light_list(lights)
+    lights = as_light_list(lights)
     if len(lights) != k:
         raise ValueError(f"`lights` must hold one light per image: {k} images but "
                          f"{len(lights)} lights")

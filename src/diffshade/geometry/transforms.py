@@ -185,8 +185,8 @@ def ortho(left: float, right: float, bottom: float, top: float, near: float = -1
     ], dtype=jnp.result_type(float))
 
 
-def _inverse_transpose_3x3(a: Float[ArrayLike, "3 3"]) -> tuple[Float[Array, "3 3"],
-                                                             Float[Array, ""]]:
+def inverse_transpose_3x3(a: Float[ArrayLike, "3 3"]) -> tuple[Float[Array, "3 3"],
+                                                            Float[Array, ""]]:
     """(cofactor matrix C, determinant d) of a (3, 3) matrix `a`, in closed form: C / d is the
     inverse transpose of `a` (row i of C is the cross product of rows i + 1 and i + 2 of `a`,
     d = a[0] . C[0]). Plain elementwise JAX (no linear-algebra library), for use inside jit."""
@@ -199,7 +199,7 @@ def normal_matrix(model_view: Float[ArrayLike, "4 4"]) -> Float[Array, "3 3"]:
     """Inverse transpose of the upper-left 3x3 of `model_view` (4, 4): maps normals to eye space.
 
     Returns (3, 3), computed in closed form as the cofactor matrix divided by the determinant
-    (`_inverse_transpose_3x3`). Transformed normals are not unit length under scaling; normalize
+    (`inverse_transpose_3x3`). Transformed normals are not unit length under scaling; normalize
     them after.
 
     A singular upper 3x3 (determinant exactly 0) raises a ValueError when the matrix is concrete.
@@ -209,7 +209,7 @@ def normal_matrix(model_view: Float[ArrayLike, "4 4"]) -> Float[Array, "3 3"]:
     the flattened surface is.
     """
     m = _mat4(model_view, "model_view")
-    cof, det = _inverse_transpose_3x3(m[:3, :3])
+    cof, det = inverse_transpose_3x3(m[:3, :3])
     if is_concrete(det) and float(det) == 0.0:
         raise ValueError("`model_view` has a singular upper 3x3 (determinant 0): normals have no "
                          "inverse transpose to be mapped by")

@@ -7,12 +7,12 @@ from .. import _compilation_cache  # noqa: F401  (configures JAX's cache before 
 from .camera import Camera as Camera
 from .gbuffer import GBuffer as GBuffer
 from .gbuffer import sphere_gbuffer as sphere_gbuffer
+from .pipeline import render as render
 from .rasterizer import Fragments as Fragments
 from .rasterizer import count_chunks as count_chunks
 from .rasterizer import rasterize as rasterize
 from .renderer import RenderOptions as RenderOptions
 from .renderer import lights_to_eye as lights_to_eye
-from .renderer import render as render
 from .renderer import shade_fragments as shade_fragments
 from .scene import Scene as Scene
 from .scene import changes_coverage as changes_coverage

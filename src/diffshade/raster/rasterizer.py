@@ -82,7 +82,7 @@ __all__ = ["Fragments", "rasterize", "count_chunks", "SUBPIXEL_BITS"]
 SUBPIXEL_BITS = 8
 _SNAP = float(2**SUBPIXEL_BITS)
 _NO_TRI = np.iinfo(np.int32).max
-_CHUNKS = (4, 8, 16)   # tile sizes tried when `chunk` is None
+CHUNK_SIZES = (4, 8, 16)   # tile sizes tried when `chunk` is None
 _SLOT_COST = 32        # the cost of a slot beyond its pixels, in pixel tests (measured)
 
 
@@ -235,8 +235,8 @@ def _region_origin(offset, height, rows):
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunks",
                                              "rows", "cols"))
-def _count(vertices, faces, mvp, offset, *, width, height, cull_backfaces, rows, cols,
-           chunks=_CHUNKS):
+def count_kernel(vertices, faces, mvp, offset, *, width, height, cull_backfaces, rows, cols,
+                 chunks=CHUNK_SIZES):
     """Tile slots needed for each tile size in `chunks`, for the region of `rows x cols` pixels
     at image `offset` (row0, col0)."""
     s = _triangles(vertices, faces, mvp, width, height, cull_backfaces)
@@ -253,7 +253,7 @@ def _zeros_like(tree):
     return jax.tree.map(jnp.zeros_like, tree)
 
 
-def _materialize(tree, always_true):
+def materialize(tree, always_true):
     """`tree` unchanged, computed once into buffers. XLA keeps a conditional on a run-time value
     as a fusion boundary (an optimization barrier does not stop it from fusing producers into
     each consumer): small tables (colours per face or vertex, interpolated attributes) would
@@ -292,7 +292,7 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     total = incl[-1]
     # Per-triangle tables are computed once: otherwise XLA fuses their construction into every
     # gather and rebuilds a triangle's row for each slot and each pixel.
-    tabs = _materialize(dict(edge=jnp.stack(s["edge"], 1), resolve=s["resolve"],
+    tabs = materialize(dict(edge=jnp.stack(s["edge"], 1), resolve=s["resolve"],
                              ints=jnp.stack((incl - count, tx0, ty0, tnx), 1)), total >= 0)
 
     # Slots: one per (triangle, tile its box touches), in triangle order. A slot's triangle is
@@ -329,7 +329,7 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     inside = inside & (z >= 0) & (z <= 1)
     # Only the depths carry the coverage test (inf = not covered). Materialize them once: the
     # same stored values feed both passes (so "equal to the minimum" is exact).
-    z = _materialize(jnp.where(inside, z, jnp.inf), total >= 0)
+    z = materialize(jnp.where(inside, z, jnp.inf), total >= 0)
 
     # Depth test: per tile, the smallest depth, then the smallest triangle index at that depth.
     # Each slot updates one contiguous row of S * S pixels (a cheap windowed scatter).
@@ -341,7 +341,7 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     ids = ids.reshape(nty, ntx, S, S).transpose(0, 2, 1, 3).reshape(nty * S, ntx * S)
     ids = ids[:rows, :cols][::-1].reshape(-1)
     # Materialized once: otherwise XLA fuses the transpose into every consumer.
-    tid = _materialize(jnp.where(ids != _NO_TRI, ids, -1), total >= 0)
+    tid = materialize(jnp.where(ids != _NO_TRI, ids, -1), total >= 0)
     hit = tid >= 0
     r = _take(tabs["resolve"], jnp.maximum(tid, 0))                    # 13 x (npix,)
 
@@ -353,7 +353,7 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     v = (wy0 + rows - 1 - p // cols).astype(dt) + 0.5 - r[1]
     q = (r[2] * u + r[5] * v + r[8], r[3] * u + r[6] * v, r[4] * u + r[7] * v)
     depth = jnp.where(hit, jnp.clip(r[9] + r[10] * u + r[11] * v, 0.0, 1.0), 1.0)
-    q, depth = _materialize((q, depth), total >= 0)
+    q, depth = materialize((q, depth), total >= 0)
     qsum = q[0] + q[1] + q[2]
     ok = hit & (qsum != 0)
     inv_q = jnp.where(ok, 1.0 / jnp.where(ok, qsum, 1.0), 0.0)
@@ -369,12 +369,13 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
 
 
 _FRAGMENTS_TREE = jax.tree.structure(Fragments(*[0] * 5))
-_COUNT_TREE = jax.tree.structure(0)
+COUNT_TREE = jax.tree.structure(0)      # the output of `count_kernel`, for `run_compiled`
 _SOURCE = hashlib.sha256(pathlib.Path(__file__).read_bytes()).hexdigest()
 _EXECUTABLES: dict = {}
 
 
-def _under_trace() -> bool:
+def under_trace() -> bool:
+    """True while JAX traces (jit, vmap, grad): new arrays are tracers."""
     return isinstance(jnp.zeros(()), jax.core.Tracer)
 
 
@@ -397,13 +398,13 @@ def _compile_fresh(fn, args, static):
     return exe, not _LOADED_FROM_JAX_CACHE.hit
 
 
-def _run(fn, args, static, out_tree):
+def run_compiled(fn, args, static, out_tree):
     """`fn(*args, **static)` for concrete `args`; outside any trace and with diffshade's
     compilation cache on, through an executable serialized to that folder, so that a later
     process loads it instead of tracing, lowering and compiling (see diffshade._compilation_cache).
     `out_tree`: the structure of the result (a module's structure is rebuilt, not stored)."""
     folder = _compilation_cache.executable_dir()
-    if folder is None or _under_trace():
+    if folder is None or under_trace():
         return fn(*args, **static)
     sig = [(tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False))) for a in args]
     backend = jax.devices()[0].client
@@ -444,7 +445,7 @@ def _run(fn, args, static, out_tree):
     return out
 
 
-def _round_capacity(n: int) -> int:
+def round_capacity(n: int) -> int:
     """Round up to 2^k times 1, 1.25, 1.5 or 1.75 (at least 64): few distinct static sizes."""
     n = max(int(n), 64)
     k = 1 << (n.bit_length() - 3)
@@ -457,7 +458,8 @@ def _check_size(value, name):
     return int(value)
 
 
-def _prepare(mesh, model_view, projection, width, height):
+def prepare_clip(mesh, model_view, projection, width, height):
+    """The checked inputs of `rasterize`: (mvp (4, 4) clip transform, width, height)."""
     if not isinstance(mesh, Mesh):
         raise TypeError(f"`mesh` must be a diffshade Mesh, got {type(mesh).__name__}")
     width = _check_size(width, "width")
@@ -481,7 +483,7 @@ def _prepare(mesh, model_view, projection, width, height):
 def _bucket(n: int) -> int:
     """Array length for n vertices or faces: the same rounding as capacities, so that meshes of
     nearby sizes share one compiled rasterizer."""
-    return _round_capacity(n)
+    return round_capacity(n)
 
 
 def _pad_rows(a, n):
@@ -519,7 +521,7 @@ _PADDED = _WeakCache(16)
 _COUNTS = _WeakCache(32)
 
 
-def _padded_mesh(verts, faces):
+def padded_mesh(verts, faces):
     """Vertices and faces padded to bucket sizes with zeros; the extra faces (0, 0, 0) have no
     area and are never drawn. Concrete arrays are padded once on the host and remembered."""
     nv, nf = _bucket(verts.shape[0]), _bucket(faces.shape[0])
@@ -580,8 +582,8 @@ def _cached_counts(mesh_arrays, padded, mvp, offset, chunks, kw):
 
     def make():
         with jax.ensure_compile_time_eval():
-            counts = np.asarray(_run(_count, (*padded, mvp, offset), dict(chunks=chunks, **kw),
-                                     _COUNT_TREE)).tolist()
+            counts = np.asarray(run_compiled(count_kernel, (*padded, mvp, offset),
+                                             dict(chunks=chunks, **kw), COUNT_TREE)).tolist()
         return dict(zip(chunks, counts, strict=True))
 
     return _COUNTS.get(mesh_arrays, key, make)
@@ -593,17 +595,17 @@ def count_chunks(mesh: Mesh, *, model_view, projection, width: int, height: int,
     """(Triangle, tile) slots a frame needs, {tile size: count} for tile sizes 4, 8 and 16
     (concrete inputs). Use it to size `capacity` before jitting over the geometry. `offset` and
     `shape` select a region of the frame, as in `rasterize`."""
-    mvp, width, height = _prepare(mesh, model_view, projection, width, height)
+    mvp, width, height = prepare_clip(mesh, model_view, projection, width, height)
     offset, rows, cols = _check_window(offset, shape, width, height)
-    counts = _count(*_padded_mesh(mesh.vertices, mesh.faces), mvp, offset, width=width,
+    counts = count_kernel(*padded_mesh(mesh.vertices, mesh.faces), mvp, offset, width=width,
                     height=height, cull_backfaces=bool(cull_backfaces), rows=rows, cols=cols)
-    return {c: int(n) for c, n in zip(_CHUNKS, np.asarray(counts), strict=True)}
+    return {c: int(n) for c, n in zip(CHUNK_SIZES, np.asarray(counts), strict=True)}
 
 
-def _best_chunk(counts: dict[int, int]) -> int:
+def best_chunk(counts: dict[int, int]) -> int:
     """The tile size with the least work (slot capacity times the cost of a slot) for the slot
     `counts` {tile size: slots}, as `rasterize` picks it."""
-    return min(counts, key=lambda c: _round_capacity(counts[c]) * (c * c + _SLOT_COST))
+    return min(counts, key=lambda c: round_capacity(counts[c]) * (c * c + _SLOT_COST))
 
 
 def rasterize(
@@ -651,7 +653,7 @@ def rasterize(
         whole frame: the frame's projection and viewport are used, and every per-pixel quantity
         is computed from the pixel's position in the frame.
     """
-    mvp, width, height = _prepare(mesh, model_view, projection, width, height)
+    mvp, width, height = prepare_clip(mesh, model_view, projection, width, height)
     if chunk is not None:
         chunk = _check_size(chunk, "chunk")
     if capacity is not None:
@@ -659,21 +661,21 @@ def rasterize(
     if on_overflow not in ("raise", "flag"):
         raise ValueError(f"`on_overflow` must be 'raise' or 'flag', got {on_overflow!r}")
     offset, rows, cols = _check_window(offset, shape, width, height)
-    verts, faces = _padded_mesh(mesh.vertices, mesh.faces)
+    verts, faces = padded_mesh(mesh.vertices, mesh.faces)
     kw = dict(width=width, height=height, cull_backfaces=bool(cull_backfaces), rows=rows,
               cols=cols)
     if all(is_concrete(a) for a in (verts, faces, mvp, offset)):
         # Count the slots on the host (also when called inside someone's jit over other
         # arguments): the capacity is then always sufficient.
-        chunks = _CHUNKS if chunk is None else (chunk,)
+        chunks = CHUNK_SIZES if chunk is None else (chunk,)
         counts = _cached_counts((mesh.vertices, mesh.faces), (verts, faces), mvp, offset,
                                 chunks, kw)
         if chunk is None:
-            chunk = _best_chunk(counts)
-        need = _round_capacity(counts[chunk])
+            chunk = best_chunk(counts)
+        need = round_capacity(counts[chunk])
         capacity = need if capacity is None or capacity < counts[chunk] else capacity
-        return _run(_raster, (verts, faces, mvp, offset),
-                    dict(chunk=chunk, capacity=capacity, **kw), _FRAGMENTS_TREE)
+        return run_compiled(_raster, (verts, faces, mvp, offset),
+                            dict(chunk=chunk, capacity=capacity, **kw), _FRAGMENTS_TREE)
     if capacity is None:
         raise ValueError(
             "`capacity` (number of chunk slots) must be given when the mesh, the matrices or "
@@ -688,10 +690,10 @@ def rasterize(
                         "raise `capacity` (see diffshade.count_chunks)")
 
 
-def _raster_region(mesh: Mesh, mvp, offset, *, chunk: int, capacity: int, kw: dict) -> Fragments:
+def raster_region(mesh: Mesh, mvp, offset, *, chunk: int, capacity: int, kw: dict) -> Fragments:
     """`rasterize` of a region with a capacity the caller counted (concrete inputs, no counting
-    pass): `mvp` from `_prepare`, `offset` a (2,) int32 NumPy array, `kw` the static width,
+    pass): `mvp` from `prepare_clip`, `offset` a (2,) int32 NumPy array, `kw` the static width,
     height, cull_backfaces, rows and cols. The caller checks `n_chunks <= capacity`."""
-    verts, faces = _padded_mesh(mesh.vertices, mesh.faces)
-    return _run(_raster, (verts, faces, mvp, np.asarray(offset, np.int32)),
-                dict(chunk=chunk, capacity=capacity, **kw), _FRAGMENTS_TREE)
+    verts, faces = padded_mesh(mesh.vertices, mesh.faces)
+    return run_compiled(_raster, (verts, faces, mvp, np.asarray(offset, np.int32)),
+                        dict(chunk=chunk, capacity=capacity, **kw), _FRAGMENTS_TREE)

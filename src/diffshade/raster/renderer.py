@@ -66,17 +66,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._validate import as_float_array, check_choice, check_values, nested_checks_done
+from .._validate import as_float_array, check_choice, check_values
 from ..geometry.mesh import Mesh
 from ..geometry.normals import face_normals, safe_normalize, vertex_normals
-from ..geometry.transforms import _inverse_transpose_3x3
-from ..shading.lighting import MODELS, _as_light_list, shade
+from ..geometry.transforms import inverse_transpose_3x3
+from ..shading.lighting import MODELS, as_light_list, shade
 from ..shading.lights import DirectionalLight, Light, SpotLight
 from ..shading.materials import Material
 from ..shading.varyings import components, fragment_colours, single_lights, vertex_varyings
-from .rasterizer import Fragments, _materialize, rasterize
+from .rasterizer import Fragments, materialize
 
-__all__ = ["render", "shade_fragments", "lights_to_eye", "RenderOptions", "SHADINGS"]
+__all__ = ["shade_fragments", "lights_to_eye", "check_leaves", "RenderOptions", "SHADINGS"]
 
 SHADINGS = ("flat", "gouraud", "phong", "phong_varyings")
 _FLAT_RULES = ("centroid", "last_vertex")
@@ -93,7 +93,7 @@ def lights_to_eye(lights: Light | Sequence[Light],
     if mv.shape != (4, 4):
         raise ValueError(f"`model_view` must be a 4x4 matrix, got shape {tuple(mv.shape)}")
     out = []
-    for light in _as_light_list(lights):
+    for light in as_light_list(lights):
         if isinstance(light, DirectionalLight):
             d = light.direction @ mv[:3, :3].T.astype(light.direction.dtype)
             out.append(eqx.tree_at(lambda lt: lt.direction, light, d))
@@ -132,17 +132,17 @@ def _phong_varyings(pe, n_eye, corner, bary, front, lights, material, back_mater
     """Colours (P, 3) of the fragments: the course's shader (`diffshade.shading.varyings`), its
     per-vertex N, E, L interpolated with `bary`."""
     singles = single_lights(lights)
-    table = _materialize(jnp.concatenate(
+    table = materialize(jnp.concatenate(
         vertex_varyings(pe, n_eye, singles, local_viewer=local_viewer), 1), keep)
     att = sum(bary[:, k:k + 1] * _take(table, corner[:, k]) for k in range(3))
-    att = _materialize(att, keep)
+    att = materialize(att, keep)
     vec = [components(att[:, 3 * i:3 * i + 3]) for i in range(att.shape[1] // 3)]
     rgb = fragment_colours(vec, singles, material, back_material, global_ambient, front,
                            model=model, local_viewer=local_viewer, two_sided=two_sided,
                            normalize=normalize)
     # The channels are computed by one loop first (a fusion boundary), then interleaved: fused into
     # the (P, 3) stack, XLA's CPU backend would evaluate the equation once per channel.
-    rgb = _materialize([jnp.broadcast_to(c, front.shape) for c in rgb], keep)
+    rgb = materialize([jnp.broadcast_to(c, front.shape) for c in rgb], keep)
     return jnp.stack(rgb, -1)
 
 
@@ -160,7 +160,7 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
     pe = v4[:, :3] / v4[:, 3:]
     # Normal matrix, the inverse transpose of the upper 3x3 in closed form (cofactors over the
     # determinant; the cofactors alone when singular, see transforms.normal_matrix).
-    cof, det = _inverse_transpose_3x3(mv[:3, :3])
+    cof, det = inverse_transpose_3x3(mv[:3, :3])
     nm = cof * jnp.where(det != 0, 1.0 / jnp.where(det != 0, det, 1.0), 1.0)
     global_ambient = global_ambient.astype(dt)              # NumPy float64 when given as 0.2
     kw = dict(model=model, global_ambient=global_ambient, local_viewer=local_viewer)
@@ -178,7 +178,7 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
         cols = [lit(points, nrm, True)] + ([lit(points, nrm, False)] if two_sided else [])
         if clamp_vertex_colors:
             cols = [jnp.clip(c, 0.0, 1.0) for c in cols]
-        return _materialize(cols, keep)
+        return materialize(cols, keep)
 
     h, w = fragments.triangle_id.shape
     keep = fragments.n_chunks >= 0                          # always true, known at run time
@@ -208,8 +208,8 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
         # Positions and normals as buffers of their own: the lighting kernel then reads
         # contiguous (P, 3) arrays, and XLA compiles the per-pixel loop the same way whatever the
         # number of pixels (fused slices of `att` gave last-bit differences between frame sizes).
-        points, nrm = _materialize((att[:, :3], att[:, 3:]), keep)
-        colour = _materialize(lit(points, nrm, front if two_sided else True), keep)
+        points, nrm = materialize((att[:, :3], att[:, 3:]), keep)
+        colour = materialize(lit(points, nrm, front if two_sided else True), keep)
     elif shading == "gouraud" or flat_rule == "last_vertex":
         tables = per_element(pe, vertex_normals_eye())
         if shading == "gouraud":
@@ -337,7 +337,7 @@ def check_global_ambient(global_ambient):
     return ga
 
 
-def _check_leaves(mesh, lights, material, back_material, model_view, projection, background,
+def check_leaves(mesh, lights, material, back_material, model_view, projection, background,
                   global_ambient):
     """Every leaf of the keyword form's arguments, finite and in its domain, when concrete
     (one host pass over the parameters and the mesh's vertices; see `check_values`)."""
@@ -385,8 +385,8 @@ def shade_fragments(
     """
     opts = RenderOptions.build(options, option_kwargs)
     _check_scene_inputs(fragments, mesh, material, back_material)
-    lights = _as_light_list(lights)
-    _check_leaves(mesh, lights, material, back_material, model_view, None, background,
+    lights = as_light_list(lights)
+    check_leaves(mesh, lights, material, back_material, model_view, None, background,
                   global_ambient)
     mv = _host_or_traced(model_view, "model_view")
     if mv.shape != (4, 4):
@@ -399,105 +399,3 @@ def shade_fragments(
                        two_sided=opts.two_sided, clamp_vertex_colors=opts.clamp_vertex_colors,
                        flat_rule=opts.flat_rule, clamp=opts.clamp,
                        normalize_varyings=opts.normalize_varyings)
-
-
-def render(
-    mesh,
-    lights: Light | Sequence[Light] | None = None,
-    material: Material | None = None,
-    *,
-    model_view: Float[ArrayLike, "4 4"] | None = None,
-    projection: Float[ArrayLike, "4 4"] | None = None,
-    width: int | None = None,
-    height: int | None = None,
-    background: Float[ArrayLike, "4"] = (0.0, 0.0, 0.0, 0.0),
-    global_ambient: Float[ArrayLike, "3"] | float = 0.2,
-    back_material: Material | None = None,
-    capacity: int | None = None,
-    fragments: Fragments | None = None,
-    tile: int | None = None,
-    options: RenderOptions | None = None,
-    **option_kwargs,
-) -> Float[Array, "H W 4"]:
-    """Render a scene: (height, width, 4) linear RGBA, row 0 at the top.
-
-    Two forms:
-
-    * `render(scene)`: a `diffshade.Scene` (mesh or G-buffer, lights, material, camera and
-      options in one pytree). `fragments=` reuses a rasterization (`rasterize_scene(scene)`),
-      so that only shading runs, e.g. inside a fit.
-    * `render(mesh, lights, material, *, model_view, projection, width, height, ...)`: the
-      keyword form. `rasterize` (coverage; `cull_backfaces`, `capacity` as there) followed by
-      `shade_fragments` (colours; `background`, `global_ambient`, `back_material`).
-
-    The static options (`shading`, `model`, `lights_in`, `local_viewer`, `two_sided`,
-    `clamp_vertex_colors`, `flat_rule`, `cull_backfaces`, `clamp`, `normalize_varyings`) are the
-    fields of `RenderOptions`, given as keywords or as `options=`; the default shading is
-    Gouraud, as OpenGL's default GL_SMOOTH; `shading="phong_varyings"` reproduces the course's
-    per-fragment shader (see the module docstring). Differentiable w.r.t. light and material
-    leaves at fixed coverage. The output dtype is the scene's: the result type of the mesh's
-    vertices and the material (float32 for a float32 scene, also with jax_enable_x64 on and
-    the camera matrices in float64), promoted by the lights' leaves.
-
-    `tile=N` (a positive integer; default None) renders the frame `N x N` pixels at a time
-    (`diffshade.render_tiled`): the working memory is bounded by the tile, and the result is
-    the same (H, W, 4) array, bit for bit. It takes no `fragments` (each tile rasterizes its
-    own; `capacity` is ignored). Under a JAX trace (jit, grad, vmap) the tiled path, a host
-    loop, cannot run: the frame is then rendered whole (the same values, no memory bound).
-
-    Value checks: an eager call checks every leaf of its arguments (of the scene), however it
-    was set (constructor, `eqx.tree_at`, `scene.replace`): finite and in its domain, raising a
-    ValueError that names the leaf, e.g. "`lights[0].position` must be finite, got
-    [nan  1.  2.]". One host pass over the leaves (lights, materials, colours, camera, the
-    mesh's vertices), not over the rendered pixels: about 0.1 ms for a mesh scene, ~1% of an
-    eager 256x256 render on the CPU (a G-buffer scene's per-pixel points and normals add
-    ~0.1 ms at 256x256). It reads the values, so an eager call waits for the computation that
-    produced them. Under jit, vmap or grad nothing is checked (`diffshade.check_params` adds
-    run-time checks there).
-    """
-    from .scene import Scene, render_scene  # the scene module builds on this one
-
-    if tile is not None:
-        from .tiles import _check_tile, _is_traced, render_tiled
-
-        tile = _check_tile(tile)
-        if fragments is not None:
-            raise TypeError("`render` takes `fragments` or `tile`, not both: a tiled render "
-                            "rasterizes each tile itself")
-        if _is_traced(mesh, lights, material, model_view, projection, background,
-                      global_ambient, back_material):
-            tile = None                 # a host loop cannot run under a trace: whole frame
-    if isinstance(mesh, Scene):
-        if lights is not None or material is not None:
-            raise TypeError("`render(scene)` takes no `lights` or `material`: they are in the scene")
-        # every leaf of the scene, named by its path (`lights[0].position`), once for the call
-        check_values(("", mesh))
-        with nested_checks_done():
-            if tile is not None:
-                return jnp.asarray(render_tiled(mesh, tile=tile, **option_kwargs))
-            return render_scene(mesh, fragments=fragments, **option_kwargs)
-    if lights is None or material is None:
-        raise TypeError("`render(mesh, lights, material, ...)` needs `lights` and `material` "
-                        "(or pass a Scene)")
-    missing = [n for n, v in (("model_view", model_view), ("projection", projection),
-                              ("width", width), ("height", height)) if v is None]
-    if missing:
-        raise TypeError(f"`render` of a mesh needs the keyword arguments {missing} "
-                        "(or pass a Scene with a Camera)")
-    opts = RenderOptions.build(options, option_kwargs)
-    if isinstance(mesh, Mesh):
-        _check_leaves(mesh, _as_light_list(lights), material, back_material, model_view,
-                      projection, background, global_ambient)
-    with nested_checks_done():      # rasterize, shade_fragments and the tiles: checked above
-        if tile is not None:
-            return jnp.asarray(render_tiled(
-                mesh, lights, material, model_view=model_view, projection=projection,
-                width=width, height=height, tile=tile, background=background,
-                global_ambient=global_ambient, back_material=back_material, options=opts))
-        if fragments is None:
-            fragments = rasterize(mesh, model_view=model_view, projection=projection,
-                                  width=width, height=height, cull_backfaces=opts.cull_backfaces,
-                                  capacity=capacity)
-        return shade_fragments(fragments, mesh, lights, material, model_view=model_view,
-                               background=background, global_ambient=global_ambient,
-                               back_material=back_material, options=opts)

@@ -33,7 +33,7 @@ from jaxtyping import Array, Float
 
 from .._validate import check_values, nested_checks_done
 from ..geometry.mesh import Mesh
-from ..shading.lighting import _as_light_list, shade
+from ..shading.lighting import as_light_list, shade
 from ..shading.lights import Light
 from ..shading.materials import Material
 from .camera import Camera
@@ -117,7 +117,7 @@ class Scene(eqx.Module):
             raise ValueError("`lights_in='world'` with a GBuffer needs a `camera` whose "
                              "model_view maps the lights to eye space")
         self.geometry = geometry
-        self.lights = tuple(_as_light_list(lights))
+        self.lights = tuple(as_light_list(lights))
         self.material = material
         self.camera = camera
         self.back_material = back_material

@@ -40,19 +40,19 @@ import numpy as np
 from ..geometry.mesh import Mesh
 from .gbuffer import GBuffer
 from .rasterizer import (
-    _CHUNKS,
-    _COUNT_TREE,
-    _best_chunk,
-    _count,
-    _padded_mesh,
-    _prepare,
-    _raster_region,
-    _round_capacity,
-    _run,
-    _under_trace,
+    CHUNK_SIZES,
+    COUNT_TREE,
+    best_chunk,
+    count_kernel,
+    padded_mesh,
+    prepare_clip,
+    raster_region,
+    round_capacity,
+    run_compiled,
+    under_trace,
 )
-from .renderer import RenderOptions, render
-from .scene import Scene
+from .renderer import RenderOptions, shade_fragments
+from .scene import Scene, render_scene
 
 __all__ = ["render_tiled", "tile_grid"]
 
@@ -64,15 +64,15 @@ def tile_grid(width: int, height: int, tile: int) -> Iterator[tuple[int, int, in
             yield r0, c0, min(tile, height - r0), min(tile, width - c0)
 
 
-def _check_tile(tile) -> int:
+def check_tile(tile) -> int:
     if isinstance(tile, bool) or not isinstance(tile, int | np.integer) or tile < 1:
         raise ValueError(f"`tile` must be a positive integer number of pixels, got {tile!r}")
     return int(tile)
 
 
-def _is_traced(*trees) -> bool:
+def is_traced(*trees) -> bool:
     """True under a JAX trace (jit, vmap) or when a leaf of `trees` is a tracer (grad)."""
-    return _under_trace() or any(isinstance(leaf, jax.core.Tracer)
+    return under_trace() or any(isinstance(leaf, jax.core.Tracer)
                                  for leaf in jax.tree_util.tree_leaves(trees))
 
 
@@ -107,8 +107,8 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
         `np.asarray(render(...))` of the whole frame; None with `on_tile`. Concrete inputs only:
         raises a TypeError under a JAX trace (use `render(..., tile=)` there).
     """
-    tile = _check_tile(tile)
-    if _is_traced(scene_or_mesh, lights, material, model_view, projection, render_kwargs):
+    tile = check_tile(tile)
+    if is_traced(scene_or_mesh, lights, material, model_view, projection, render_kwargs):
         raise TypeError("`render_tiled` is a host loop over tiles and cannot run under a JAX "
                         "trace (jit, grad, vmap); call `render` (with or without `tile=`, which "
                         "renders the frame whole under a trace) instead")
@@ -130,14 +130,14 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
                 sub = GBuffer(points=g.points[r0:r0 + th, c0:c0 + tw],
                               normals=g.normals[r0:r0 + th, c0:c0 + tw],
                               mask=g.mask[r0:r0 + th, c0:c0 + tw])
-                return render(scene.replace(geometry=sub))
+                return render_scene(scene.replace(geometry=sub))
             return _assemble(draw, h, w, tile, False, out, on_tile)
         cam = scene.camera
         mesh, mv, proj = scene.geometry, cam.model_view, cam.projection
         cull = scene.options.cull_backfaces
 
         def shade_tile(frags):
-            return render(scene, fragments=frags)
+            return render_scene(scene, fragments=frags)
     elif isinstance(scene_or_mesh, Mesh):
         missing = [n for n, v in (("lights", lights), ("material", material),
                                   ("model_view", model_view), ("projection", projection),
@@ -159,15 +159,15 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
         _check_out(out, on_tile, h, w)
 
         def shade_tile(frags):
-            return render(mesh, lights, material, model_view=mv, projection=proj, width=w,
-                          height=h, fragments=frags, options=opts, **kwargs)
+            return shade_fragments(frags, mesh, lights, material, model_view=mv, options=opts,
+                                   **kwargs)
     else:
         raise TypeError(f"`render_tiled` takes a Scene or a Mesh, got "
                         f"{type(scene_or_mesh).__name__}")
 
     # The whole frame's clip transform, exactly as `rasterize` builds it.
-    mvp, w, h = _prepare(mesh, mv, proj, w, h)
-    padded = _padded_mesh(mesh.vertices, mesh.faces)
+    mvp, w, h = prepare_clip(mesh, mv, proj, w, h)
+    padded = padded_mesh(mesh.vertices, mesh.faces)
     grid = list(tile_grid(w, h, tile))
     shapes = {(r0, c0): ((min(tile, h), min(tile, w)) if pad_tiles else (th, tw))
               for r0, c0, th, tw in grid}
@@ -178,16 +178,16 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
     # One chunk size and one capacity for every tile (the largest need): one compiled
     # rasterizer and one compiled shader for the whole frame. The counts are queued first and
     # read back together (one wait, not one per tile).
-    pending = [_run(_count, (*padded, mvp, np.asarray((r0, c0), np.int32)),
-                    dict(chunks=_CHUNKS, **static(*shapes[(r0, c0)])), _COUNT_TREE)
+    pending = [run_compiled(count_kernel, (*padded, mvp, np.asarray((r0, c0), np.int32)),
+                            dict(chunks=CHUNK_SIZES, **static(*shapes[(r0, c0)])), COUNT_TREE)
                for r0, c0, _, _ in grid]
     counts = np.max(np.stack([np.asarray(c) for c in pending]), axis=0)
-    need = dict(zip(_CHUNKS, counts.tolist(), strict=True))
-    chunk = _best_chunk(need)
-    capacity = _round_capacity(need[chunk])
+    need = dict(zip(CHUNK_SIZES, counts.tolist(), strict=True))
+    chunk = best_chunk(need)
+    capacity = round_capacity(need[chunk])
 
     def draw(r0, c0, rows, cols):
-        frags = _raster_region(mesh, mvp, (r0, c0), chunk=chunk, capacity=capacity,
+        frags = raster_region(mesh, mvp, (r0, c0), chunk=chunk, capacity=capacity,
                                kw=static(rows, cols))
         rgba = shade_tile(frags)
         if int(frags.n_chunks) > capacity:       # cannot happen: the capacity was counted

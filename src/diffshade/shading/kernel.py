@@ -139,7 +139,8 @@ def _planes(a):
     return tuple(a[..., i] for i in range(3))
 
 
-def _stack_last(c):
+def stack_last(c):
+    """The channel tuple `c` as one (..., len(c)) array."""
     return jnp.stack(c, axis=-1)
 
 
@@ -273,8 +274,8 @@ def _interleave(channels):
     so the data-dependent predicate only keeps XLA from folding it.
     """
     if channels[0].size == 0:
-        return _stack_last(channels)
-    return lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), _stack_last, _stack_last, channels)
+        return stack_last(channels)
+    return lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), stack_last, stack_last, channels)
 
 
 # ----------------------------------------------------------------------------------------------

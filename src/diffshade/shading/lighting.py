@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._validate import as_float_array, check_choice, check_finite, check_values, rgb
-from .kernel import UNROLL_LIMIT, Config, _stack_last, shade_kernel
+from .kernel import UNROLL_LIMIT, Config, shade_kernel, stack_last
 from .kernel import spot_constants as _spot_constants
 from .lights import DirectionalLight, Light, PointLight, SpotLight
 from .materials import Material
@@ -188,7 +188,9 @@ def blinn_specular(n, l, v, shininess) -> Array:
 _LIGHT_TYPES = (PointLight, SpotLight, DirectionalLight)
 
 
-def _as_light_list(lights) -> list[Light]:
+def as_light_list(lights) -> list[Light]:
+    """`lights` (a light or a non-empty sequence of lights) as a list; a TypeError or
+    ValueError naming `lights` otherwise."""
     if isinstance(lights, Light):
         return [lights]
     if not isinstance(lights, Sequence) or isinstance(lights, str):
@@ -329,7 +331,7 @@ def shade(
     """
     # Every leaf of the parameters, however it was set (constructor, eqx.tree_at, replace):
     # finite and in its domain, when concrete (one host pass; nothing under a trace).
-    check_values(("lights", _as_light_list(lights)), ("material", material),
+    check_values(("lights", as_light_list(lights)), ("material", material),
                  ("back_material", back_material),
                  ("global_ambient", global_ambient, "nonnegative"), ("eye", eye, "real"))
     return _shade(points, normals, lights, material, model=model, global_ambient=global_ambient,
@@ -343,7 +345,7 @@ def _shade(points, normals, lights, material, *, model, global_ambient, local_vi
     """shade() after its defaults; `kernel=False` is the plain-autodiff reference (tests)."""
     check_choice(model, "model", MODELS)
     check_choice(backward, "backward", BACKWARDS)
-    lights = _as_light_list(lights)
+    lights = as_light_list(lights)
     if not isinstance(material, Material):
         raise TypeError(f"`material` must be a diffshade.Material, got {type(material).__name__}")
     if back_material is not None and not isinstance(back_material, Material):
@@ -456,8 +458,8 @@ def _interleave(channels):
     branches are the same stack, so the data-dependent predicate only keeps XLA from folding it.
     """
     if channels[0].size == 0:
-        return _stack_last(channels)
-    return jax.lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), _stack_last, _stack_last,
+        return stack_last(channels)
+    return jax.lax.cond(jnp.isfinite(channels[0].reshape(-1)[0]), stack_last, stack_last,
                         channels)
 
 
