@@ -5,11 +5,11 @@ do first) sets `EGL_PLATFORM=surfaceless` and `PYOPENGL_PLATFORM=egl` if they ar
 `LIBGL_ALWAYS_SOFTWARE=1` and glvnd restricted to Mesa's EGL vendor, so that a GPU is never picked:
 the reference is always Mesa's llvmpipe. It must happen before PyOpenGL and libEGL are loaded.
 
-Also here: `gl_available` / `renderer_string` (both profiles), the plain-data records that both
+Also here: the plain-data records that both
 pipelines upload (diffshade lights and materials flattened to float64 NumPy dictionaries, in eye
 space), argument checks, the GL_POINTS pixel layout of the per-point references, and
 `snap_to_subpixel_grid` (llvmpipe's 1/256-pixel vertex snapping, applied to test geometry).
-Process-wide state (contexts, compiled programs, framebuffers) lives in `_STATE`, created lazily.
+Process-wide state (contexts, compiled programs, framebuffers) lives in `STATE`, created lazily.
 """
 
 from __future__ import annotations
@@ -32,8 +32,6 @@ if os.path.exists(_MESA_EGL_VENDOR):
 __all__ = [
     "MAX_LIGHTS",
     "LLVMPIPE_SUBPIXEL_BITS",
-    "gl_available",
-    "renderer_string",
     "snap_to_subpixel_grid",
 ]
 
@@ -44,7 +42,7 @@ _GL_SPECULAR_MAX = 128.0  # glMaterial(GL_SHININESS) and glLight(GL_SPOT_EXPONEN
 # Plain-data view of diffshade lights and materials (float64 NumPy, no JAX needed downstream).
 
 
-def _light_records(lights, model_view=None) -> list[dict]:
+def light_records(lights, model_view=None) -> list[dict]:
     """Flatten diffshade lights (batched or not) into eye-space records, one per GL light.
 
     Each record: kind ("point" | "directional" | "spot"), position (4,) homogeneous (w = 0 for a
@@ -119,7 +117,8 @@ def _light_records(lights, model_view=None) -> list[dict]:
     return records
 
 
-def _material_record(material) -> dict:
+def material_record(material) -> dict:
+    """A diffshade Material as a record of float64 NumPy fields (RGBA colours, shininess, alpha)."""
     from ..shading.materials import Material
 
     if not isinstance(material, Material):
@@ -139,7 +138,8 @@ def _material_record(material) -> dict:
     return rec
 
 
-def _rgb3(x, name) -> np.ndarray:
+def check_rgb(x, name) -> np.ndarray:
+    """`x` (a scalar or RGB) as a finite float64 (3,) array; a ValueError naming `name` else."""
     v = np.asarray(x, dtype=np.float64)
     if v.ndim == 0:
         v = np.full(3, float(v))
@@ -148,27 +148,31 @@ def _rgb3(x, name) -> np.ndarray:
     return v
 
 
-def _rgba(x, name) -> np.ndarray:
+def check_rgba(x, name) -> np.ndarray:
+    """`x` as a finite float64 RGBA (4,) array; a ValueError naming `name` else."""
     v = np.asarray(x, dtype=np.float64)
     if v.shape != (4,) or not np.all(np.isfinite(v)):
         raise ValueError(f"`{name}` must be a finite RGBA 4-tuple, got {x!r}")
     return v
 
 
-def _matrix(x, name) -> np.ndarray:
+def check_matrix(x, name) -> np.ndarray:
+    """`x` as a finite float64 (4, 4) matrix; a ValueError naming `name` else."""
     m = np.asarray(x, dtype=np.float64)
     if m.shape != (4, 4) or not np.all(np.isfinite(m)):
         raise ValueError(f"`{name}` must be a finite (4, 4) matrix, got shape {m.shape}")
     return m
 
 
-def _size(x, name) -> int:
+def check_size(x, name) -> int:
+    """`x` as an image size in pixels, an int in [1, 4096]; a ValueError naming `name` else."""
     if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or not 1 <= x <= 4096:
         raise ValueError(f"`{name}` must be an int in [1, 4096], got {x!r}")
     return int(x)
 
 
-def _mesh_arrays(vertices, normals, faces):
+def mesh_arrays(vertices, normals, faces):
+    """(vertices (n, 3), normals (n, 3), faces (m, 3)) checked, as float64 / int arrays."""
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or not np.all(np.isfinite(v)):
         raise ValueError(f"`vertices` must be a finite (n, 3) array, got shape {v.shape}")
@@ -185,7 +189,8 @@ def _mesh_arrays(vertices, normals, faces):
     return v, n, f
 
 
-def _points_arrays(points, normals):
+def points_arrays(points, normals):
+    """(points (n, 3), normals (n, 3)) checked, as float64 arrays."""
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or not np.all(np.isfinite(p)):
@@ -197,12 +202,14 @@ def _points_arrays(points, normals):
     return p, n
 
 
-def _check_choice(value, name, choices):
+def check_choice(value, name, choices):
+    """A ValueError naming `name` unless `value` is one of `choices`."""
     if value not in choices:
         raise ValueError(f"`{name}` must be one of {list(choices)!r}, got {value!r}")
 
 
-def _check_fixed_function_ranges(lights, mat):
+def check_fixed_function_ranges(lights, mat):
+    """A ValueError when a record is outside what glLight / glMaterial accept."""
     # Outside [0, 128] glMaterial/glLight raise GL_INVALID_VALUE and keep the old value.
     if not 0.0 <= mat["shininess"] <= _GL_SPECULAR_MAX:
         raise ValueError(
@@ -217,19 +224,21 @@ def _check_fixed_function_ranges(lights, mat):
             )
 
 
-def _points_layout(count: int) -> tuple[int, int]:
+def points_layout(count: int) -> tuple[int, int]:
+    """(width, height) of the framebuffer holding `count` points, one pixel each, row by row."""
     width = min(count, 256)
     return width, -(-count // width)
 
 
-def _pixel_ndc(count: int, width: int, height: int) -> np.ndarray:
+def pixel_ndc(count: int, width: int, height: int) -> np.ndarray:
     """NDC (x, y) of the centres of pixels 0..count-1, filled row by row from GL's bottom row."""
     i = np.arange(count)
     x = (2.0 * (i % width) + 1.0) / width - 1.0
     y = (2.0 * (i // width) + 1.0) / height - 1.0
     return np.stack([x, y], axis=1)
 
-def _finish_image(rgba, depth, return_coverage):
+def finish_image(rgba, depth, return_coverage):
+    """GL's bottom-up framebuffer as a float32 image with row 0 on top (and coverage, if asked)."""
     img = np.ascontiguousarray(rgba[::-1], dtype=np.float32)
     if not return_coverage:
         return img
@@ -237,54 +246,10 @@ def _finish_image(rgba, depth, return_coverage):
 
 
 # ----------------------------------------------------------------------------------------------
-# Availability
+# Process-wide state (contexts, programs, framebuffers; `opengl.gl_available`'s answer)
 
 
-_STATE: dict = {}
-
-
-def gl_available() -> tuple[bool, str]:
-    """Whether both GL profiles can be created here and run on llvmpipe.
-
-    Returns:
-        (ok, reason): reason is the renderer strings when ok, else what failed and how to fix it.
-    """
-    if "available" not in _STATE:
-        try:
-            core = renderer_string("core")
-            compat = renderer_string("compatibility")
-        except Exception as err:  # noqa: BLE001 - any failure means "not available", with why
-            _STATE["available"] = (
-                False,
-                f"OpenGL (Mesa llvmpipe over EGL) unavailable: {type(err).__name__}: {err}. "
-                "Install the system libraries with scripts/install-gl.sh (as root) and the Python "
-                "side with the `gl` extra (moderngl, glcontext, PyOpenGL).",
-            )
-        else:
-            bad = [s for s in (core, compat) if "llvmpipe" not in s]
-            if bad:
-                _STATE["available"] = (False, f"renderer is not Mesa llvmpipe: {bad[0]!r}")
-            else:
-                _STATE["available"] = (True, f"core: {core}; compatibility: {compat}")
-    return _STATE["available"]
-
-
-def renderer_string(profile: str = "core") -> str:
-    """`GL_RENDERER` and `GL_VERSION` of the "core" (GLSL) or "compatibility" context.
-
-    Creates the context on first use; raises if it cannot be created.
-    """
-    _check_choice(profile, "profile", ("core", "compatibility"))
-    if profile == "core":
-        from .glsl import _core
-
-        ctx = _core()
-        return f"{ctx.info['GL_RENDERER']} | {ctx.info['GL_VERSION']}"
-    from .fixed_function import _compat, _fixed_function_in_subprocess, _subprocess_call
-
-    if _fixed_function_in_subprocess():
-        return _subprocess_call("renderer_string", {}, {})["renderer"].item()
-    return _compat().renderer
+STATE: dict = {}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -23,21 +23,21 @@ import tempfile
 import numpy as np
 
 from ._egl import (
-    _STATE,
     MAX_LIGHTS,
-    _check_choice,
-    _check_fixed_function_ranges,
-    _finish_image,
-    _light_records,
-    _material_record,
-    _matrix,
-    _mesh_arrays,
-    _pixel_ndc,
-    _points_arrays,
-    _points_layout,
-    _rgb3,
-    _rgba,
-    _size,
+    STATE,
+    check_choice,
+    check_fixed_function_ranges,
+    check_matrix,
+    check_rgb,
+    check_rgba,
+    check_size,
+    finish_image,
+    light_records,
+    material_record,
+    mesh_arrays,
+    pixel_ndc,
+    points_arrays,
+    points_layout,
 )
 
 __all__ = ["render_fixed_function", "shade_fixed_function"]
@@ -142,9 +142,17 @@ class _Compat:
 
 
 def _compat() -> _Compat:
-    if "compat" not in _STATE:
-        _STATE["compat"] = _Compat()
-    return _STATE["compat"]
+    if "compat" not in STATE:
+        STATE["compat"] = _Compat()
+    return STATE["compat"]
+
+
+def renderer() -> str:
+    """`GL_RENDERER | GL_VERSION` of the compatibility-profile context (created on first use; in
+    the fixed-function subprocess when the pipeline runs there)."""
+    if _fixed_function_in_subprocess():
+        return _subprocess_call("renderer_string", {}, {})["renderer"].item()
+    return _compat().renderer
 
 
 def _f4(x):
@@ -239,8 +247,8 @@ def _ff_shade_records(p, n, lights, mat, ga, local_viewer, clamp):
     compat = _compat()
     GL = compat.GL
     count = len(p)
-    width, height = _points_layout(count)
-    ndc = _pixel_ndc(count, width, height)
+    width, height = points_layout(count)
+    ndc = pixel_ndc(count, width, height)
     with compat:
         compat.framebuffer(width, height)
         _ff_state(GL, lights, mat, ga, local_viewer, False, clamp, "smooth")
@@ -291,18 +299,18 @@ def render_fixed_function(vertices, normals, faces, lights, material, model_view
     Returns:
         float32 (H, W, 4) RGBA, row 0 at the top; with `return_coverage`, `(image, coverage)`.
     """
-    _check_choice(shading, "shading", ("gouraud", "smooth", "flat"))
-    _check_choice(lights_in, "lights_in", ("eye", "world"))
-    v, n, f = _mesh_arrays(vertices, normals, faces)
-    mv = _matrix(model_view, "model_view")
-    proj = _matrix(projection, "projection")
-    width, height = _size(width, "width"), _size(height, "height")
-    recs = _light_records(lights, mv if lights_in == "world" else None)
-    mat = _material_record(material)
-    _check_fixed_function_ranges(recs, mat)
+    check_choice(shading, "shading", ("gouraud", "smooth", "flat"))
+    check_choice(lights_in, "lights_in", ("eye", "world"))
+    v, n, f = mesh_arrays(vertices, normals, faces)
+    mv = check_matrix(model_view, "model_view")
+    proj = check_matrix(projection, "projection")
+    width, height = check_size(width, "width"), check_size(height, "height")
+    recs = light_records(lights, mv if lights_in == "world" else None)
+    mat = material_record(material)
+    check_fixed_function_ranges(recs, mat)
     options = dict(shading="flat" if shading == "flat" else "smooth",
-                   background=_rgba(background, "background"),
-                   ga=_rgb3(global_ambient, "global_ambient"), local_viewer=bool(local_viewer),
+                   background=check_rgba(background, "background"),
+                   ga=check_rgb(global_ambient, "global_ambient"), local_viewer=bool(local_viewer),
                    two_sided=bool(two_sided), clamp_vertex_colors=bool(clamp_vertex_colors),
                    return_coverage=bool(return_coverage))
     if _fixed_function_in_subprocess():
@@ -312,7 +320,7 @@ def render_fixed_function(vertices, normals, faces, lights, material, model_view
         rgba, depth = out["rgba"], out.get("depth")
     else:
         rgba, depth = _ff_render_records(v, n, f, recs, mat, mv, proj, width, height, **options)
-    return _finish_image(rgba, depth, return_coverage)
+    return finish_image(rgba, depth, return_coverage)
 
 
 def shade_fixed_function(points, normals, lights, material, *, global_ambient=0.2,
@@ -333,11 +341,11 @@ def shade_fixed_function(points, normals, lights, material, *, global_ambient=0.
     Returns:
         float32 (n, 3) RGB.
     """
-    p, n = _points_arrays(points, normals)
-    recs = _light_records(lights)
-    mat = _material_record(material)
-    _check_fixed_function_ranges(recs, mat)
-    ga = _rgb3(global_ambient, "global_ambient")
+    p, n = points_arrays(points, normals)
+    recs = light_records(lights)
+    mat = material_record(material)
+    check_fixed_function_ranges(recs, mat)
+    ga = check_rgb(global_ambient, "global_ambient")
     if _fixed_function_in_subprocess():
         out = _subprocess_call("shade", dict(p=p, n=n),
                                dict(lights=recs, mat=mat, ga=ga, local_viewer=bool(local_viewer),
@@ -386,7 +394,8 @@ def _subprocess_call(op: str, arrays: dict, options: dict) -> dict:
             return {k: out[k] for k in out.files}
 
 
-def _subprocess_main(src: str, dst: str) -> None:
+def subprocess_main(src: str, dst: str) -> None:
+    """The fixed-function subprocess: run the operation stored in the file `src`, write `dst`."""
     with np.load(src, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files if k != "__options__"}
         options = _from_json(json.loads(str(data["__options__"])))
@@ -414,4 +423,4 @@ def _subprocess_main(src: str, dst: str) -> None:
 
 
 if __name__ == "__main__":
-    _subprocess_main(sys.argv[1], sys.argv[2])
+    subprocess_main(sys.argv[1], sys.argv[2])

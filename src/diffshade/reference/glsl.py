@@ -30,20 +30,20 @@ import time
 import numpy as np
 
 from ._egl import (
-    _STATE,
     MAX_LIGHTS,
-    _check_choice,
-    _finish_image,
-    _light_records,
-    _material_record,
-    _matrix,
-    _mesh_arrays,
-    _pixel_ndc,
-    _points_arrays,
-    _points_layout,
-    _rgb3,
-    _rgba,
-    _size,
+    STATE,
+    check_choice,
+    check_matrix,
+    check_rgb,
+    check_rgba,
+    check_size,
+    finish_image,
+    light_records,
+    material_record,
+    mesh_arrays,
+    pixel_ndc,
+    points_arrays,
+    points_layout,
 )
 
 __all__ = ["render_glsl", "shade_glsl", "time_glsl_render", "GLSL_SHADINGS"]
@@ -272,20 +272,26 @@ void main() {
 
 def _core():
     """The process's moderngl core-profile context (created on first use)."""
-    if "core" not in _STATE:
+    if "core" not in STATE:
         import moderngl
 
         ctx = moderngl.create_standalone_context(backend="egl", require=330)
-        _STATE["core"] = ctx
-        _STATE["programs"] = {}
-    return _STATE["core"]
+        STATE["core"] = ctx
+        STATE["programs"] = {}
+    return STATE["core"]
+
+
+def renderer() -> str:
+    """`GL_RENDERER | GL_VERSION` of the core-profile context (created on first use)."""
+    ctx = _core()
+    return f"{ctx.info['GL_RENDERER']} | {ctx.info['GL_VERSION']}"
 
 
 def _program(variant: str):
     """Compiled program for "gouraud", "flat", "phong", "points", "phong_varyings" (renormalized)
     or "phong_varyings_raw" (as interpolated) (cached)."""
     ctx = _core()
-    programs = _STATE["programs"]
+    programs = STATE["programs"]
     if variant not in programs:
         defines = {
             "gouraud": "#define INTERP smooth\n",
@@ -339,7 +345,7 @@ def _set_lighting_uniforms(prog, lights, mat, *, global_ambient, local_viewer, m
 
 def _core_framebuffer(width, height):
     ctx = _core()
-    cache = _STATE.setdefault("fbos", {})
+    cache = STATE.setdefault("fbos", {})
     if (width, height) not in cache:
         colour = ctx.renderbuffer((width, height), components=4, dtype="f4")
         depth = ctx.depth_renderbuffer((width, height))
@@ -364,22 +370,22 @@ class _GLSLScene:
     def __init__(self, vertices, normals, faces, lights, material, model_view, projection,
                  width, height, *, shading, model, background, global_ambient, local_viewer,
                  two_sided, clamp_vertex_colors, lights_in, normalize_varyings=True):
-        _check_choice(shading, "shading", GLSL_SHADINGS)
+        check_choice(shading, "shading", GLSL_SHADINGS)
         if not isinstance(normalize_varyings, bool):
             raise TypeError(f"`normalize_varyings` must be True or False, got "
                             f"{normalize_varyings!r}")
         if not normalize_varyings and shading != "phong_varyings":
             raise ValueError("`normalize_varyings=False` applies to shading='phong_varyings' only")
-        _check_choice(model, "model", ("blinn", "phong"))
-        _check_choice(lights_in, "lights_in", ("eye", "world"))
-        v, n, f = _mesh_arrays(vertices, normals, faces)
-        mv = _matrix(model_view, "model_view")
-        proj = _matrix(projection, "projection")
-        self.width, self.height = _size(width, "width"), _size(height, "height")
-        self.background = _rgba(background, "background")
-        recs = _light_records(lights, mv if lights_in == "world" else None)
-        mat = _material_record(material)
-        ga = _rgb3(global_ambient, "global_ambient")
+        check_choice(model, "model", ("blinn", "phong"))
+        check_choice(lights_in, "lights_in", ("eye", "world"))
+        v, n, f = mesh_arrays(vertices, normals, faces)
+        mv = check_matrix(model_view, "model_view")
+        proj = check_matrix(projection, "projection")
+        self.width, self.height = check_size(width, "width"), check_size(height, "height")
+        self.background = check_rgba(background, "background")
+        recs = light_records(lights, mv if lights_in == "world" else None)
+        mat = material_record(material)
+        ga = check_rgb(global_ambient, "global_ambient")
         ctx = _core()
         self.ctx = ctx
         with ctx:
@@ -466,7 +472,7 @@ def render_glsl(vertices, normals, faces, lights, material, model_view, projecti
         rgba, depth = scene.draw(with_depth=return_coverage)
     finally:
         scene.release()
-    return _finish_image(rgba, depth, return_coverage)
+    return finish_image(rgba, depth, return_coverage)
 
 
 def time_glsl_render(vertices, normals, faces, lights, material, model_view, projection, width,
@@ -521,14 +527,14 @@ def shade_glsl(points, normals, lights, material, *, model="blinn", global_ambie
     Returns:
         float32 (n, 3) RGB.
     """
-    _check_choice(model, "model", ("blinn", "phong"))
-    p, n = _points_arrays(points, normals)
-    recs = _light_records(lights)
-    mat = _material_record(material)
-    ga = _rgb3(global_ambient, "global_ambient")
+    check_choice(model, "model", ("blinn", "phong"))
+    p, n = points_arrays(points, normals)
+    recs = light_records(lights)
+    mat = material_record(material)
+    ga = check_rgb(global_ambient, "global_ambient")
     count = len(p)
-    width, height = _points_layout(count)
-    ndc = _pixel_ndc(count, width, height)
+    width, height = points_layout(count)
+    ndc = pixel_ndc(count, width, height)
     import moderngl
 
     ctx = _core()
