@@ -79,7 +79,7 @@ from .geometry import primitives as _prim
 from .geometry.bezier import teapot as _teapot
 from .geometry.io import load_mesh
 from .geometry.mesh import Mesh
-from .io import _atomic
+from .io import save_text
 from .raster.camera import Camera
 from .raster.gbuffer import GBuffer, sphere_gbuffer
 from .raster.renderer import RenderOptions
@@ -743,12 +743,7 @@ def save_scene(scene: Scene, path: str | os.PathLike) -> str:
 
     path = Path(path)
     text = _compact(tomli_w.dumps(scene_to_dict(scene, folder=path.parent.absolute())))
-
-    def write(tmp):
-        with open(tmp, "w") as fh:
-            fh.write(text)
-
-    return _atomic(path, write, ".toml")
+    return save_text(path, text)        # UTF-8, as TOML requires
 
 
 _INNER_ARRAY = re.compile(r"\[\n((?:[ \t]+[^\[\]\n]+,\n)+)[ \t]*\]")

@@ -116,7 +116,7 @@ from ..raster.scene import Scene
 from . import least_squares as _ls
 from . import uncertainty as _unc
 from .goodness import goodness_of_fit, inflate
-from .least_squares import _prepare_target, solve
+from .least_squares import prepare_target, solve
 from .scene_problem import (
     SceneRender,
     UserRender,
@@ -556,12 +556,12 @@ def _error_bars(core, extra, params, free, images, tgt, t_axes, mask, m_axis, we
     """Per problem, on the host, what `fit` computes after its solve: ([(covariance, stderr,
     Identifiability) or None], [p]) with p the determined directions (the goodness's dof).
 
-    Each problem is set up as its separate fit sets it up (`least_squares._setup`, at the
+    Each problem is set up as its separate fit sets it up (`least_squares.setup_problem`, at the
     fitted values instead of the start), so its Jacobian, covariance and error bars are that
     fit's; the compiled Jacobian is shared by all problems (same shapes and static structure),
     so each costs one Jacobian evaluation."""
     opts = {**_SOLVE_DEFAULTS, **solve_kwargs}
-    solver = _ls._default_solver(opts["solver"], opts["rtol"], opts["atol"], opts["jacobian"],
+    solver = _ls.default_solver(opts["solver"], opts["rtol"], opts["atol"], opts["jacobian"],
                                  opts["linear_solver"])
     b = int(loss.shape[0])
     out, ps = [], []
@@ -572,11 +572,11 @@ def _error_bars(core, extra, params, free, images, tgt, t_axes, mask, m_axis, we
             out.append(None)
             ps.append(n_free)
             continue
-        setup = _ls._setup(core, extra, p_i, _problem_target(images, tgt, t_axes, i), free,
-                           None if mask is None else (mask[i] if m_axis == 0 else mask),
-                           None if weights is None else (weights[i] if w_axis == 0 else weights),
-                           opts["loss"], opts["huber_delta"], opts["bounded_colours"],
-                           opts["bounds"], solver, False)
+        setup = _ls.setup_problem(core, extra, p_i, _problem_target(images, tgt, t_axes, i), free,
+                                  None if mask is None else (mask[i] if m_axis == 0 else mask),
+                                  None if weights is None else (weights[i] if w_axis == 0 else weights),
+                                  opts["loss"], opts["huber_delta"], opts["bounded_colours"],
+                                  opts["bounds"], solver, False)
         cov, stderr, ident = _unc.uncertainty(setup, setup.y0, float(loss[i]),
                                               sigma2=1.0 if known_noise else None)
         out.append((cov, stderr, ident))
@@ -734,7 +734,7 @@ def fit_batch(render_fn: Callable[[PyTree], Array] | Scene, params0, targets=Non
         out = (p_dyn, loss, stats["num_steps"], sol.result, ok, reason)
         if known_noise:
             # the residuals and whitening at the solution, as `fit` forms them
-            img, scale, censor, _ = _prepare_target(target, m_i, w_i, None, image.shape)
+            img, scale, censor, _ = prepare_target(target, m_i, w_i, None, image.shape)
             raw = censored_residual(fn(params) - img, censor)
             out = out + (raw, scale)
         return out

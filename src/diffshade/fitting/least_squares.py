@@ -263,7 +263,7 @@ def _rendered_shape(render_fn, params0, extra):
         return jax.eval_shape(lambda p: render_fn(p, extra), params0)
 
 
-def _prepare_target(target, mask, weights, noise, rendered_shape):
+def prepare_target(target, mask, weights, noise, rendered_shape):
     """(image, scale, censor, noise) of a fit: scale = sqrt(weights) * mask / noise per sample
     (0 where masked out), censor the target's int8 censoring (or None)."""
     tgt = as_target(target, mask=mask, noise=noise)
@@ -314,8 +314,9 @@ def _prepare_target(target, mask, weights, noise, rendered_shape):
     return image, scale, censor, sigma
 
 
-def _setup(render_fn, extra, params0, target, free, mask, weights, loss, huber_delta,
-           bounded_colours, bounds, solver, checked, noise=None):
+def setup_problem(render_fn, extra, params0, target, free, mask, weights, loss, huber_delta,
+                  bounded_colours, bounds, solver, checked, noise=None):
+    """The checked problem of one `fit` (`fit_batch` sets each of its problems up with it)."""
     check_choice(loss, "loss", ("l2", "huber"))
     if not callable(render_fn):
         raise TypeError(f"`render_fn` must be callable, got {type(render_fn).__name__}")
@@ -374,7 +375,7 @@ def _setup(render_fn, extra, params0, target, free, mask, weights, loss, huber_d
                 (None, None) if mb is None else (_thaw(mb[0]), _thaw(mb[1])))))
     fixed = [x for x, f in zip(leaves, is_free, strict=True) if not f]
     rendered = _rendered_shape(render_fn, params0, extra)
-    target, scale, censor, sigma = _prepare_target(target, mask, weights, noise, rendered.shape)
+    target, scale, censor, sigma = prepare_target(target, mask, weights, noise, rendered.shape)
     args = (target, fixed, scale, extra, censor)
     options = {}
     if bounded:
@@ -397,7 +398,7 @@ def _check_max_steps(max_steps):
         raise ValueError(f"`max_steps` must be an integer >= 1, got {max_steps!r}")
 
 
-def _default_solver(solver, rtol, atol, jacobian, linear_solver):
+def default_solver(solver, rtol, atol, jacobian, linear_solver):
     """`solver`, or the default `BoundedLevenbergMarquardt` configured by `jacobian` and
     `linear_solver` (which only configure the default)."""
     check_choice(jacobian, "jacobian", JACOBIANS)
@@ -466,9 +467,9 @@ def solve(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=
     """
     _check_max_steps(max_steps)
     core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
-    solver = _default_solver(solver, rtol, atol, jacobian, linear_solver)
-    s = _setup(core, extra, params0, target, free, mask, weights, loss, huber_delta,
-               bounded_colours, bounds, solver, checked, noise)
+    solver = default_solver(solver, rtol, atol, jacobian, linear_solver)
+    s = setup_problem(core, extra, params0, target, free, mask, weights, loss, huber_delta,
+                      bounded_colours, bounds, solver, checked, noise)
     stop = jax.lax.stop_gradient
     sol = _run(s.problem, solver, stop(s.y0), stop(s.args), stop(s.options), max_steps)
     y = _implicit.attach(sol.value, s.args, s.problem.residuals, s.options.get("lower"),
@@ -637,9 +638,9 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
     """
     _check_max_steps(max_steps)
     core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
-    solver = _default_solver(solver, rtol, atol, jacobian, linear_solver)
-    setup = _setup(core, extra, params0, target, free, mask, weights, loss, huber_delta,
-                   bounded_colours, bounds, solver, checked, noise)
+    solver = default_solver(solver, rtol, atol, jacobian, linear_solver)
+    setup = setup_problem(core, extra, params0, target, free, mask, weights, loss, huber_delta,
+                          bounded_colours, bounds, solver, checked, noise)
     problem, args = setup.problem, setup.args
     bounded = setup.bounded
     dtype = jax.tree_util.tree_leaves(setup.y0)[0].dtype
