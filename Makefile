@@ -27,7 +27,7 @@ docs: $(STAMP)
 	$(VENV)/bin/mkdocs build --strict
 
 # Each benchmark times diffshade and its peers in the same run and prints ratios. `bench` runs
-# every row of the README's table (about 20 minutes; logs in results/benchmarks/), `bench-quick`
+# every row of docs/benchmarks.md (about 15 minutes; logs in results/benchmarks/), `bench-quick`
 # a smaller version of each.
 bench: $(STAMP)
 	bash benchmarks/table.sh $(PY)

@@ -3,6 +3,9 @@ site_description: Exact, fast and differentiable classic shading and isosurfaces
 docs_dir: docs
 site_dir: site
 strict: true
+validation:             # under strict, a link to a missing page or heading fails the build
+  links:
+    anchors: warn
 
 theme:
   name: material
@@ -59,10 +62,22 @@ exclude_docs: |
 
 nav:
   - Home: index.md
+  - Guide:
+      - Conventions: conventions.md
+      - The lighting equation: lighting.md
+      - Meshes, the rasterizer and render(): rendering.md
+      - Contours and isosurfaces: contours-and-isosurfaces.md
+      - Compatibility with scikit-image: skimage-compatibility.md
+      - Fitting lights and materials: fitting.md
+      - Fitting real images: fitting-real-images.md
+      - Datasets: datasets.md
+      - Scale: scale.md
+      # objects-and-poses.md (antialiased edges, poses, multi-object scenes) goes here
   - Command line: cli.md
   - Scene files: scene-files.md
-  - Fitting real images: fitting-real-images.md
-  - Compatibility with scikit-image: skimage-compatibility.md
+  - Benchmarks: benchmarks.md
+  - How it is tested: testing.md
+  - Layout: layout.md
   - Notebooks:
       - Lighting: notebooks/01_lighting.ipynb
       - Rendering: notebooks/02_rendering.ipynb

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Every row of the README's benchmark table, in one run: each command's output is printed and kept
+# Every row of the benchmark table (docs/benchmarks.md), in one run: each command's output is printed and kept
 # in results/benchmarks/<name>.txt, with the load average before it. Run it on a quiet machine.
 #
 #     bash benchmarks/table.sh [python]

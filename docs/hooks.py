@@ -100,11 +100,20 @@ def unplaced_names() -> list[str]:
     return [n for n, m in _public_names() if not m.startswith(prefixes)]
 
 
+def _site_link(m: re.Match) -> str:
+    """A README link in the site: `docs/x.md#a` (GitHub's path) becomes `x.md#a` (the site's
+    pages live in docs/); a link to any other file of the repository becomes plain text."""
+    label, target = m.group(1), m.group(2)
+    if target.startswith("docs/"):
+        return f"[{label}]({target.removeprefix('docs/')})"
+    return f"{label} (`{target}`)"
+
+
 def front_page() -> str:
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    # links to files outside docs/ become plain text, and so do images outside docs/img/;
-    # images move from docs/img/ to img/
-    text = LINK.sub(lambda m: f"{m.group(1)} (`{m.group(2)}`)", text)
+    # links into docs/ become links between pages; links to other files of the repository
+    # become plain text, and so do images outside docs/img/; images move from docs/img/ to img/
+    text = LINK.sub(_site_link, text)
     text = IMAGE.sub(lambda m: f"{m.group(1)} (`{m.group(2)}`)", text)
     return text.replace("](docs/img/", "](img/")
 

@@ -70,6 +70,11 @@ def test_mkdocs_build_strict(site):
         assert (site / "notebooks" / nb.stem / "index.html").is_file(), nb.name
     index = (site / "index.html").read_text(encoding="utf-8")
     assert "A tour of the API" in index and 'src="img/' in index
+    # the README's links into docs/ (GitHub paths) are links between the site's pages
+    for page in ("conventions", "benchmarks", "skimage-compatibility"):
+        assert f'href="{page}/' in index, page
+        assert (site / page / "index.html").is_file(), page
+    assert 'href="docs/' not in index
 
 
 # ----------------------------------------------------------------------------------------------
