@@ -38,6 +38,8 @@ _LAZY = {
     'solve': ('.fitting', 'solve'),
     'woodham': ('.fitting', 'woodham'),
     'Mesh': ('.geometry', 'Mesh'),
+    'Transform': ('.geometry', 'Transform'),
+    'laplacian': ('.geometry', 'laplacian'),
     'cube': ('.geometry', 'cube'),
     'face_normals': ('.geometry', 'face_normals'),
     'height_field': ('.geometry', 'height_field'),
@@ -82,6 +84,8 @@ _LAZY = {
     'isosurface_area': ('.iso', 'surface_area'),
     'Camera': ('.raster', 'Camera'),
     'Fragments': ('.raster', 'Fragments'),
+    'Object': ('.raster', 'Object'),
+    'scene_mesh': ('.raster', 'scene_mesh'),
     'GBuffer': ('.raster', 'GBuffer'),
     'RenderOptions': ('.raster', 'RenderOptions'),
     'Scene': ('.raster', 'Scene'),
@@ -157,6 +161,8 @@ if _TYPE_CHECKING:     # static analysers and IDEs see the names as plain import
     from .fitting import solve as solve
     from .fitting import woodham as woodham
     from .geometry import Mesh as Mesh
+    from .geometry import Transform as Transform
+    from .geometry import laplacian as laplacian
     from .geometry import cube as cube
     from .geometry import face_normals as face_normals
     from .geometry import height_field as height_field
@@ -201,6 +207,8 @@ if _TYPE_CHECKING:     # static analysers and IDEs see the names as plain import
     from .iso import surface_area as isosurface_area  # noqa: F401
     from .raster import Camera as Camera
     from .raster import Fragments as Fragments
+    from .raster import Object as Object
+    from .raster import scene_mesh as scene_mesh
     from .raster import GBuffer as GBuffer
     from .raster import RenderOptions as RenderOptions
     from .raster import Scene as Scene

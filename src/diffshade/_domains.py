@@ -28,7 +28,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-__all__ = ["DOMAIN_BOUNDS", "COLOUR_FIELDS", "domain_tree", "leaf_names", "path_name",
+__all__ = ["DOMAIN_BOUNDS", "COLOUR_FIELDS", "domain_tree", "leaf_names", "path_name", "display_path",
            "leaf_domain", "domain_error"]
 
 COLOUR_FIELDS = ("ambient", "diffuse", "specular", "emission")
@@ -75,6 +75,13 @@ def domain_tree(params, bounded_colours=False, default="real"):
         lambda path, _leaf: leaf_domain(params, path, bounded_colours, default), params)
 
 
+def display_path(tree, path):
+    """The key path of a leaf of `tree` as users read it: a root class may define
+    `_display_path(self, path)` to rename (a one-object Scene drops its `objects[0].`)."""
+    hook = getattr(type(tree), "_display_path", None)
+    return tuple(path) if hook is None else tuple(hook(tree, tuple(path)))
+
+
 def path_name(path, root: str = "") -> str:
     """A readable leaf name from a JAX key path: `lights[0].position`, `material.diffuse`;
     a top-level dict key is written bare (`{"lights": ...}` gives `lights[0].position`)."""
@@ -97,7 +104,7 @@ def leaf_names(params) -> list[str]:
     """Readable names of the leaves, e.g. "lights[0].position", "material.diffuse"."""
     out = []
     for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]:
-        s = jax.tree_util.keystr(path)
+        s = jax.tree_util.keystr(display_path(params, path))
         out.append(s[1:] if s.startswith(".") else (s or "params"))
     return out
 

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._domains import DOMAIN_BOUNDS, domain_error, leaf_domain, path_name
+from ._domains import DOMAIN_BOUNDS, display_path, domain_error, leaf_domain, path_name
 
 
 def is_concrete(x) -> bool:
@@ -125,7 +125,7 @@ def _plan(trees, treedef):
     names, domains = [], []
     for root, tree, default in trees:
         for path, _ in jax.tree_util.tree_flatten_with_path(tree)[0]:
-            names.append(path_name(path, root))
+            names.append(path_name(display_path(tree, path), root))
             domains.append(leaf_domain(tree, path, default=default))
     plan = (tuple(names), tuple(domains), {})
     if key is not None:

@@ -354,7 +354,7 @@ def fit_dataset(targets: Sequence[str | os.PathLike] | str | os.PathLike, scene,
         raise busy
     try:
         todo = [f for f in files if f.name not in done]
-        dtype = scene.material.diffuse.dtype
+        dtype = scene.objects[0].material.diffuse.dtype
         bar = None
         if progress and todo:
             from tqdm import tqdm

@@ -53,6 +53,7 @@ from . import multistart as _ms
 from . import uncertainty as _unc
 from .bounded_lm import JACOBIANS, LINEAR_SOLVERS, REASONS, BoundedLevenbergMarquardt
 from .checks import check_leaf
+from .._domains import display_path
 from .domains import (
     check_start,
     domain_tree,
@@ -741,6 +742,9 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
                 message += (f"; stderr inflated by sqrt(reduced chi^2) = "
                             f"{np.sqrt(good.reduced_chi2):.3g}")
         warnings.warn(f"fit: {message}", UserWarning, stacklevel=2)
+    if isinstance(params, Scene) and params.camera is not None:
+        # a fitted look-at camera: its model_view and recipe from the fitted eye/target/up
+        params = eqx.tree_at(lambda s: s.camera, params, params.camera.refreshed())
     return FitResult(params=params, loss=final, steps=steps, result=sol.result, converged=ok,
                      message=message, history=history, seconds=seconds, covariance=cov,
                      stderr=stderr, identifiability=ident,
@@ -792,6 +796,6 @@ def free_leaf_domains(params, free, *, bounded_colours=False) -> list[tuple[str,
     for (path, d), m in zip(jax.tree_util.tree_flatten_with_path(domains)[0],
                             jax.tree_util.tree_leaves(mask), strict=True):
         if m:
-            out.append((jax.tree_util.keystr(path), d))
+            out.append((jax.tree_util.keystr(display_path(domains, path)), d))
     return out
 

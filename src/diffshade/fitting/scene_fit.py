@@ -37,5 +37,5 @@ def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100) -> Fi
     `diffshade.Target`); returns the `FitResult` (`.params` is the fitted Scene, `.stderr` its
     standard errors, `.explained` whether the model explains a target of known noise).
     Free geometry or camera leaves re-rasterize at every evaluation (fit's own slot capacity)."""
-    target = rgb_target(target, scene.material.diffuse.dtype)
+    target = rgb_target(target, scene.objects[0].material.diffuse.dtype)
     return fit(scene, target, free=free, progress=progress, max_steps=max_steps)

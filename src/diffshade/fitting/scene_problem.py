@@ -5,9 +5,9 @@ target's channel count (3 for RGB, 4 for RGBA). When no free leaf can move a sil
 (`changes_coverage`: lights, materials, global ambient, background), the scene is rasterized
 once, here, and only shading runs inside the solve.
 
-Otherwise (free geometry or camera leaves of a mesh scene) every residual evaluation
-rasterizes, under jit, so the number of (triangle, tile) chunk slots must be fixed beforehand:
-it is counted here, on the host, for the start scene, and the capacity is twice that count
+Otherwise (free geometry, pose (`objects[i].transform`) or camera leaves of a mesh scene)
+every residual evaluation rasterizes, under jit, so the number of (triangle, tile) chunk slots
+must be fixed beforehand: it is counted here, on the host, for the start scene, and the capacity is twice that count
 rounded up (`capacity=` overrides it). A trial point whose frame needs more slots than the
 capacity renders as NaN, which the default solver (`BoundedLevenbergMarquardt`) rejects like
 any other non-finite trial: it shortens the step and tries again, never draws a frame with
@@ -31,12 +31,12 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._validate import is_concrete
 from ..raster import scene as scene_module
-from ..raster.gbuffer import GBuffer
 from ..raster.rasterizer import Fragments, _best_chunk, _round_capacity, count_chunks
 from ..raster.scene import Scene
 
@@ -62,8 +62,7 @@ class SceneRender(eqx.Module):
     chunk: int | None = eqx.field(static=True, default=None)
 
     def __call__(self, scene, fragments, limit=None):
-        if fragments is not None or self.capacity is None or isinstance(scene.geometry,
-                                                                         GBuffer):
+        if fragments is not None or self.capacity is None or scene.has_gbuffer:
             img = scene_module.render_scene(scene, fragments=fragments)
             return img[..., : self.channels]
         frags = scene_module.rasterize_scene(scene, capacity=self.capacity, chunk=self.chunk,
@@ -82,8 +81,7 @@ def capacity_note(render: SceneRender, scene: Scene, near: float = 0.95) -> str 
     so the fit may have stopped at that limit rather than at a minimum. None otherwise (also
     for a traced scene). Checked on the host after the solve: a callback inside the solve
     would keep its compiled program out of JAX's persistent cache."""
-    if render.capacity is None or isinstance(scene.geometry, GBuffer) or not _is_concrete_scene(
-            scene):
+    if render.capacity is None or scene.has_gbuffer or not _is_concrete_scene(scene):
         return None
     need = _slot_counts(scene)[render.chunk or 8]
     if need < near * render.capacity:
@@ -106,15 +104,15 @@ class UserRender(eqx.Module):
 def _slot_counts(scene: Scene) -> dict[int, int]:
     """`count_chunks` of a concrete mesh scene with its camera: {tile side: slots}."""
     cam = scene.camera
-    return count_chunks(scene.geometry, model_view=cam.model_view, projection=cam.projection,
+    return count_chunks(scene_module.scene_mesh(scene)[0], model_view=cam.view_matrix,
+                        projection=cam.projection,
                         width=cam.width, height=cam.height,
                         cull_backfaces=scene.options.cull_backfaces)
 
 
 def _is_concrete_scene(scene: Scene) -> bool:
-    cam = scene.camera
-    return all(is_concrete(a) for a in (scene.geometry.vertices, scene.geometry.faces,
-                                        cam.model_view, cam.projection))
+    moving = (tuple((o.geometry, o.transform) for o in scene.objects), scene.camera)
+    return all(is_concrete(a) for a in jax.tree_util.tree_leaves(moving))
 
 
 def check_capacity(capacity):
@@ -179,7 +177,8 @@ def scene_render_fn(scene: Scene, target, free, capacity: int | None = None):
         raise TypeError(f"`scene` must be a diffshade Scene, got {type(scene).__name__}")
     capacity = check_capacity(capacity)
     channels = check_target_shape(scene, np.shape(target))
-    if isinstance(scene.geometry, GBuffer):
+    scene_module.check_free_camera(scene, free)
+    if scene.has_gbuffer:
         if capacity is not None:
             raise ValueError("`capacity` applies to mesh scenes; a GBuffer scene is shaded "
                              "directly, without rasterization")
@@ -240,7 +239,8 @@ def batch_scene_render(starts, target_shape, free, capacity: int | None = None,
     scene = starts[0]
     capacity = check_capacity(capacity)
     channels = check_target_shape(scene, target_shape)
-    if isinstance(scene.geometry, GBuffer):
+    scene_module.check_free_camera(scene, free)
+    if scene.has_gbuffer:
         if capacity is not None:
             raise ValueError("`capacity` applies to mesh scenes; a GBuffer scene is shaded "
                              "directly, without rasterization")

@@ -1,4 +1,5 @@
-"""Geometry: triangle meshes, primitives, normals, Bezier patches, parametric/implicit surfaces."""
+"""Geometry: triangle meshes, primitives, normals, poses, Bezier patches, parametric/implicit
+surfaces."""
 
 from .. import _compilation_cache  # noqa: F401  (configures JAX's cache before any compile)
 from . import transforms as transforms
@@ -14,12 +15,15 @@ from .bezier import tube_patches as tube_patches
 from .io import load_mesh as load_mesh
 from .mesh import Mesh as Mesh
 from .mesh import concatenate as concatenate
+from .mesh import laplacian as laplacian
 from .normals import face_areas as face_areas
 from .normals import face_normals as face_normals
 from .normals import implicit_normals as implicit_normals
 from .normals import parametric_normals as parametric_normals
 from .normals import safe_normalize as safe_normalize
 from .normals import vertex_normals as vertex_normals
+from .pose import Transform as Transform
+from .pose import rotation_matrix as rotation_matrix
 from .primitives import cube as cube
 from .primitives import height_field as height_field
 from .primitives import icosphere as icosphere

@@ -22,7 +22,7 @@ from jaxtyping import Array, Float, Int
 
 from .._validate import as_float_array, check_finite, is_concrete
 
-__all__ = ["Mesh", "concatenate"]
+__all__ = ["Mesh", "concatenate", "laplacian"]
 
 
 class Mesh(eqx.Module):
@@ -119,3 +119,32 @@ def concatenate(meshes) -> Mesh:
     if all(m.normals is not None for m in meshes):
         n = jnp.concatenate([m.normals for m in meshes])
     return Mesh(v, f, n)
+
+
+def laplacian(mesh: Mesh) -> Float[Array, "n 3"]:
+    """The uniform graph Laplacian of the vertex positions, (n, 3): for each vertex,
+    `v_i - mean(v_j for j a neighbour of i)`, neighbours being the vertices it shares an edge
+    with (each edge counted once, however many faces share it). A vertex on no edge gives 0.
+
+    Zero on a flat regular grid's interior and for any affine image of it; use it as a
+    smoothness residual on free vertex positions, e.g. `ds.fit(render_fn, ...)` with
+    `lambda m: ds.laplacian(m).ravel() * weight` appended to the image residuals. Works under
+    jit, vmap and grad (the edge list is deduplicated with a sort, static shapes).
+    """
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"`mesh` must be a diffshade Mesh, got {type(mesh).__name__}")
+    v, f = mesh.vertices, mesh.faces
+    n = v.shape[0]
+    e = jnp.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], 0)
+    lo, hi = jnp.minimum(e[:, 0], e[:, 1]), jnp.maximum(e[:, 0], e[:, 1])
+    order = jnp.lexsort((hi, lo))
+    lo, hi = lo[order], hi[order]
+    first = jnp.concatenate([jnp.ones((1,), bool),
+                             (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
+    w = (first & (lo != hi)).astype(v.dtype)
+    deg = (jnp.zeros((n,), v.dtype).at[lo].add(w).at[hi].add(w))
+    total = (jnp.zeros_like(v).at[lo].add(w[:, None] * v[hi])
+             .at[hi].add(w[:, None] * v[lo]))
+    has = deg > 0
+    mean = total / jnp.where(has, deg, 1.0)[:, None]
+    return jnp.where(has[:, None], v - mean, 0.0)

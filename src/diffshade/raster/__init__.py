@@ -7,6 +7,8 @@ from .. import _compilation_cache  # noqa: F401  (configures JAX's cache before 
 from .camera import Camera as Camera
 from .gbuffer import GBuffer as GBuffer
 from .gbuffer import sphere_gbuffer as sphere_gbuffer
+from .objects import Object as Object
+from .objects import scene_mesh as scene_mesh
 from .rasterizer import Fragments as Fragments
 from .rasterizer import count_chunks as count_chunks
 from .rasterizer import rasterize as rasterize

@@ -14,6 +14,15 @@ Build one from the matrices, or with `Camera.look_at(eye, target, up, fov_y=...,
 A camera is a pytree: its matrices are differentiable leaves, but rendering holds coverage fixed,
 so gradients with respect to the camera only flow through shading (eye-space positions), not
 through silhouettes.
+
+Look-at cameras as parameters. `Camera.look_at` also keeps `eye`, `target` and `up` as (3,)
+leaves, and the view it renders with, `camera.view_matrix`, is derived from them:
+`look_at(eye, target, up)`. So `fit(scene, target, free=lambda s: s.camera.eye)` moves the
+camera (it re-rasterizes at every evaluation, as any free camera leaf does). `model_view` keeps
+the matrix they gave at construction (for reading, and for scene files); while `eye`, `target`
+and `up` hold their construction values, a concrete camera renders with `model_view` itself
+(bit for bit the matrix `look_at` built). A camera built from matrices (`Camera(model_view=...)`,
+`Camera.orthographic`) has `eye = target = up = None` and renders with `model_view`.
 """
 
 from __future__ import annotations
@@ -95,14 +104,59 @@ class Camera(eqx.Module):
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
     recipe: tuple | None = eqx.field(static=True, default=None)
+    eye: Float[Array, "3"] | None = None
+    target: Float[Array, "3"] | None = None
+    up: Float[Array, "3"] | None = None
 
     def __init__(self, model_view: Float[ArrayLike, "4 4"], projection: Float[ArrayLike, "4 4"],
-                 width: int, height: int, recipe: tuple | None = None):
+                 width: int, height: int, recipe: tuple | None = None, *,
+                 eye: Float[ArrayLike, "3"] | None = None,
+                 target: Float[ArrayLike, "3"] | None = None,
+                 up: Float[ArrayLike, "3"] | None = None):
         self.model_view = _matrix(model_view, "model_view")
         self.projection = _matrix(projection, "projection")
         self.width = _size(width, "width")
         self.height = _size(height, "height")
         self.recipe = recipe
+        given = [x is not None for x in (eye, target, up)]
+        if any(given) and not all(given):
+            raise ValueError("`eye`, `target` and `up` go together (a look-at camera): give all "
+                             "three or none")
+        if all(given):
+            _check_view(eye, target, up)
+            eye, target, up = (as_float_array(x, n) for x, n in ((eye, "eye"),
+                                                                  (target, "target"), (up, "up")))
+        self.eye, self.target, self.up = eye, target, up
+
+    @property
+    def view_matrix(self) -> Float[Array, "4 4"]:
+        """(4, 4) the object/world -> eye matrix the camera renders with: `model_view`, or for a
+        look-at camera `look_at(eye, target, up)` (`model_view` itself while they keep their
+        construction values and are concrete; see the module docstring)."""
+        if self.eye is None:
+            return self.model_view
+        vecs = (self.eye, self.target, self.up)
+        if all(is_concrete(x) for x in vecs):
+            rec = self.recipe_dict() or {}
+            if all(k in rec and np.array_equal(np.asarray(x),
+                                               np.asarray(rec[k], np.asarray(x).dtype))
+                   for k, x in zip(("eye", "target", "up"), vecs, strict=True)):
+                return self.model_view
+            _check_view(*vecs)          # errors name eye / target / up
+        return T.look_at(*vecs).astype(self.model_view.dtype)
+
+    def refreshed(self) -> Camera:
+        """A concrete look-at camera rebuilt from its current `eye`, `target`, `up` (its
+        `model_view` and recipe up to date, e.g. after a fit moved them); other cameras as
+        they are."""
+        if self.eye is None or not all(is_concrete(x) for x in (self.eye, self.target, self.up)):
+            return self
+        rec = self.recipe_dict() or {}
+        if rec.get("kind") != "look_at" or self.view_matrix is self.model_view:
+            return self
+        return Camera.look_at(self.eye, self.target, self.up, fov_y=rec["fov_y"],
+                              width=self.width, height=self.height, near=rec["near"],
+                              far=rec["far"])
 
     @property
     def aspect(self) -> float:
@@ -115,6 +169,9 @@ class Camera(eqx.Module):
                 width: int = 256, height: int = 256, near: float = 0.1,
                 far: float = 100.0) -> Camera:
         """A perspective camera at `eye` looking at `target` (`gluLookAt` + `gluPerspective`).
+
+        `eye`, `target` and `up` are kept as (3,) leaves that the camera's view is derived from
+        (`free=lambda s: s.camera.eye` in `fit`).
 
         Args:
             eye, target, up: (3,) world-space points / direction: finite, `eye != target`,
@@ -135,7 +192,7 @@ class Camera(eqx.Module):
                   ("far", float(far)))
         return cls(T.look_at(eye, target, up), T.perspective(float(fov_y), width / height,
                                                              float(near), float(far)),
-                   width, height, recipe)
+                   width, height, recipe, eye=eye, target=target, up=up)
 
     @classmethod
     def orthographic(cls, *, width: int = 256, height: int = 256, left: float = -1.0,

@@ -52,7 +52,7 @@ from .rasterizer import (
     _under_trace,
 )
 from .renderer import RenderOptions, render
-from .scene import Scene
+from .scene import Scene, scene_mesh
 
 __all__ = ["render_tiled", "tile_grid"]
 
@@ -124,7 +124,7 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
             scene = scene.replace(**overrides)
         h, w = scene.size
         _check_out(out, on_tile, h, w)
-        if isinstance(scene.geometry, GBuffer):
+        if scene.has_gbuffer:
             def draw(r0, c0, th, tw):
                 g = scene.geometry
                 sub = GBuffer(points=g.points[r0:r0 + th, c0:c0 + tw],
@@ -133,7 +133,8 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
                 return render(scene.replace(geometry=sub))
             return _assemble(draw, h, w, tile, False, out, on_tile)
         cam = scene.camera
-        mesh, mv, proj = scene.geometry, cam.model_view, cam.projection
+        # every object posed, one mesh: the tiles rasterize what rasterize_scene does
+        mesh, mv, proj = scene_mesh(scene)[0], cam.view_matrix, cam.projection
         cull = scene.options.cull_backfaces
 
         def shade_tile(frags):
