@@ -38,6 +38,8 @@ _LAZY = {
     'solve': ('.fitting', 'solve'),
     'woodham': ('.fitting', 'woodham'),
     'Mesh': ('.geometry', 'Mesh'),
+    'Transform': ('.geometry', 'Transform'),
+    'laplacian': ('.geometry', 'laplacian'),
     'cube': ('.geometry', 'cube'),
     'face_normals': ('.geometry', 'face_normals'),
     'height_field': ('.geometry', 'height_field'),
@@ -82,6 +84,8 @@ _LAZY = {
     'isosurface_area': ('.iso', 'surface_area'),
     'Camera': ('.raster', 'Camera'),
     'Fragments': ('.raster', 'Fragments'),
+    'Object': ('.raster', 'Object'),
+    'scene_mesh': ('.raster', 'scene_mesh'),
     'GBuffer': ('.raster', 'GBuffer'),
     'RenderOptions': ('.raster', 'RenderOptions'),
     'Scene': ('.raster', 'Scene'),
@@ -157,11 +161,13 @@ if _TYPE_CHECKING:     # static analysers and IDEs see the names as plain import
     from .fitting import solve as solve
     from .fitting import woodham as woodham
     from .geometry import Mesh as Mesh
+    from .geometry import Transform as Transform
     from .geometry import cube as cube
     from .geometry import face_normals as face_normals
     from .geometry import height_field as height_field
     from .geometry import icosphere as icosphere
     from .geometry import implicit_mesh as implicit_mesh
+    from .geometry import laplacian as laplacian
     from .geometry import load_mesh as load_mesh
     from .geometry import parametric_mesh as parametric_mesh
     from .geometry import plane as plane
@@ -202,6 +208,7 @@ if _TYPE_CHECKING:     # static analysers and IDEs see the names as plain import
     from .raster import Camera as Camera
     from .raster import Fragments as Fragments
     from .raster import GBuffer as GBuffer
+    from .raster import Object as Object
     from .raster import RenderOptions as RenderOptions
     from .raster import Scene as Scene
     from .raster import count_chunks as count_chunks
@@ -210,6 +217,7 @@ if _TYPE_CHECKING:     # static analysers and IDEs see the names as plain import
     from .raster import rasterize_scene as rasterize_scene
     from .raster import render as render
     from .raster import render_tiled as render_tiled
+    from .raster import scene_mesh as scene_mesh
     from .raster import shade_fragments as shade_fragments
     from .raster import sphere_gbuffer as sphere_gbuffer
     from .scene_file import SceneFileError as SceneFileError
