@@ -20,7 +20,7 @@ from ..shading.lighting import as_light_list
 from ..shading.lights import Light
 from ..shading.materials import Material
 from .rasterizer import Fragments, rasterize
-from .renderer import RenderOptions, check_leaves, shade_fragments
+from .renderer import RenderOptions, antialias_edges, check_leaves, shade_fragments
 from .scene import Scene, render_scene
 from .tiles import check_tile, is_traced, render_tiled
 
@@ -120,6 +120,9 @@ def render(
             fragments = rasterize(mesh, model_view=model_view, projection=projection,
                                   width=width, height=height, cull_backfaces=opts.cull_backfaces,
                                   capacity=capacity)
-        return shade_fragments(fragments, mesh, lights, material, model_view=model_view,
+        rgba = shade_fragments(fragments, mesh, lights, material, model_view=model_view,
                                background=background, global_ambient=global_ambient,
                                back_material=back_material, options=opts)
+        if opts.antialias:
+            rgba = antialias_edges(rgba, fragments, mesh, model_view, projection, width, height)
+        return rgba

@@ -74,9 +74,10 @@ from ..shading.lighting import MODELS, as_light_list, shade
 from ..shading.lights import DirectionalLight, Light, SpotLight
 from ..shading.materials import Material
 from ..shading.varyings import components, fragment_colours, single_lights, vertex_varyings
+from .antialias import antialias
 from .rasterizer import Fragments, materialize
 
-__all__ = ["shade_fragments", "lights_to_eye", "check_leaves", "RenderOptions", "SHADINGS"]
+__all__ = ["shade_fragments", "antialias_edges", "lights_to_eye", "check_leaves", "RenderOptions", "SHADINGS"]
 
 SHADINGS = ("flat", "gouraud", "phong", "phong_varyings")
 _FLAT_RULES = ("centroid", "last_vertex")
@@ -259,6 +260,10 @@ class RenderOptions:
         normalize_varyings: with "phong_varyings", renormalize the interpolated N, L, E per
             pixel (True, default) or use them as interpolated (False: the course's WebGL
             fragment shader, which normalizes only L + E). False with another shading raises.
+        antialias: blend the pixels on silhouette and occlusion edges by where the edge crosses
+            them (`diffshade.raster.antialias`), so that the image and its gradient change
+            continuously with the vertices, poses and camera. False (default) keeps the aliased,
+            OpenGL-conformant image. Meshes only.
     """
 
     shading: str = "gouraud"
@@ -271,6 +276,7 @@ class RenderOptions:
     cull_backfaces: bool = False
     clamp: bool = False
     normalize_varyings: bool = True
+    antialias: bool = False
 
     def __post_init__(self):
         check_choice(self.shading, "shading", SHADINGS)
@@ -278,7 +284,7 @@ class RenderOptions:
         check_choice(self.lights_in, "lights_in", ("eye", "world"))
         check_choice(self.flat_rule, "flat_rule", _FLAT_RULES)
         for name in ("local_viewer", "two_sided", "clamp_vertex_colors", "cull_backfaces",
-                     "clamp", "normalize_varyings"):
+                     "clamp", "normalize_varyings", "antialias"):
             value = getattr(self, name)
             if not isinstance(value, bool | np.bool_):
                 raise TypeError(f"`{name}` must be True or False, got {value!r}")
@@ -335,6 +341,15 @@ def check_global_ambient(global_ambient):
     if isinstance(ga, np.ndarray) and np.any(ga < 0):
         raise ValueError(f"`global_ambient` must be >= 0, got {ga!r}")
     return ga
+
+
+def antialias_edges(rgba, fragments, mesh, model_view, projection, width, height, offset=(0, 0)):
+    """`antialias` of an image of `mesh` drawn with these camera matrices; `offset` (row0, col0)
+    places a region of the frame."""
+    mvp = jnp.asarray(_host_or_traced(projection, "projection")) @ jnp.asarray(
+        _host_or_traced(model_view, "model_view"))
+    return antialias(rgba, fragments, mesh.vertices, mesh.faces, mvp, width=width, height=height,
+                     offset=offset)
 
 
 def check_leaves(mesh, lights, material, back_material, model_view, projection, background,

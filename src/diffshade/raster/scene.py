@@ -46,6 +46,7 @@ from .objects import Object, as_objects, object_meshes, scene_mesh, shade_object
 from .rasterizer import Fragments, rasterize
 from .renderer import (
     RenderOptions,
+    antialias_edges,
     check_background,
     check_global_ambient,
     lights_to_eye,
@@ -151,6 +152,9 @@ class Scene(eqx.Module):
         if gbuffer and opts.shading == "phong_varyings":
             raise ValueError("shading='phong_varyings' interpolates per-vertex vectors and needs a "
                              "Mesh; a GBuffer is lit exactly per pixel (use the default shading)")
+        if gbuffer and opts.antialias:
+            raise ValueError("`antialias=True` blends the edges of rasterized triangles and needs "
+                             "a Mesh; a GBuffer has no edges")
         if gbuffer and opts.lights_in == "world" and camera is None:
             raise ValueError("`lights_in='world'` with a GBuffer needs a `camera` whose "
                              "model_view maps the lights to eye space")
@@ -317,9 +321,14 @@ def render_scene(scene: Scene, *, fragments: Fragments | None = None,
         meshes = object_meshes(scene)
         if fragments is None:
             fragments = rasterize_scene(scene)
-        return shade_objects(fragments, scene, lights=list(scene.lights),
+        rgba = shade_objects(fragments, scene, lights=list(scene.lights),
                              model_view=scene.camera.view_matrix, options=scene.options,
                              meshes=meshes)
+        if scene.options.antialias:
+            cam = scene.camera
+            rgba = antialias_edges(rgba, fragments, scene_mesh(scene)[0], cam.view_matrix,
+                                   cam.projection, cam.width, cam.height)
+        return rgba
 
 
 def _picked_ids(scene: Scene, free) -> set[int]:

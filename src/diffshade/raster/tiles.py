@@ -51,7 +51,7 @@ from .rasterizer import (
     run_compiled,
     under_trace,
 )
-from .renderer import RenderOptions, shade_fragments
+from .renderer import RenderOptions, antialias_edges, shade_fragments
 from .scene import Scene, render_scene, scene_mesh
 
 __all__ = ["render_tiled", "tile_grid"]
@@ -135,10 +135,11 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
         cam = scene.camera
         # every object posed, one mesh: the tiles rasterize what rasterize_scene does
         mesh, mv, proj = scene_mesh(scene)[0], cam.view_matrix, cam.projection
-        cull = scene.options.cull_backfaces
+        cull, aa = scene.options.cull_backfaces, scene.options.antialias
+        plain = scene.replace(antialias=False) if aa else scene
 
         def shade_tile(frags):
-            return render_scene(scene, fragments=frags)
+            return render_scene(plain, fragments=frags)
     elif isinstance(scene_or_mesh, Mesh):
         missing = [n for n, v in (("lights", lights), ("material", material),
                                   ("model_view", model_view), ("projection", projection),
@@ -156,7 +157,7 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
         for k in overrides:
             del kwargs[k]
         opts = RenderOptions.build(kwargs.pop("options", None), overrides)
-        cull = opts.cull_backfaces
+        cull, aa = opts.cull_backfaces, opts.antialias
         _check_out(out, on_tile, h, w)
 
         def shade_tile(frags):
@@ -172,6 +173,13 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
     grid = list(tile_grid(w, h, tile))
     shapes = {(r0, c0): ((min(tile, h), min(tile, w)) if pad_tiles else (th, tw))
               for r0, c0, th, tw in grid}
+    # Antialiasing blends pairs of neighbouring pixels: each tile is drawn with a one-pixel halo
+    # (its window starts a row and a column earlier where the frame allows) and cropped.
+    halo = 1 if aa else 0
+
+    def window(r0, c0, rows, cols):
+        start = (max(r0 - halo, 0), max(c0 - halo, 0))
+        return start, (rows + 2 * halo, cols + 2 * halo)
 
     def static(rows, cols):
         return dict(width=w, height=h, cull_backfaces=bool(cull), rows=rows, cols=cols)
@@ -179,20 +187,26 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
     # One chunk size and one capacity for every tile (the largest need): one compiled
     # rasterizer and one compiled shader for the whole frame. The counts are queued first and
     # read back together (one wait, not one per tile).
-    pending = [run_compiled(count_kernel, (*padded, mvp, np.asarray((r0, c0), np.int32)),
-                            dict(chunks=CHUNK_SIZES, **static(*shapes[(r0, c0)])), COUNT_TREE)
-               for r0, c0, _, _ in grid]
+    windows = [window(r0, c0, *shapes[(r0, c0)]) for r0, c0, _, _ in grid]
+    pending = [run_compiled(count_kernel, (*padded, mvp, np.asarray(start, np.int32)),
+                            dict(chunks=CHUNK_SIZES, **static(*shape)), COUNT_TREE)
+               for start, shape in windows]
     counts = np.max(np.stack([np.asarray(c) for c in pending]), axis=0)
     need = dict(zip(CHUNK_SIZES, counts.tolist(), strict=True))
     chunk = best_chunk(need)
     capacity = round_capacity(need[chunk])
 
     def draw(r0, c0, rows, cols):
-        frags = raster_region(mesh, mvp, (r0, c0), chunk=chunk, capacity=capacity,
-                               kw=static(rows, cols))
+        start, (wr, wc) = window(r0, c0, rows, cols)
+        frags = raster_region(mesh, mvp, start, chunk=chunk, capacity=capacity,
+                               kw=static(wr, wc))
         rgba = shade_tile(frags)
         if int(frags.n_chunks) > capacity:       # cannot happen: the capacity was counted
             raise RuntimeError("render_tiled: a tile needs more slots than were counted")
+        if aa:
+            rgba = antialias_edges(rgba, frags, mesh, mv, proj, w, h, offset=start)
+            dr, dc = r0 - start[0], c0 - start[1]
+            rgba = rgba[dr:dr + rows, dc:dc + cols]
         return rgba
 
     return _assemble(draw, h, w, tile, pad_tiles, out, on_tile)

@@ -1,0 +1,283 @@
+"""Antialiased edges: gradients across silhouettes and occlusion boundaries.
+
+A rasterized image is piecewise constant in the geometry: which triangle covers a pixel centre
+changes only in jumps, so d(image)/d(vertex) sees the shading inside the silhouette and nothing
+of the silhouette itself. Antialiasing blends the pixels on each visibility edge by where the
+edge crosses them; the blend weight is a smooth function of the clip-space vertex positions, so
+the gradient reaches the geometry, the poses and the camera.
+
+Method (the analytic antialiasing of Laine et al. 2020, "Modular Primitives for
+High-Performance Differentiable Rendering"). For every pair of neighbouring pixels P, Q (left /
+right and top / bottom) whose visible triangles differ:
+
+1. The front triangle F is the one of the two with the smaller depth (an empty pixel is behind
+   everything). Let P be F's pixel.
+2. The segment from P's centre to Q's centre leaves F through an edge at the parameter
+   t in [0, 1] (the first edge whose line separates the two centres; t from the edge functions
+   at the two centres, in window coordinates computed from the unsnapped vertex positions).
+3. Only visibility edges blend: a boundary edge of the mesh, or one whose neighbouring triangle
+   faces the other way (a silhouette). Neighbours are found by position, so meshes with
+   duplicated seam vertices have no false edges. An interior edge between two triangles of one
+   surface changes nothing.
+4. Each edge is handled by the pair direction it crosses more steeply: horizontal pairs for
+   edges more vertical than horizontal, vertical pairs for the others. Every crossing is
+   counted once, so the derivative of the blended image's sum with respect to an edge's
+   translation is the edge's length in pixels times the colour step, as for true area coverage.
+5. With a = t - 1/2: if a > 0, F reaches past the midpoint into Q's pixel and Q moves towards
+   P's colour by a; if a < 0, F falls short of the midpoint and P moves towards Q's colour by
+   -a. All blends read the unblended colours, and a pixel sums the blends of its (up to four)
+   pairs. At a = 0 neither pixel changes, so the image is continuous as the edge sweeps
+   through the midpoint, and when a pixel centre flips coverage the two blends it sees before
+   and after the flip agree up to the colour difference between neighbouring pixels of F.
+
+Only pixels of pairs across a visibility edge change (within one pixel of an edge); every other
+pixel is bit for bit the aliased image. The blend is built from ordinary differentiable JAX
+operations (gathers, `where`), so it works in forward mode (`jax.jvp`, `jacfwd`, which the
+Levenberg-Marquardt fits use) as in reverse mode, under `jit` and `vmap`.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .rasterizer import Fragments
+
+__all__ = ["antialias", "edge_neighbours"]
+
+_WELD = 1e-6          # vertices closer than this fraction of the mesh's extent are one
+
+
+def _window_xy(vertices, mvp, width, height):
+    """Unsnapped window x, y (y up) of each vertex, (n,) each; 0 where w <= 0 (such triangles
+    are never drawn)."""
+    ones = jnp.ones(vertices.shape[:-1] + (1,), vertices.dtype)
+    clip = jnp.concatenate([vertices, ones], -1) @ mvp.T.astype(vertices.dtype)
+    w = clip[:, 3]
+    ok = w > 0
+    inv_w = jnp.where(ok, 1.0 / jnp.where(ok, w, 1.0), 0.0)
+    x = (clip[:, 0] * inv_w + 1.0) * (0.5 * width)
+    y = (clip[:, 1] * inv_w + 1.0) * (0.5 * height)
+    return x, y
+
+
+def edge_neighbours(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Int[Array, "m 3"]:
+    """The triangle across each edge: (m, 3), entry [f, k] for the edge opposite corner k (from
+    corner k+1 to corner k+2), -1 on the mesh boundary.
+
+    Vertices whose positions agree to 1e-6 of the mesh's extent count as one (welded), so seams
+    of duplicated vertices are not boundaries. Where more than two triangles share an edge, the neighbour is one of them
+    or -1. Not differentiated (topology).
+    """
+    v = jax.lax.stop_gradient(vertices)
+    n, m = v.shape[0], faces.shape[0]
+    # Weld on a grid of 1e-6 of the mesh's extent: vertices of separately evaluated patches
+    # (a Bezier teapot's seams) agree only to rounding.
+    extent = jnp.max(jnp.max(v, 0) - jnp.min(v, 0))
+    v = jnp.round((v - jnp.min(v, 0)) / jnp.where(extent > 0, extent * _WELD, 1.0))
+    order = jnp.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    sv = v[order]
+    new = jnp.concatenate([jnp.ones((1,), bool), jnp.any(sv[1:] != sv[:-1], axis=1)])
+    canon = jnp.zeros((n,), jnp.int32).at[order].set(jnp.cumsum(new).astype(jnp.int32) - 1)
+    f = canon[faces]
+    a = jnp.stack([f[:, 1], f[:, 2], f[:, 0]], 1).reshape(-1)
+    b = jnp.stack([f[:, 2], f[:, 0], f[:, 1]], 1).reshape(-1)
+    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+    # faces with two welded corners have no area and are never drawn: their edges join nothing
+    # (they would make a third and fourth face on their neighbours' edges)
+    flat = jnp.repeat((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0]), 3)
+    lone = n + jnp.arange(3 * m, dtype=lo.dtype)
+    lo, hi = jnp.where(flat, lone, lo), jnp.where(flat, lone, hi)
+    he = jnp.lexsort((hi, lo))                       # half-edges sorted by their vertex pair
+    klo, khi = lo[he], hi[he]
+    same = (klo[1:] == klo[:-1]) & (khi[1:] == khi[:-1])
+    false = jnp.zeros((1,), bool)
+    same_next = jnp.concatenate([same, false])
+    same_prev = jnp.concatenate([false, same])
+    i = jnp.arange(3 * m)
+    partner = jnp.where(same_next & ~same_prev, i + 1,
+                        jnp.where(same_prev & ~same_next, i - 1, -1))
+    partner_he = jnp.where(partner >= 0, he[jnp.clip(partner, 0, 3 * m - 1)], -1)
+    nb = jnp.full((3 * m,), -1, jnp.int32).at[he].set(
+        jnp.where(partner_he >= 0, partner_he // 3, -1).astype(jnp.int32))
+    return nb.reshape(m, 3)
+
+
+_MAX_WALK = 16        # triangles crossed from the front pixel to the silhouette (slivers)
+
+
+def _crossings(xs, ys, ix, iy, ox, oy):
+    """For each of the triangle's edges k: where the segment from the inside centre (ix, iy) to
+    the outside one (ox, oy) crosses its line, t_k (2 where it does not leave through it)."""
+    big = jnp.asarray(2.0, xs[0].dtype)
+    ts = []
+    for k in range(3):
+        ax, ay = xs[(k + 1) % 3], ys[(k + 1) % 3]
+        ex, ey = xs[(k + 2) % 3] - ax, ys[(k + 2) % 3] - ay
+        e_in = ex * (iy - ay) - ey * (ix - ax)
+        e_out = ex * (oy - ay) - ey * (ox - ax)
+        ts.append((e_in, e_out))
+    return ts, big
+
+
+def _exit_edge(tri, tables, ix, iy, ox, oy):
+    """(edge, t) through which the segment leaves triangle `tri` (no gradient: topology)."""
+    xs = [jnp.take(tables["xg"][k], tri, mode="clip") for k in range(3)]
+    ys = [jnp.take(tables["yg"][k], tri, mode="clip") for k in range(3)]
+    orient = jnp.take(tables["orient"], tri, mode="clip")
+    ts, big = _crossings(xs, ys, ix, iy, ox, oy)
+    t = jnp.full(tri.shape, big, xs[0].dtype)
+    edge = jnp.zeros(tri.shape, jnp.int32)
+    for k, (e_in, e_out) in enumerate(ts):
+        e_in, e_out = orient * e_in, orient * e_out
+        leaves = e_out < e_in                       # the edge function falls along the segment
+        tk = jnp.where(leaves, e_in / jnp.where(leaves, e_in - e_out, 1.0), big)
+        first = tk < t
+        t, edge = jnp.where(first, tk, t), jnp.where(first, k, edge)
+    return edge, t
+
+
+def _find_silhouette(front, walking, tables, ix, iy, ox, oy):
+    """Walk from triangle `front` along the segment inside to outside, across interior edges,
+    until a visibility edge: its (triangle, edge) and whether one was found before the
+    outside centre."""
+    def step(state):
+        i, tri, edge, status = state
+        k, t = _exit_edge(tri, tables, ix, iy, ox, oy)
+        sil = jnp.zeros(tri.shape, bool)
+        nxt = tri
+        for j in range(3):
+            sil = jnp.where(k == j, jnp.take(tables["silhouette"][j], tri, mode="clip"), sil)
+            nxt = jnp.where(k == j, jnp.take(tables["neighbour"][j], tri, mode="clip"), nxt)
+        go = status == 0
+        found = go & (t <= 1.0) & sil
+        stop = go & ((t > 1.0) | (nxt < 0))
+        status = jnp.where(found, 1, jnp.where(stop & ~found, 2, status))
+        edge = jnp.where(found, k, edge)
+        tri = jnp.where(go & ~found & ~stop, nxt, tri)
+        return i + 1, tri, edge, status
+
+    def more(state):
+        i, _, _, status = state
+        return (i < _MAX_WALK) & jnp.any(status == 0)
+
+    status = jnp.where(walking, 0, 2).astype(jnp.int32)
+    init = (jnp.zeros((), jnp.int32), front, jnp.zeros(front.shape, jnp.int32), status)
+    _, tri, edge, status = jax.lax.while_loop(more, step, init)
+    return tri, edge, status == 1
+
+
+def _pair_blend(tid_p, tid_q, dep_p, dep_q, col_p, col_q, cp, cq, tables, horizontal):
+    """Blend increments (dP, dQ) for the pixel pairs (P, Q), all arrays of the same leading
+    shape; `cp`, `cq` the window-space centres ((x, y) each) of P and Q."""
+    differ = tid_p != tid_q
+    p_front = (tid_q < 0) | ((tid_p >= 0) & (dep_p <= dep_q))
+    front = jnp.where(p_front, tid_p, tid_q)
+    walking = differ & (front >= 0)
+    # the front triangle's pixel is the "inside" end, the other one the "outside" end
+    ix, iy = jnp.where(p_front, cp[0], cq[0]), jnp.where(p_front, cp[1], cq[1])
+    ox, oy = jnp.where(p_front, cq[0], cp[0]), jnp.where(p_front, cq[1], cp[1])
+    tri, edge, found = _find_silhouette(jnp.maximum(front, 0), walking, tables, ix, iy, ox, oy)
+    # The crossing of the edge found, differentiable in its end points.
+    xs = [jnp.take(tables["x"][k], tri, mode="clip") for k in range(3)]
+    ys = [jnp.take(tables["y"][k], tri, mode="clip") for k in range(3)]
+    ts, _ = _crossings(xs, ys, ix, iy, ox, oy)
+    e_in = sum(jnp.where(edge == k, ts[k][0], 0.0) for k in range(3))
+    e_out = sum(jnp.where(edge == k, ts[k][1], 0.0) for k in range(3))
+    ex = sum(jnp.where(edge == k, xs[(k + 2) % 3] - xs[(k + 1) % 3], 0.0) for k in range(3))
+    ey = sum(jnp.where(edge == k, ys[(k + 2) % 3] - ys[(k + 1) % 3], 0.0) for k in range(3))
+    ok = found & (e_in != e_out)
+    t = jnp.clip(e_in / jnp.where(ok, e_in - e_out, 1.0), 0.0, 1.0)
+    # An edge's share of the horizontal pairs is ey^2 / (ex^2 + ey^2), of the vertical ones
+    # ex^2 / (ex^2 + ey^2): the shares sum to one, so the crossings of both directions together
+    # move the image's sum by the edge's length, and the share changes smoothly as it turns.
+    e2 = ex * ex + ey * ey
+    share = jnp.where(e2 > 0, (ey * ey if horizontal else ex * ex) / jnp.where(e2 > 0, e2, 1.0),
+                      0.0)
+    blend = ok & (share > 0)
+    a = jnp.where(blend, share * (t - 0.5), 0.0)[..., None]
+    col_in = jnp.where(p_front[..., None], col_p, col_q)
+    col_out = jnp.where(p_front[..., None], col_q, col_p)
+    d_out = jnp.where(a > 0, a * (col_in - col_out), 0.0)       # F reaches into the outside pixel
+    d_in = jnp.where(a < 0, -a * (col_out - col_in), 0.0)       # F falls short in its own pixel
+    d_p = jnp.where(p_front[..., None], d_in, d_out)
+    d_q = jnp.where(p_front[..., None], d_out, d_in)
+    return d_p, d_q, blend
+
+
+@functools.partial(jax.jit, static_argnames=("width", "height"))
+def _antialias(rgba, tid, depth, vertices, faces, mvp, offset, *, width, height):
+    dt = rgba.dtype
+    h, w = tid.shape
+    x, y = _window_xy(vertices.astype(dt), mvp.astype(dt), width, height)
+    fx = tuple(x[faces[:, k]] for k in range(3))
+    fy = tuple(y[faces[:, k]] for k in range(3))
+    area2 = (fx[1] - fx[0]) * (fy[2] - fy[0]) - (fx[2] - fx[0]) * (fy[1] - fy[0])
+    facing = jnp.sign(jax.lax.stop_gradient(area2))
+    nb = edge_neighbours(vertices, faces)
+    nb_facing = jnp.where(nb >= 0, facing[jnp.maximum(nb, 0)], 0.0)
+    silhouette = tuple((nb[:, k] < 0) | (nb_facing[:, k] * facing <= 0) for k in range(3))
+    nbs = tuple(nb[:, k] for k in range(3))
+    sg = jax.lax.stop_gradient
+    tables = dict(x=fx, y=fy, xg=tuple(map(sg, fx)), yg=tuple(map(sg, fy)),
+                  orient=facing.astype(dt), silhouette=silhouette, neighbour=nbs)
+
+    offset = offset.astype(jnp.int32)
+    cx = (offset[1] + jnp.arange(w)).astype(dt)[None, :] + 0.5          # window x of columns
+    cy = (height - 1 - offset[0] - jnp.arange(h)).astype(dt)[:, None] + 0.5   # window y of rows
+    cx, cy = jnp.broadcast_to(cx, (h, w)), jnp.broadcast_to(cy, (h, w))
+    # pixels of the frame (a region's window may reach past its right and bottom borders)
+    inside = (((offset[0] + jnp.arange(h)) < height)[:, None]
+              & ((offset[1] + jnp.arange(w)) < width)[None, :])
+    delta = jnp.zeros_like(rgba)
+    touched = jnp.zeros((h, w), bool)
+    for horizontal in (True, False):
+        if horizontal:
+            p, q = (slice(None), slice(None, -1)), (slice(None), slice(1, None))
+        else:
+            p, q = (slice(None, -1), slice(None)), (slice(1, None), slice(None))
+        d_p, d_q, blend = _pair_blend(
+            tid[p], tid[q], depth[p], depth[q], rgba[p], rgba[q], (cx[p], cy[p]),
+            (cx[q], cy[q]), tables, horizontal)
+        blend = blend & inside[p] & inside[q]
+        d_p, d_q = jnp.where(blend[..., None], d_p, 0.0), jnp.where(blend[..., None], d_q, 0.0)
+        delta = delta.at[p].add(d_p).at[q].add(d_q)
+        touched = touched.at[p].max(blend).at[q].max(blend)
+    return jnp.where(touched[..., None], rgba + delta, rgba)
+
+
+def antialias(
+    rgba: Float[Array, "H W C"],
+    fragments: Fragments,
+    vertices: Float[Array, "n 3"],
+    faces: Int[Array, "m 3"],
+    mvp: Float[Array, "4 4"],
+    *,
+    width: int,
+    height: int,
+    offset: tuple[int, int] | Int[Array, "2"] = (0, 0),
+) -> Float[Array, "H W C"]:
+    """Blend the pixels on the visibility edges of a rendered image (see the module docstring).
+
+    Args:
+        rgba: (H, W, C) shaded image of `fragments` (row 0 at the top), any channels (RGBA).
+        fragments: the rasterization that produced it (`triangle_id`, `depth`).
+        vertices: (n, 3) object-space vertices, the ones rasterized (traced: the gradient w.r.t.
+            them, and `mvp`, comes from here).
+        faces: (m, 3) vertex indices, counter-clockwise front faces.
+        mvp: (4, 4) projection @ model_view.
+        width, height: the frame's size in pixels (the viewport).
+        offset: (row0, col0) of the image within the frame, when `rgba` is a region of it.
+
+    Returns:
+        (H, W, C), equal to `rgba` except on pixels next to a silhouette or occlusion edge.
+    """
+    if rgba.shape[:2] != fragments.triangle_id.shape:
+        raise ValueError(f"`rgba` of shape {tuple(rgba.shape)} does not match the fragments' "
+                         f"{tuple(fragments.triangle_id.shape)} pixels")
+    return _antialias(rgba, fragments.triangle_id, fragments.depth, jnp.asarray(vertices),
+                      jnp.asarray(faces), jnp.asarray(mvp), jnp.asarray(offset, jnp.int32),
+                      width=int(width), height=int(height))
