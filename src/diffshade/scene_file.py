@@ -767,7 +767,9 @@ _STEP = re.compile(r"\.?([A-Za-z_][A-Za-z0-9_]*)|\[(-?[0-9]+)\]")
 
 def leaf_selector(scene: Scene, path: str):
     """A function `scene -> leaf` for a dotted path such as `"material.diffuse"`,
-    `"lights[0].position"` or `"global_ambient"` (what `fit`'s `free=` takes).
+    `"lights[0].position"`, `"objects[1].transform.translation"` or `"global_ambient"` (what
+    `fit`'s `free=` takes). A one-object scene also takes the one-object form's names
+    (`material.diffuse`, `transform.rotation`, `geometry.vertices`, for `objects[0]....`).
 
     Raises:
         ValueError: the path does not parse, or names no array field of `scene` (the message
@@ -811,13 +813,21 @@ def leaf_selector(scene: Scene, path: str):
     return select
 
 
+# the one-object form's names of a Scene (properties for `scene.objects[0].<name>`)
+_SINGLE_OBJECT_NAMES = ("geometry", "material", "back_material", "transform")
+
+
 def _field_names(obj) -> tuple[str, ...]:
     import dataclasses
 
     if not dataclasses.is_dataclass(obj):
         return ()
-    return tuple(f.name for f in dataclasses.fields(obj)
-                 if not f.metadata.get("static", False) and _has_arrays(getattr(obj, f.name)))
+    names = tuple(f.name for f in dataclasses.fields(obj)
+                  if not f.metadata.get("static", False) and _has_arrays(getattr(obj, f.name)))
+    if isinstance(obj, Scene) and len(obj.objects) == 1:
+        # a one-object scene also answers to `material.diffuse`, `transform.translation`
+        names += tuple(n for n in _SINGLE_OBJECT_NAMES if _has_arrays(getattr(obj, n)))
+    return names
 
 
 def _has_arrays(x) -> bool:
