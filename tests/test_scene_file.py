@@ -409,3 +409,188 @@ def test_documented_limits_are_the_code_s():
     doc = (Path(__file__).resolve().parents[1] / "docs" / "scene-files.md").read_text()
     for f in dataclasses.fields(SceneLimits):
         assert f"| `{f.name}` | {f.default:,} |" in doc, f.name
+
+
+# ----------------------------------------------------------------------------------------------
+# Poses and scenes of several objects: [transform] and [[objects]]
+
+OBJECTS = """
+[[lights]]
+position = [1.0, 2.0, 3.0]
+
+[camera]
+eye = [0.0, 0.5, 4.0]
+width = 24
+height = 20
+
+[options]
+shading = "phong"
+
+[[objects]]
+[objects.geometry]
+type = "icosphere"
+subdivisions = 1
+[objects.material]
+diffuse = [0.8, 0.2, 0.2]
+[objects.transform]
+translation = [0.5, 0.0, 0.25]
+rotation = [0.0, 0.0, 90.0]
+scale = 0.5
+
+[[objects]]
+[objects.geometry]
+type = "plane"
+[objects.material]
+diffuse = 0.5
+[objects.back_material]
+diffuse = [0.1, 0.2, 0.9]
+"""
+
+
+def _objects_by_hand():
+    """The scene OBJECTS describes, built in Python."""
+    return ds.Scene([ds.Object(ds.icosphere(1), ds.Material(diffuse=(0.8, 0.2, 0.2)),
+                               transform=ds.Transform(translation=(0.5, 0.0, 0.25),
+                                                      rotation=(0.0, 0.0, 90.0), scale=0.5)),
+                     ds.Object(ds.plane(), ds.Material(diffuse=0.5),
+                               back_material=ds.Material(diffuse=(0.1, 0.2, 0.9)))],
+                    [ds.PointLight(position=(1.0, 2.0, 3.0))],
+                    camera=ds.Camera.look_at((0.0, 0.5, 4.0), width=24, height=20),
+                    shading="phong")
+
+
+@pytest.mark.parametrize("dtype_x64", [True, False])
+def test_objects_tables_load_save_and_render_the_same(tmp_path, dtype_x64):
+    with jax.enable_x64(dtype_x64):
+        scene = load_scene(_write(tmp_path, OBJECTS))
+        # reference: the same scene written in Python
+        assert_same_scene(scene, _objects_by_hand())
+        assert len(scene.objects) == 2 and scene.objects[1].back_material is not None
+        out = tmp_path / "sub" / "saved.toml"
+        save_scene(scene, out)
+        text = out.read_text()
+        assert text.count("[[objects]]") == 2 and "\n[geometry]" not in text
+        assert 'type = "icosphere"' in text and "vertices" not in text      # kept readable
+        again = load_scene(out)
+        assert_same_scene(scene, again)
+        assert again.options == scene.options
+        for a, b in zip(scene.objects, again.objects, strict=True):
+            for k in ("translation", "rotation", "scale"):
+                np.testing.assert_array_equal(np.asarray(getattr(a.transform, k)),
+                                              np.asarray(getattr(b.transform, k)))
+        np.testing.assert_array_equal(np.asarray(ds.render(again)), np.asarray(ds.render(scene)))
+
+
+def test_a_posed_inline_mesh_among_objects_round_trips(tmp_path):
+    mesh = ds.Mesh(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.1]]),
+                   np.array([[0, 1, 2]]))
+    pose = ds.Transform(translation=(0.1, 0.2, 0.3), rotation=(1 / 3, 0.0, -40.0), scale=1.7)
+    scene = ds.Scene([ds.Object(mesh, _material(), transform=pose),
+                      ds.Object(ds.cube(), _material(diffuse=0.3))], _lights(),
+                     camera=ds.Camera.look_at((1.0, 2.0, 5.0), width=16, height=12),
+                     lights_in="world")
+    again = load_scene(save_scene(scene, tmp_path / "inline.toml"))
+    assert_same_scene(scene, again)
+    np.testing.assert_array_equal(np.asarray(ds.render(again)), np.asarray(ds.render(scene)))
+
+
+def test_a_one_object_scene_keeps_the_one_object_form_and_its_pose(tmp_path):
+    base = load_scene(_write(tmp_path, PRIMITIVE))
+    # a file without poses is written back unchanged: no [transform], no [[objects]], and
+    # saving what was loaded gives the same text again
+    first = Path(save_scene(base, tmp_path / "a.toml")).read_text()
+    assert "transform" not in first and "objects" not in first and "\n[geometry]" in first
+    assert Path(save_scene(load_scene(tmp_path / "a.toml"), tmp_path / "b.toml")).read_text() \
+        == first
+    # a posed one-object scene: a [transform] table beside [geometry]
+    posed = base.replace(transform=ds.Transform(translation=(0.0, 0.3, -0.2),
+                                                rotation=(10.0, 20.0, 30.0), scale=0.75))
+    text = Path(save_scene(posed, tmp_path / "posed.toml")).read_text()
+    assert "\n[transform]" in text and "objects" not in text
+    again = load_scene(tmp_path / "posed.toml")
+    assert_same_scene(posed, again)
+    np.testing.assert_array_equal(np.asarray(ds.render(again)), np.asarray(ds.render(posed)))
+    assert not np.array_equal(np.asarray(ds.render(again)), np.asarray(ds.render(base)))
+    # the same scene written as one [[objects]] table loads to the same scene
+    one = OBJECTS.split("[[objects]]\n[objects.geometry]\ntype = \"plane\"")[0]
+    alone = load_scene(_write(tmp_path, one, "one.toml"))
+    assert len(alone.objects) == 1
+    assert_same_scene(alone, ds.Scene(_objects_by_hand().objects[0], alone.lights,
+                                      camera=alone.camera, shading="phong"))
+
+
+def test_a_moved_look_at_eye_is_saved(tmp_path):
+    import equinox as eqx
+
+    scene = load_scene(_write(tmp_path, PRIMITIVE))
+    moved = eqx.tree_at(lambda s: s.camera.eye, scene, jnp.array([0.5, 0.0, 3.0]))
+    again = load_scene(save_scene(moved, tmp_path / "eye.toml"))
+    np.testing.assert_array_equal(np.asarray(again.camera.eye), [0.5, 0.0, 3.0])
+    np.testing.assert_array_equal(np.asarray(again.camera.view_matrix),
+                                  np.asarray(moved.camera.view_matrix))
+
+
+_OBJ0 = "[[objects]]\n[objects.geometry]\ntype = \"icosphere\"\nsubdivisions = 1\n"
+BAD_OBJECTS = [
+    (OBJECTS.replace("scale = 0.5", "scale = -0.5"), "`objects[0].transform`", "`scale`"),
+    (OBJECTS.replace("scale = 0.5", "scale = 0.0"), "`objects[0].transform`", "> 0"),
+    (OBJECTS.replace("scale = 0.5", "shear = 0.5"), "`objects[0].transform.shear`", "known"),
+    (OBJECTS.replace("rotation = [0.0, 0.0, 90.0]", "rotation = [0.0, 90.0]"),
+     "`objects[0].transform`", "`rotation`"),
+    (OBJECTS.replace("rotation = [0.0, 0.0, 90.0]", 'rotation = "z"'),
+     "`objects[0].transform.rotation`", "number"),
+    (OBJECTS.replace('type = "plane"', 'type = "dodecahedron"'), "`objects[1].geometry.type`",
+     "dodecahedron"),
+    (OBJECTS.replace("subdivisions = 1", "levels = 1"), "`objects[0].geometry.levels`", "known"),
+    (OBJECTS.replace("[objects.material]\ndiffuse = 0.5\n", ""), "`objects[1].material`",
+     "missing"),
+    (OBJECTS.replace("[objects.back_material]\ndiffuse = [0.1, 0.2, 0.9]",
+                     "[objects.back_material]\nshine = 1"), "`objects[1].back_material.shine`",
+     "known"),
+    (OBJECTS + "\n[objects.colour]\nred = 1\n", "`objects[1].colour`", "known"),
+    (OBJECTS + "\n[material]\ndiffuse = 1.0\n", "`material`", "[[objects]]"),
+    (OBJECTS + "\n[geometry]\ntype = \"cube\"\n", "`geometry`", "[[objects]]"),
+    ("objects = 3\n" + PRIMITIVE.split("[geometry]")[0], "`objects`", "array of tables"),
+    ("objects = []\n[[lights]]\n", "`objects`", "non-empty"),
+    (PRIMITIVE + "\n[transform]\nscale = -2.0\n", "`transform`", "`scale`"),
+    (PRIMITIVE + "\n[transform]\ntranslation = [0.0, true, 0.0]\n", "`transform.translation`",
+     "number"),
+    ('[geometry]\ntype = "sphere_gbuffer"\nwidth = 8\nheight = 8\n[material]\n[[lights]]\n'
+     '[transform]\nscale = 2.0\n', "`transform`", "G-buffer"),
+    (OBJECTS.replace('type = "plane"', 'type = "sphere_gbuffer"\nwidth = 8\nheight = 8'),
+     "`scene`", "objects[1]"),
+]
+
+
+@pytest.mark.parametrize(("text", "key", "why"), BAD_OBJECTS)
+def test_bad_objects_and_transform_tables_name_the_key(tmp_path, text, key, why):
+    p = _write(tmp_path, text, "bad_scene.toml")
+    with pytest.raises(SceneFileError) as err:
+        load_scene(p)
+    message = str(err.value)
+    assert "bad_scene.toml" in message and key in message and why in message, message
+    assert "\n" not in message
+
+
+def test_limits_bound_the_objects_together(tmp_path):
+    from diffshade.scene_file import SceneLimits
+
+    cube = '[[objects]]\n[objects.geometry]\ntype = "cube"\n[objects.material]\n'
+    text = "[[lights]]\n[camera]\neye = [0.0, 0.0, 5.0]\n" + cube * 3
+    p = _write(tmp_path, text)
+    assert len(load_scene(p, limits=SceneLimits(faces=36)).objects) == 3      # 3 x 12 faces
+    with pytest.raises(SceneFileError, match=r"`objects\[2\]` asks for 36 faces.*faces = 30"):
+        load_scene(p, limits=SceneLimits(faces=30))
+
+
+def test_leaf_selector_of_objects(tmp_path):
+    scene = load_scene(_write(tmp_path, OBJECTS))
+    select = leaf_selector(scene, "objects[0].transform.translation")
+    assert select(scene) is scene.objects[0].transform.translation
+    assert leaf_selector(scene, "objects[1].material.diffuse")(scene) is \
+        scene.objects[1].material.diffuse
+    with pytest.raises(ValueError, match="no field 'material'"):
+        leaf_selector(scene, "material.diffuse")         # several objects: name the object
+    one = load_scene(_write(tmp_path, PRIMITIVE, "one.toml"))
+    assert leaf_selector(one, "transform.rotation")(one) is one.objects[0].transform.rotation
+    assert leaf_selector(one, "objects[0].material.diffuse")(one) is one.material.diffuse

@@ -45,7 +45,41 @@ far = 100.0
 [options]                                 # the fields of RenderOptions
 shading = "phong"
 lights_in = "world"
+
+[transform]                               # optional: the object's pose (see below)
+translation = [0.0, 0.5, 0.0]
 ```
+
+Several objects. Instead of `[geometry]`, `[material]`, `[back_material]` and `[transform]`, a
+file may hold one `[[objects]]` table per object (`ds.Scene([ds.Object(...), ...], ...)`), each
+with its own `geometry` (the same forms as `[geometry]`), `material`, optional `back_material`
+and optional `transform`; lights, camera, options and colours stay top-level:
+
+```toml
+[[objects]]
+[objects.geometry]
+type = "icosphere"
+subdivisions = 2
+[objects.material]
+diffuse = [0.8, 0.2, 0.2]
+[objects.transform]                       # a `Transform`; every key optional
+translation = [0.5, 0.0, 0.0]             # world units            (default [0, 0, 0])
+rotation = [0.0, 0.0, 90.0]               # rotation vector, degrees (default [0, 0, 0])
+scale = 0.5                               # uniform, > 0            (default 1)
+
+[[objects]]
+[objects.geometry]
+type = "plane"
+[objects.material]
+diffuse = 0.5
+```
+
+Errors name the object: `objects[1].geometry.type`, `objects[0].transform.scale`. The
+geometry limits below apply to each object, and to the running total of vertices and faces
+after each object is built. `save_scene` writes a scene of several objects as `[[objects]]`
+tables (each with its `transform`), and a one-object scene in the one-object form, adding a
+`[transform]` table only when its pose is not the identity, so a file written before poses
+existed is written back unchanged.
 
 Loading checks every key: an unknown key or a value of the wrong type raises `SceneFileError`
 (a `ValueError`) naming the key and the file. `save_scene` writes every field (floats with all
@@ -79,9 +113,11 @@ from .geometry import primitives as _prim
 from .geometry.bezier import teapot as _teapot
 from .geometry.io import load_mesh
 from .geometry.mesh import Mesh
+from .geometry.pose import Transform, is_identity
 from .io import save_text
 from .raster.camera import Camera
 from .raster.gbuffer import GBuffer, sphere_gbuffer
+from .raster.objects import Object
 from .raster.renderer import RenderOptions
 from .raster.scene import Scene
 from .shading.lights import DirectionalLight, Light, PointLight, SpotLight
@@ -110,8 +146,10 @@ _LIGHT_FIELDS = {
              "attenuation", "softness"),
 }
 _MATERIAL_FIELDS = ("ambient", "diffuse", "specular", "emission", "shininess", "alpha")
-_TOP_KEYS = ("version", "geometry", "lights", "material", "back_material", "camera",
-             "global_ambient", "background", "options")
+_TOP_KEYS = ("version", "geometry", "lights", "material", "back_material", "transform",
+             "objects", "camera", "global_ambient", "background", "options")
+_OBJECT_KEYS = ("geometry", "material", "back_material", "transform")
+_TRANSFORM_FIELDS = ("translation", "rotation", "scale")
 _LOOK_AT = ("eye", "target", "up", "fov_y", "width", "height", "near", "far")
 _ORTHO = ("width", "height", "left", "right", "bottom", "top", "near", "far", "model_view")
 FORMAT_VERSION = 1
@@ -295,7 +333,7 @@ _PRIMITIVE_SIZES = {
 }
 
 
-def _check_primitive(r: _Reader, kind: str, kwargs: dict) -> None:
+def _check_primitive(r: _Reader, kind: str, kwargs: dict, key: str = "geometry") -> None:
     """Refuse a primitive whose arguments ask for more than the limits, before building it."""
     size = _PRIMITIVE_SIZES[kind]
     args = {}
@@ -304,13 +342,13 @@ def _check_primitive(r: _Reader, kind: str, kwargs: dict) -> None:
         value = kwargs.get(name, defaults[name].default)
         if not isinstance(value, int) or value < 0:
             return                       # the primitive itself refuses it, naming the key
-        r.limit(f"geometry.{name}", value,
+        r.limit(f"{key}.{name}", value,
                 "subdivisions" if name == "subdivisions" else "resolution")
         args[name] = value
     vertices, faces = size(**args)
     given = f" with {', '.join(f'{k} = {v}' for k, v in args.items())}" if args else ""
-    r.limit("geometry", vertices, "vertices", f"vertices (a {kind}{given})")
-    r.limit("geometry", faces, "faces", f"faces (a {kind}{given})")
+    r.limit(key, vertices, "vertices", f"vertices (a {kind}{given})")
+    r.limit(key, faces, "faces", f"faces (a {kind}{given})")
 
 
 def _check_image(r: _Reader, key: str, width: int, height: int) -> None:
@@ -381,110 +419,112 @@ def _mesh_file_counts(path: Path) -> tuple[int, int] | None:
     return None
 
 
-def _read_geometry(r: _Reader, g: dict, base: Path | None):
-    g = dict(r.table(g, "geometry"))
+def _read_geometry(r: _Reader, g: dict, base: Path | None, key: str = "geometry"):
+    """The `Mesh` or `GBuffer` of a geometry table; `key` names it in messages (`geometry`,
+    `objects[1].geometry`)."""
+    g = dict(r.table(g, key))
     if "type" not in g:
-        r.fail("geometry.type", "is missing (a primitive name, 'file', 'mesh', "
+        r.fail(f"{key}.type", "is missing (a primitive name, 'file', 'mesh', "
                                 "'sphere_gbuffer' or 'gbuffer')")
-    kind = r.string(g.pop("type"), "geometry.type",
+    kind = r.string(g.pop("type"), f"{key}.type",
                     tuple(PRIMITIVES) + ("file", "mesh", "sphere_gbuffer", "gbuffer"))
     spec = {"type": kind}
     if kind in PRIMITIVES:
         fn = PRIMITIVES[kind]
         params = inspect.signature(fn).parameters
-        r.keys(g, "geometry", ("type",) + tuple(params))
+        r.keys(g, key, ("type",) + tuple(params))
         kwargs = {}
         for k, v in g.items():
             default = params[k].default
             if isinstance(default, bool):
                 kwargs[k] = v
             elif isinstance(default, int):
-                kwargs[k] = r.integer(v, f"geometry.{k}")
+                kwargs[k] = r.integer(v, f"{key}.{k}")
             else:
-                arr = r.numbers(v, f"geometry.{k}")
+                arr = r.numbers(v, f"{key}.{k}")
                 kwargs[k] = float(arr) if arr.ndim == 0 else tuple(arr.tolist())
             spec[k] = v
-        _check_primitive(r, kind, kwargs)
-        obj = r.build("geometry", fn, **kwargs)
+        _check_primitive(r, kind, kwargs, key)
+        obj = r.build(key, fn, **kwargs)
     elif kind == "file":
-        r.keys(g, "geometry", ("type", "path", "keep_normals"))
+        r.keys(g, key, ("type", "path", "keep_normals"))
         if "path" not in g:
-            r.fail("geometry.path", "is missing")
-        rel = r.string(g["path"], "geometry.path")
+            r.fail(f"{key}.path", "is missing")
+        rel = r.string(g["path"], f"{key}.path")
         keep = g.get("keep_normals", True)
         if not isinstance(keep, bool):
-            r.fail("geometry.keep_normals", f"must be true or false, got {_kind(keep)}")
+            r.fail(f"{key}.keep_normals", f"must be true or false, got {_kind(keep)}")
         path = Path(rel)
         if not path.is_absolute() and base is not None:
             path = base / path
         if not path.exists():
-            r.fail("geometry.path", f"names a file that does not exist: {str(path)!r}")
-        _check_file_size(r, "geometry.path", path)
+            r.fail(f"{key}.path", f"names a file that does not exist: {str(path)!r}")
+        _check_file_size(r, f"{key}.path", path)
         counts = _mesh_file_counts(path)
         if counts is not None:
-            r.limit("geometry.path", counts[0], "vertices", f"vertices ({str(path)!r})")
-            r.limit("geometry.path", counts[1], "faces", f"faces ({str(path)!r})")
+            r.limit(f"{key}.path", counts[0], "vertices", f"vertices ({str(path)!r})")
+            r.limit(f"{key}.path", counts[1], "faces", f"faces ({str(path)!r})")
         try:
             obj = load_mesh(path, keep_normals=keep)
         except (ImportError, ValueError, OSError) as err:
-            r.fail("geometry.path", f"could not be read as a mesh ({str(path)!r}): {err}")
+            r.fail(f"{key}.path", f"could not be read as a mesh ({str(path)!r}): {err}")
         except Exception as err:  # trimesh raises assorted errors on malformed files
-            r.fail("geometry.path", f"could not be read as a mesh ({str(path)!r}): "
+            r.fail(f"{key}.path", f"could not be read as a mesh ({str(path)!r}): "
                                     f"{type(err).__name__}: {err}")
-        r.limit("geometry.path", int(obj.vertices.shape[0]), "vertices",
+        r.limit(f"{key}.path", int(obj.vertices.shape[0]), "vertices",
                 f"vertices ({str(path)!r}, loaded)")
-        r.limit("geometry.path", int(obj.faces.shape[0]), "faces",
+        r.limit(f"{key}.path", int(obj.faces.shape[0]), "faces",
                 f"faces ({str(path)!r}, loaded)")
         spec = {"type": "file", "path": str(path.resolve())}
         if not keep:
             spec["keep_normals"] = False
     elif kind == "mesh":
-        r.keys(g, "geometry", ("type", "vertices", "faces", "normals"))
+        r.keys(g, key, ("type", "vertices", "faces", "normals"))
         for k in ("vertices", "faces"):
             if k not in g:
-                r.fail(f"geometry.{k}", "is missing")
+                r.fail(f"{key}.{k}", "is missing")
         for k, name in (("vertices", "vertices"), ("faces", "faces")):
             if isinstance(g[k], list):
-                r.limit(f"geometry.{k}", len(g[k]), name, k)
-        v = r.numbers(g["vertices"], "geometry.vertices")
-        f = r.numbers(g["faces"], "geometry.faces")
+                r.limit(f"{key}.{k}", len(g[k]), name, k)
+        v = r.numbers(g["vertices"], f"{key}.vertices")
+        f = r.numbers(g["faces"], f"{key}.faces")
         if not np.all(f == np.round(f)):
-            r.fail("geometry.faces", "must hold integer vertex indices")
-        n = r.numbers(g["normals"], "geometry.normals") if "normals" in g else None
-        return r.build("geometry", Mesh, v, f.astype(np.int64), n)
+            r.fail(f"{key}.faces", "must hold integer vertex indices")
+        n = r.numbers(g["normals"], f"{key}.normals") if "normals" in g else None
+        return r.build(key, Mesh, v, f.astype(np.int64), n)
     elif kind == "sphere_gbuffer":
-        r.keys(g, "geometry", ("type", "width", "height", "center", "radius", "fovy"))
+        r.keys(g, key, ("type", "width", "height", "center", "radius", "fovy"))
         kwargs = {}
         for k in ("width", "height"):
             if k not in g:
-                r.fail(f"geometry.{k}", "is missing")
-            kwargs[k] = r.integer(g[k], f"geometry.{k}")
-        _check_image(r, "geometry", kwargs["width"], kwargs["height"])
+                r.fail(f"{key}.{k}", "is missing")
+            kwargs[k] = r.integer(g[k], f"{key}.{k}")
+        _check_image(r, key, kwargs["width"], kwargs["height"])
         for k in ("center", "radius", "fovy"):
             if k in g:
-                arr = r.numbers(g[k], f"geometry.{k}")
+                arr = r.numbers(g[k], f"{key}.{k}")
                 kwargs[k] = float(arr) if arr.ndim == 0 else tuple(arr.tolist())
         spec.update(g)
-        obj = r.build("geometry", sphere_gbuffer, **kwargs)
+        obj = r.build(key, sphere_gbuffer, **kwargs)
     else:  # inline G-buffer
         import jax.numpy as jnp
 
-        r.keys(g, "geometry", ("type", "points", "normals", "mask"))
+        r.keys(g, key, ("type", "points", "normals", "mask"))
         for k in ("points", "normals", "mask"):
             if k not in g:
-                r.fail(f"geometry.{k}", "is missing")
+                r.fail(f"{key}.{k}", "is missing")
         rows = g["points"]
         if isinstance(rows, list) and rows and isinstance(rows[0], list):
-            _check_image(r, "geometry.points", len(rows[0]), len(rows))
-        p = r.numbers(g["points"], "geometry.points")
-        n = r.numbers(g["normals"], "geometry.normals")
+            _check_image(r, f"{key}.points", len(rows[0]), len(rows))
+        p = r.numbers(g["points"], f"{key}.points")
+        n = r.numbers(g["normals"], f"{key}.normals")
         m = g["mask"]
         if not (isinstance(m, list) and all(isinstance(row, list) and all(
                 isinstance(x, bool) for x in row) for row in m)):
-            r.fail("geometry.mask", "must be a list of lists of booleans")
+            r.fail(f"{key}.mask", "must be a list of lists of booleans")
         m = np.asarray(m, dtype=bool)
         if p.ndim != 3 or p.shape[-1] != 3 or n.shape != p.shape or m.shape != p.shape[:2]:
-            r.fail("geometry", f"needs points and normals of shape (H, W, 3) and a mask (H, W), "
+            r.fail(key, f"needs points and normals of shape (H, W, 3) and a mask (H, W), "
                                f"got {p.shape}, {n.shape}, {m.shape}")
         dt = jnp.result_type(float)
         return GBuffer(points=jnp.asarray(p, dt), normals=jnp.asarray(n, dt),
@@ -563,6 +603,58 @@ def _check_camera_size(r: _Reader, cam) -> None:
                  size.get("height", params["height"].default))
 
 
+def _read_transform(r: _Reader, d, key: str) -> Transform:
+    d = r.table(d, key)
+    r.keys(d, key, _TRANSFORM_FIELDS)
+    kwargs = {}
+    for k, v in d.items():
+        arr = r.numbers(v, f"{key}.{k}")
+        kwargs[k] = float(arr) if arr.ndim == 0 else arr
+    return r.build(key, Transform, **kwargs)
+
+
+def _read_object(r: _Reader, d, i: int, base: Path | None):
+    """(geometry, material, transform, back material) of the table `objects[i]`."""
+    key = f"objects[{i}]"
+    d = r.table(d, key)
+    r.keys(d, key, _OBJECT_KEYS)
+    for k in ("geometry", "material"):
+        if k not in d:
+            r.fail(f"{key}.{k}", "is missing")
+    geometry = _read_geometry(r, d["geometry"], base, f"{key}.geometry")
+    material = _read_material(r, d["material"], f"{key}.material")
+    back = (_read_material(r, d["back_material"], f"{key}.back_material")
+            if "back_material" in d else None)
+    transform = (_read_transform(r, d["transform"], f"{key}.transform")
+                 if "transform" in d else None)
+    return geometry, material, transform, back
+
+
+def _read_objects(r: _Reader, data: dict, base: Path | None) -> list[Object]:
+    """The `[[objects]]` tables, each checked against the limits, and their running total of
+    vertices and faces after each one is built (so that many objects under the limit each do
+    not add up to a scene over it)."""
+    for k in ("geometry", "material", "back_material", "transform"):
+        if k in data:
+            r.fail(k, "cannot be given with [[objects]] tables (each object has its own "
+                      "geometry, material, back_material and transform)")
+    tables = data["objects"]
+    if not isinstance(tables, list) or not tables:
+        r.fail("objects", f"must be a non-empty array of tables ([[objects]]), got "
+                          f"{_kind(tables)}")
+    objects, vertices, faces = [], 0, 0
+    for i, d in enumerate(tables):
+        geometry, material, transform, back = _read_object(r, d, i, base)
+        key = f"objects[{i}]"
+        if isinstance(geometry, Mesh):
+            vertices, faces = vertices + geometry.n_vertices, faces + geometry.n_faces
+            r.limit(key, vertices, "vertices", "vertices (the objects up to this one)")
+            r.limit(key, faces, "faces", "faces (the objects up to this one)")
+        objects.append(r.build(key, Object, geometry, material, transform=transform,
+                               back_material=back))
+    return objects
+
+
 def scene_from_dict(data: dict, *, base: str | os.PathLike | None = None,
                     where: str = "scene", limits: SceneLimits | None = None) -> Scene:
     """Build a `Scene` from the parsed TOML of a scene file.
@@ -584,21 +676,33 @@ def scene_from_dict(data: dict, *, base: str | os.PathLike | None = None,
     if "version" in data and r.integer(data["version"], "version") > FORMAT_VERSION:
         r.fail("version", f"is {data['version']}; this diffshade reads scene files up to "
                           f"version {FORMAT_VERSION}")
-    for k in ("geometry", "material"):
-        if k not in data:
-            r.fail(k, "is missing")
+    several = "objects" in data
+    if not several:
+        for k in ("geometry", "material"):
+            if k not in data:
+                r.fail(k, "is missing (or give [[objects]] tables)")
     if "camera" in data:
         _check_camera_size(r, data["camera"])
-    geometry = _read_geometry(r, data["geometry"], None if base is None else Path(base))
+    folder = None if base is None else Path(base)
+    if several:
+        objects = _read_objects(r, data, folder)
+    else:
+        geometry = _read_geometry(r, data["geometry"], folder)
     if "lights" not in data:
         r.fail("lights", "is missing (add at least one [[lights]] table)")
     lights = data["lights"]
     if not isinstance(lights, list):
         r.fail("lights", f"must be an array of tables ([[lights]]), got {_kind(lights)}")
     lights = [_read_light(r, d, i) for i, d in enumerate(lights)]
-    material = _read_material(r, data["material"], "material")
-    back = (_read_material(r, data["back_material"], "back_material")
-            if "back_material" in data else None)
+    if not several:
+        material = _read_material(r, data["material"], "material")
+        back = (_read_material(r, data["back_material"], "back_material")
+                if "back_material" in data else None)
+        transform = (_read_transform(r, data["transform"], "transform")
+                     if "transform" in data else None)
+        if transform is not None and isinstance(geometry, GBuffer):
+            r.fail("transform", "applies to a mesh; a G-buffer holds eye-space points and "
+                                "normals and takes no pose")
     camera = _read_camera(r, data["camera"]) if "camera" in data else None
     options = _read_options(r, data.get("options", {}))
     kwargs = {}
@@ -606,8 +710,11 @@ def scene_from_dict(data: dict, *, base: str | os.PathLike | None = None,
         if k in data:
             arr = r.numbers(data[k], k)
             kwargs[k] = float(arr) if arr.ndim == 0 else arr
+    if several:
+        return r.build("scene", Scene, objects, lights, camera=camera, options=options,
+                       **kwargs)
     return r.build("scene", Scene, geometry, lights, material, camera, back_material=back,
-                   options=options, **kwargs)
+                   transform=transform, options=options, **kwargs)
 
 
 def load_scene(path: str | os.PathLike, *, limits: SceneLimits | None = None) -> Scene:
@@ -712,22 +819,47 @@ def _geometry_dict(g, folder: Path | None) -> dict:
             "mask": _plain(g.mask)}
 
 
+def _transform_dict(t: Transform) -> dict:
+    return {k: _plain(getattr(t, k)) for k in _TRANSFORM_FIELDS}
+
+
+def _object_dict(o: Object, folder: Path | None) -> dict:
+    out = {"geometry": _geometry_dict(o.geometry, folder), "material": _material_dict(o.material)}
+    if o.back_material is not None:
+        out["back_material"] = _material_dict(o.back_material)
+    if o.transform is not None:
+        out["transform"] = _transform_dict(o.transform)
+    return out
+
+
 def scene_to_dict(scene: Scene, *, folder: str | os.PathLike | None = None) -> dict:
     """The tables of a scene file for `scene` (see `save_scene`); `folder` is where the file
-    will live (mesh file paths are written relative to it)."""
+    will live (mesh file paths are written relative to it).
+
+    A one-object scene gets the one-object tables (`[geometry]`, `[material]`, optional
+    `[back_material]`, and `[transform]` only when its pose is not the identity); a scene of
+    several objects gets one `[[objects]]` table per object, each with its `transform`."""
     if not isinstance(scene, Scene):
         raise TypeError(f"`scene` must be a diffshade Scene, got {type(scene).__name__}")
+    folder = None if folder is None else Path(folder)
     data = {"version": FORMAT_VERSION,
             "global_ambient": _plain(scene.global_ambient),
             "background": _plain(scene.background),
-            "options": scene.options.to_dict(),
-            "geometry": _geometry_dict(scene.geometry, None if folder is None else Path(folder)),
-            "lights": [_light_dict(light) for light in scene.lights],
-            "material": _material_dict(scene.material)}
-    if scene.back_material is not None:
-        data["back_material"] = _material_dict(scene.back_material)
+            "options": scene.options.to_dict()}
+    if len(scene.objects) == 1:
+        o = scene.objects[0]
+        data["geometry"] = _geometry_dict(o.geometry, folder)
+    data["lights"] = [_light_dict(light) for light in scene.lights]
+    if len(scene.objects) == 1:
+        data["material"] = _material_dict(o.material)
+        if o.back_material is not None:
+            data["back_material"] = _material_dict(o.back_material)
+        if not is_identity(o.transform):
+            data["transform"] = _transform_dict(o.transform)
+    else:
+        data["objects"] = [_object_dict(o, folder) for o in scene.objects]
     if scene.camera is not None:
-        data["camera"] = _camera_dict(scene.camera)
+        data["camera"] = _camera_dict(scene.camera.refreshed())
     if not data["lights"]:
         del data["lights"]
     return data
