@@ -167,6 +167,97 @@ def test_fit_bad_input(fit_case, capsys):
     assert not (tmp_path / "f.toml").exists()
 
 
+
+OBJECTS_SCENE = """
+[[lights]]
+position = [1.0, 2.0, 3.0]
+ambient = 0.1
+
+[camera]
+eye = [0.0, 0.0, 4.0]
+width = 24
+height = 20
+
+[options]
+shading = "phong"
+
+[[objects]]
+[objects.geometry]
+type = "icosphere"
+subdivisions = 1
+radius = 0.5
+[objects.material]
+diffuse = [0.8, 0.2, 0.2]
+[objects.transform]
+translation = [0.4, 0.0, 0.5]
+
+[[objects]]
+[objects.geometry]
+type = "icosphere"
+subdivisions = 1
+[objects.material]
+diffuse = {diffuse}
+specular = 0.3
+shininess = 15.0
+[objects.transform]
+translation = [-0.3, 0.0, -0.5]
+"""
+
+
+@pytest.fixture()
+def objects_case(tmp_path):
+    true = tmp_path / "true.toml"
+    true.write_text(OBJECTS_SCENE.format(diffuse="[0.2, 0.6, 0.3]"))
+    start = tmp_path / "start.toml"
+    start.write_text(OBJECTS_SCENE.format(diffuse="0.5"))
+    target = tmp_path / "target.npy"
+    np.save(target, np.asarray(ds.render(ds.load_scene(true)))[..., :3])
+    return tmp_path, start, target
+
+
+def test_fit_a_material_of_one_of_several_objects(objects_case, capsys):
+    # reference: the scene that rendered the target (the far ball's diffuse colour), at the
+    # fixed poses of the scene file; the near ball occludes part of it
+    tmp_path, start, target = objects_case
+    out_toml = tmp_path / "res" / "fitted.toml"
+    code, out, err = run(capsys, "fit", target, start, "--free", "objects[1].material.diffuse",
+                         "-o", out_toml)
+    assert code == 0, err
+    assert "objects[1].material.diffuse = " in out
+    fitted = ds.load_scene(out_toml)
+    assert len(fitted.objects) == 2
+    np.testing.assert_allclose(np.asarray(fitted.objects[1].material.diffuse), [0.2, 0.6, 0.3],
+                               atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(fitted.objects[1].transform.translation),
+                                  [-0.3, 0.0, -0.5])
+
+
+def test_fit_a_translation(objects_case, capsys):
+    # without edge gradients a pose fit may converge poorly: only that it runs, exits 0 or 3
+    # and writes the fitted scene with a finite translation
+    tmp_path, start, target = objects_case
+    out_toml = tmp_path / "pose.toml"
+    code, out, err = run(capsys, "fit", target, start, "--free",
+                         "objects[0].transform.translation", "--max-steps", "3", "-o", out_toml)
+    assert code in (0, 3), err
+    assert "moves geometry, a pose or the camera" in out
+    fitted = ds.load_scene(out_toml)
+    assert np.isfinite(np.asarray(fitted.objects[0].transform.translation)).all()
+    assert (tmp_path / "pose_comparison.png").is_file()
+    # a one-object scene names its pose without the objects[0] prefix too
+    one = tmp_path / "one.toml"
+    one.write_text(MESH_SCENE + "\n[transform]\ntranslation = [0.1, 0.0, 0.0]\n")
+    target_one = tmp_path / "one.npy"
+    np.save(target_one, np.asarray(ds.render(ds.load_scene(one)))[..., :3])
+    code, out, err = run(capsys, "fit", target_one, one, "--free", "transform.translation",
+                         "--max-steps", "2", "-o", tmp_path / "one_fit.toml")
+    assert code in (0, 3), err
+    assert "transform.translation = " in out
+    assert_bad(capsys, ["fit", target, start, "--free", "objects[2].transform.translation",
+                        "-o", tmp_path / "f.toml"], "objects[2]", "2 entries")
+    assert_bad(capsys, ["fit", target, start, "--free", "material.diffuse", "-o",
+                        tmp_path / "f.toml"], "material.diffuse", "objects")
+
 def _field(tmp_path):
     y, x = np.mgrid[-1.5:1.5:61j, -2.0:2.0:81j]
     f = (x**2 + y**2 + 1.0) ** 2 - 4 * x**2 - 0.8**4          # Cassini, two ovals

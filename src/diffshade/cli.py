@@ -242,7 +242,8 @@ class _NotExplained(click.ClickException):
 @click.argument("scene", metavar="SCENE")
 @click.option("--free", "free_paths", multiple=True, required=True, metavar="PATH",
               help="A parameter to fit, e.g. material.diffuse, 'lights[0].position', "
-                   "global_ambient (repeatable).")
+                   "global_ambient, 'objects[1].transform.translation', camera.eye "
+                   "(repeatable).")
 @click.option("-o", "--output", default="fitted.toml", show_default=True, metavar="TOML",
               help="The fitted scene file; also writes <name>_comparison.png and "
                    "<name>_loss.png beside it (folders are created).")
@@ -276,8 +277,8 @@ def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
     from .raster.scene import changes_coverage
 
     if changes_coverage(sc, free):
-        _echo("note: a free parameter moves geometry or camera; every evaluation re-rasterizes, "
-              "and silhouettes give no gradient")
+        _echo("note: a free parameter moves geometry, a pose or the camera; every evaluation "
+              "re-rasterizes, and silhouettes give no gradient")
 
     import diffshade as ds
 
