@@ -184,11 +184,18 @@ def test_bad_transforms_are_refused_naming_the_argument(kwargs, named):
         ds.Transform(**kwargs)
 
 
-def test_a_negative_scale_set_later_is_refused_by_render_naming_the_leaf():
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan")])
+def test_a_bad_scale_set_later_is_refused_naming_the_leaf(value):
     scene = _scene(_ball(0.0, 0.0, 0.0, 0.5), transform=ds.Transform(scale=1.0))
-    bad = eqx.tree_at(lambda s: s.objects[0].transform.scale, scene, jnp.asarray(-1.0))
-    with pytest.raises(ValueError, match=r"transform\.scale"):
-        ds.render(bad)
+    bad = eqx.tree_at(lambda s: s.objects[0].transform.scale, scene, jnp.asarray(value))
+    with pytest.raises(ValueError, match=r"`transform\.scale` must be"):
+        ds.render(bad)                      # eager check of every leaf
+    two = ds.Scene([ds.Object(_ball(0, 0, 0, 0.5), RED), bad.objects[0]], [LIGHT], camera=CAMERA)
+    with pytest.raises(ValueError, match=r"`objects\[1\]\.transform\.scale` must be"):
+        ds.render(two)
+    # under jit: the run-time checks of check_params
+    with pytest.raises(Exception, match=r"transform\.scale"):
+        jax.block_until_ready(jax.jit(ds.check_params)(bad))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ three read the same knowledge:
 |---------------|------------------------------------------|-----------------------------|
 | nonnegative   | colours, intensities, spot exponent, softness, global ambient | >= 0 |
 | positive      | shininess                                | >= 0                        |
+| scale         | a pose's uniform scale                   | > 0                         |
 | attenuation   | (kc, kl, kq)                             | >= 0, not all 0             |
 | cutoff        | spot cutoff (degrees)                    | [0, 90], or exactly 180     |
 | unit_interval | alpha, background                        | [0, 1]                      |
@@ -35,6 +36,7 @@ COLOUR_FIELDS = ("ambient", "diffuse", "specular", "emission")
 DOMAIN_BOUNDS = {
     "nonnegative": (0.0, np.inf),
     "positive": (0.0, np.inf),
+    "scale": (0.0, np.inf),             # and not 0 (checked on its own)
     "attenuation": (0.0, np.inf),
     "cutoff": (0.0, 90.0),
     "unit_interval": (0.0, 1.0),
@@ -138,6 +140,9 @@ def domain_error(value, name: str, domain: str) -> str | None:
             return f"`{name}` must be >= 0, got {_show(v, v < 0)}"
         if domain == "attenuation" and not (np.atleast_1d(v).sum(-1) > 0).all():
             return f"`{name}` (kc, kl, kq) must not all be 0, got {_show(v)}"
+    elif domain == "scale":
+        if (v <= 0).any():
+            return f"`{name}` must be > 0, got {_show(v, v <= 0)}"
     elif domain == "cutoff":
         bad = ((v < 0) | (v > 90)) & (v != 180)
         if bad.any():

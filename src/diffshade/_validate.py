@@ -105,7 +105,7 @@ def check_choice(value, name: str, choices) -> None:
 # against 0.13-0.15 ms leaf by leaf with `domain_error` (numpy's per-call overhead dominates).
 _BIG = 4096
 # Domains with more than a box to check (180 = no cone; rows not all zero): leaf by leaf.
-_SPECIAL = ("cutoff", "attenuation", "unit_vector")
+_SPECIAL = ("cutoff", "attenuation", "unit_vector", "scale")
 _CACHE: dict = {}
 _CACHE_SIZE = 256
 _NESTED = threading.local()
@@ -238,6 +238,8 @@ def check_values(*trees) -> None:
                 bad = not ((v <= 90) | (v == 180)).all()
             elif d == "attenuation":
                 bad = not (np.atleast_1d(v).sum(-1) > 0).all()
+            elif d == "scale":
+                bad = not (v > 0).all()
             else:                           # unit_vector
                 bad = v.ndim > 0 and not ((v * v).sum(-1) > 0).all()
             if bad:

@@ -45,6 +45,8 @@ def check_leaf(x, name: str, domain: str):
     if domain == "unit_vector" and jnp.ndim(x):
         x = eqx.error_if(x, jnp.any(jnp.sum(x * x, axis=-1) == 0),
                          f"`{name}` is a zero direction")
+    if domain == "scale":
+        x = eqx.error_if(x, jnp.any(x <= 0), f"`{name}` must be > 0")
     if domain == "attenuation":
         x = eqx.error_if(x, jnp.any(jnp.sum(jnp.atleast_1d(x), axis=-1) <= 0),
                          f"`{name}` (kc, kl, kq) are all 0")

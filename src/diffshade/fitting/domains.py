@@ -7,6 +7,7 @@ Domains are declared once on the parameter classes (`PointLight.domains`, `Mater
 |---------------|------------------------------------------|--------------|----------------------------|
 | nonnegative   | colours, intensities, spot exponent      | [0, inf)     | softplus(z)                |
 | positive      | shininess                                | [0, inf)     | exp(z)                     |
+| scale         | a pose's uniform scale (> 0)             | [0, inf)     | exp(z)                     |
 | attenuation   | (kc, kl, kq)                             | [0, inf)     | softplus(z)                |
 | cutoff        | spot cutoff (degrees)                    | [0, 90]      | 90 sigmoid(z)              |
 | unit_interval | alpha, background                        | [0, 1]       | sigmoid(z)                 |

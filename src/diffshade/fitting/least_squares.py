@@ -354,7 +354,7 @@ def setup_problem(render_fn, extra, params0, target, free, mask, weights, loss, 
         elif bounded:
             kinds.append("box")
             map_bounds.append(None)
-        elif d == "positive" and not user_boxed[i]:
+        elif d in ("positive", "scale") and not user_boxed[i]:
             kinds.append("exp")
             map_bounds.append(None)
         elif np.all(~np.isfinite(lo[i])) and np.all(~np.isfinite(hi[i])):

@@ -94,7 +94,9 @@ class Transform(eqx.Module):
         scale: () uniform scale factor, > 0.
 
     All three are differentiable leaves (`fit` domains: translation and rotation real, scale
-    positive). `matrix()` is the (4, 4) object -> world matrix, `apply(points)` maps points.
+    "scale": > 0, checked by `render` and `fit` however it was set; the default solver bounds
+    it below by 0, other solvers see exp(z)). `matrix()` is the (4, 4) object -> world
+    matrix, `apply(points)` maps points (*batch, 3).
     """
 
     translation: Float[Array, "3"]
@@ -102,7 +104,7 @@ class Transform(eqx.Module):
     scale: Float[Array, ""]
 
     domains: ClassVar[dict[str, str]] = {"translation": "real", "rotation": "real",
-                                         "scale": "positive"}
+                                         "scale": "scale"}
 
     def __init__(self, translation: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0),
                  rotation: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0),

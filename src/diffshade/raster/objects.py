@@ -45,10 +45,13 @@ class Object(eqx.Module):
     """One object of a scene: geometry, material and pose.
 
     Args:
-        geometry: a `Mesh` (object space) or, in a one-object scene only, a `GBuffer`.
+        geometry: a `Mesh` (object space: vertices (n, 3), faces (m, 3), optional normals
+            (n, 3)) or, in a one-object scene only, a `GBuffer`.
         material: the front `Material`.
-        transform: the pose, a `Transform` (default: identity for a mesh; a G-buffer takes
-            none, it is in eye space already).
+        transform: the pose, a `Transform`: object -> world, `translation + R(rotation) @
+            (scale * p)` (scale, then rotation (a rotation vector in degrees), then
+            translation, before the camera's view matrix); default: identity for a mesh; a
+            G-buffer takes none, it is in eye space already.
         back_material: material of back faces when the scene is `two_sided` (default
             `material`).
 

@@ -353,7 +353,9 @@ def check_free_camera(scene: Scene, free) -> None:
                          "build the camera from matrices (ds.Camera(model_view=..., "
                          "projection=...))")
     vecs = (cam.eye, cam.target, cam.up, cam.model_view)
-    if all(is_concrete(x) for x in vecs) and cam.view_matrix is cam.model_view:
+    if not all(is_concrete(x) for x in vecs) or not np.isfinite(np.asarray(cam.model_view)).all():
+        return                          # a NaN or inf matrix: the value checks name it
+    if cam.view_matrix is cam.model_view:
         from ..geometry import transforms as T
 
         derived = np.asarray(T.look_at(cam.eye, cam.target, cam.up))
