@@ -273,6 +273,22 @@ def test_a_pose_renders_as_the_opengl_model_view_stack():
     np.testing.assert_allclose(posed[both], gl[both], atol=1e-9)
 
 
+def test_tiles_and_replace_keep_objects_and_poses():
+    # reference: the whole-frame render of the same scene (render_tiled promises bit-identity)
+    near = ds.Object(ds.icosphere(2, radius=0.4), RED,
+                     transform=ds.Transform(translation=(0.3, 0.1, 0.6), rotation=(0, 30, 0)))
+    far = ds.Object(_ball(0.0, 0.0, 0.0, 1.0), GREEN,
+                    transform=ds.Transform(translation=(-0.2, 0.0, -1.0)))
+    scene = ds.Scene([far, near], [LIGHT], camera=CAMERA, shading="phong")
+    whole = np.asarray(ds.render(scene))
+    np.testing.assert_array_equal(np.asarray(ds.render(scene, tile=16)), whole)
+    one = _scene(near.geometry, transform=near.transform)
+    again = one.replace(material=GREEN)
+    assert again.transform is one.transform and again.material is GREEN
+    np.testing.assert_array_equal(np.asarray(ds.render(again.replace(material=RED))),
+                                  np.asarray(ds.render(one)))
+
+
 def test_a_gbuffer_object_takes_no_pose_and_no_company():
     g = ds.sphere_gbuffer(width=8, height=8)
     with pytest.raises(ValueError, match="`transform`"):
