@@ -358,10 +358,15 @@ def test_a_pose_is_a_fit_parameter():
     for start in (true.replace(transform=ds.Transform()),
                   ds.Scene([ds.Object(mesh, RED), ds.Object(_ball(0, 0, -3, 0.5), GREEN)],
                            [LIGHT], camera=cam, shading="phong", lights_in="world")):
-        res = ds.fit(start, target, free=lambda s: s.objects[0].transform.translation,
+        res = ds.fit(start, target, free=lambda s: (s.objects[0].transform.translation,
+                                                    s.objects[0].transform.scale),
                      max_steps=4, progress=False)
         assert np.isfinite(np.asarray(res.params.objects[0].transform.translation)).all()
+        assert float(res.params.objects[0].transform.scale) > 0      # its domain
         assert np.isfinite(float(res.loss))
+        ((name, domain),) = ds.fitting.free_leaf_domains(
+            start, lambda s: s.objects[0].transform.scale)
+        assert name.endswith("transform.scale") and domain == "scale"
 
 
 # ----------------------------------------------------------------------------------------------
