@@ -398,3 +398,13 @@ def test_gradients_are_finite_everywhere(x, y, turn, z):
     g = jax.grad(loss, argnums=(0, 1))(jnp.array([x, y, z]),
                                         jnp.array([0.0, turn, 0.0]))
     assert all(np.isfinite(np.asarray(a)).all() for a in g)
+
+
+def test_scene_files_keep_the_option(tmp_path):
+    scene = blob_scene(params(), 24, SHINY, True)
+    path = tmp_path / "blob.toml"
+    ds.save_scene(scene, path)
+    assert "antialias = true" in path.read_text()
+    loaded = ds.load_scene(path)
+    assert loaded.options.antialias is True
+    np.testing.assert_array_equal(np.asarray(ds.render(loaded)), np.asarray(ds.render(scene)))

@@ -69,8 +69,9 @@ def edge_neighbours(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> 
     corner k+1 to corner k+2), -1 on the mesh boundary.
 
     Vertices whose positions agree to 1e-6 of the mesh's extent count as one (welded), so seams
-    of duplicated vertices are not boundaries. Where more than two triangles share an edge, the neighbour is one of them
-    or -1. Not differentiated (topology).
+    of duplicated vertices are not boundaries; faces with two welded corners (no area, never
+    drawn) join nothing. Where more than two faces share an edge, the neighbour is one of them or
+    -1. Not differentiated (topology).
     """
     v = jax.lax.stop_gradient(vertices)
     n, m = v.shape[0], faces.shape[0]
