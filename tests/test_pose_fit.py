@@ -1,0 +1,66 @@
+"""Pose fits from real OpenGL images: the Utah teapot's translation and rotation from its edges.
+
+Reference: Mesa's llvmpipe (`diffshade.reference`, GLSL per-fragment Blinn-Phong) draws the
+teapot posed in NumPy with SciPy's rotation (not with diffshade's Transform); the fit starts
+10% of the teapot's size and 10 degrees away (experiments/fit_pose.py's start, seed 0) and must
+come back to the truth of the target's own pose.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import jax.numpy as jnp
+import pytest
+
+import diffshade as ds
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import fit_pose as F  # noqa: E402
+
+import gl_reference as glr  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _gl():
+    glr.require_gl()
+
+
+def test_silhouette_only_pose_fit_recovers_translation_and_rotation():
+    # white on black: only the edges carry the pose (issue: within 5e-3 units and 1 degree)
+    n = 64
+    target = F.mesa_target(F.TRUE_POSE, n, F.MATERIALS["silhouette"])
+    start = F.scene(F.start_pose(0), n, F.MATERIALS["silhouette"], True)
+    assert F.pose_errors(start.objects[0].transform)[1] > 9.9
+    result = ds.fit(start, jnp.asarray(target), free=F.FREE, max_steps=60, progress=False,
+                    uncertainty=False)
+    dt, dr = F.pose_errors(result.params.objects[0].transform)
+    assert result.steps <= 60
+    assert dt <= 5e-3 and dr <= 1.0, (dt, dr)
+
+
+def test_the_same_fit_without_antialias_does_not_move():
+    # the aliased image is piecewise constant in the pose: no gradient, the fit stays put
+    n = 24
+    target = F.mesa_target(F.TRUE_POSE, n, F.MATERIALS["silhouette"])
+    start = F.scene(F.start_pose(0), n, F.MATERIALS["silhouette"], False)
+    result = ds.fit(start, jnp.asarray(target), free=F.FREE, max_steps=5, progress=False,
+                    uncertainty=False)
+    assert F.pose_errors(result.params.objects[0].transform) == pytest.approx(
+        F.pose_errors(start.objects[0].transform), abs=1e-9)
+
+
+def test_shaded_translation_fit():
+    # per-fragment Blinn-Phong: the translation from the edges and the shading together
+    n = 48
+    target = F.mesa_target(F.TRUE_POSE, n, F.MATERIALS["shaded"])
+    pose = dict(F.start_pose(0), rotation=F.TRUE_POSE["rotation"])
+    start = F.scene(pose, n, F.MATERIALS["shaded"], True)
+    result = ds.fit(start, jnp.asarray(target), free=lambda s: s.objects[0].transform.translation,
+                    max_steps=60, progress=False, uncertainty=False)
+    dt, _ = F.pose_errors(result.params.objects[0].transform)
+    assert dt <= 5e-3, dt
