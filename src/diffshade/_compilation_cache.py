@@ -23,10 +23,13 @@ Switches:
   folder nor the thresholds.
 
 JAX's cache still traces and lowers every program before it can look it up, which costs more than
-loading the executable. The rasterizer's programs therefore also keep their serialized
-executables in `<cache folder>/diffshade-executables`, keyed by the arguments' shapes and dtypes,
-the static options, the jax/jaxlib versions, the backend and the source of the module that
-defines them, and call them without tracing in a later process (only in diffshade's own folder).
+loading the executable. The programs of `render` (the rasterizer's counting pass and raster
+program, the shading's vertex and fragment stages) therefore also keep their serialized
+executables in `<cache folder>/diffshade-executables`, keyed by the arguments' shapes, dtypes
+and tree structure, the static options, the jax/jaxlib versions, the backend and the source of
+every diffshade module, and call them without tracing in a later process (only in diffshade's own
+folder, and only for concrete arguments: under jit, grad or vmap the programs are traced as
+usual).
 
 Entries are keyed by JAX on the program, the compile options, the backend and the jax/jaxlib
 versions, so a cached executable computes exactly what a freshly compiled one does. The folder is

@@ -118,11 +118,15 @@ def _window(vertices, mvp, width, height):
     w = clip[:, 3]
     wpos = w > 0
     inv_w = jnp.where(wpos, 1.0 / jnp.where(wpos, w, 1.0), 0.0)
-    xw = (clip[:, 0] * inv_w + 1.0) * (0.5 * width)
-    yw = (clip[:, 1] * inv_w + 1.0) * (0.5 * height)
+    # width and height: Python ints or traced int32 scalars (the counting pass, compiled once
+    # for every frame size); the same values in the vertices' dtype either way.
+    wf = jnp.asarray(width).astype(vertices.dtype)
+    hf = jnp.asarray(height).astype(vertices.dtype)
+    xw = (clip[:, 0] * inv_w + 1.0) * (0.5 * wf)
+    yw = (clip[:, 1] * inv_w + 1.0) * (0.5 * hf)
     zw = (clip[:, 2] * inv_w + 1.0) * 0.5
     # Keep snapped coordinates well inside float range; far-off vertices only widen boxes.
-    lim = 16.0 * max(width, height) + 1e4
+    lim = 16.0 * jnp.maximum(wf, hf) + 1e4
     xw, yw = jnp.clip(xw, -lim, lim), jnp.clip(yw, -lim, lim)
     xs = jnp.round(xw * _SNAP) / _SNAP
     ys = jnp.round(yw * _SNAP) / _SNAP
@@ -145,7 +149,7 @@ def _triangles(vertices, faces, mvp, width, height, cull_backfaces):
     # Pixel boxes: pixel i's centre is i + 0.5.
     lo = jnp.ceil(jnp.stack([jnp.min(x, 1), jnp.min(y, 1)], 1) - 0.5)
     hi = jnp.floor(jnp.stack([jnp.max(x, 1), jnp.max(y, 1)], 1) - 0.5)
-    size = jnp.asarray([width, height], x.dtype)
+    size = jnp.stack([jnp.asarray(width), jnp.asarray(height)]).astype(x.dtype)
     keep = keep & jnp.all((lo <= hi) & (hi >= 0) & (lo <= size - 1), axis=1)
     box = jnp.concatenate([jnp.clip(lo, 0, size - 1), jnp.clip(hi, 0, size - 1)], 1)
     box = jnp.where(keep[:, None], box, 0).astype(jnp.int32)          # (m, 4) x0 y0 x1 y1
@@ -233,16 +237,38 @@ def _region_origin(offset, height, rows):
     return offset[1], height - offset[0] - rows
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunks",
-                                             "rows", "cols"))
-def count_kernel(vertices, faces, mvp, offset, *, width, height, cull_backfaces, rows, cols,
-                 chunks=CHUNK_SIZES):
+@functools.partial(jax.jit, static_argnames=("cull_backfaces", "chunks"))
+def _count(vertices, faces, mvp, offset, size, *, cull_backfaces, chunks=CHUNK_SIZES):
     """Tile slots needed for each tile size in `chunks`, for the region of `rows x cols` pixels
-    at image `offset` (row0, col0)."""
+    at image `offset` (row0, col0) of the `width x height` frame, `size` = (width, height, rows,
+    cols) int32. Every size is a traced value: one compiled program per mesh bucket serves every
+    frame and region size (a new image size does not compile it again)."""
+    width, height, rows, cols = (size[k] for k in range(4))
     s = _triangles(vertices, faces, mvp, width, height, cull_backfaces)
     col0, wy0 = _region_origin(offset, height, rows)
     box, keep = _region_boxes(s["box"], s["keep"], col0, wy0, rows, cols)
     return jnp.stack([jnp.sum(jnp.where(keep, _tile_counts(box, c)[0], 0)) for c in chunks])
+
+
+def count_kernel(vertices, faces, mvp, offset, *, width, height, cull_backfaces, rows, cols,
+                 chunks=CHUNK_SIZES):
+    """Tile slots needed for each tile size in `chunks`, for the region of `rows x cols` pixels
+    at image `offset` (row0, col0): `_count` with the sizes as one (4,) int32 argument."""
+    return _count(vertices, faces, mvp, offset, count_size(width, height, rows, cols),
+                  cull_backfaces=cull_backfaces, chunks=chunks)
+
+
+def count_size(width, height, rows, cols) -> np.ndarray:
+    """(width, height, rows, cols) as the (4,) int32 `size` argument of `_count`."""
+    return np.asarray((width, height, rows, cols), np.int32)
+
+
+def queue_counts(padded, mvp, offset, kw, chunks=CHUNK_SIZES):
+    """Slot counts per tile size in `chunks` (a device array, not waited for) of the region
+    `kw` (static width, height, cull_backfaces, rows, cols) at `offset` of the padded mesh."""
+    size = count_size(kw["width"], kw["height"], kw["rows"], kw["cols"])
+    return run_compiled(_count, (*padded, mvp, offset, size),
+                        dict(cull_backfaces=kw["cull_backfaces"], chunks=chunks), COUNT_TREE)
 
 
 def _identity(tree):
@@ -370,7 +396,7 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
 
 _FRAGMENTS_TREE = jax.tree.structure(Fragments(*[0] * 5))
 COUNT_TREE = jax.tree.structure(0)      # the output of `count_kernel`, for `run_compiled`
-_SOURCE = hashlib.sha256(pathlib.Path(__file__).read_bytes()).hexdigest()
+_SOURCE: str | None = None         # see _package_source
 _EXECUTABLES: dict = {}
 
 
@@ -398,39 +424,77 @@ def _compile_fresh(fn, args, static):
     return exe, not _LOADED_FROM_JAX_CACHE.hit
 
 
+def _package_source() -> str:
+    """A hash of every module of the diffshade package (computed once): a serialized executable
+    is keyed on it, since the program of a function depends on the modules it calls."""
+    global _SOURCE
+    if _SOURCE is None:
+        root = pathlib.Path(__file__).resolve().parents[1]
+        digest = hashlib.sha256()
+        for path in sorted(root.rglob("*.py")):
+            digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+        _SOURCE = digest.hexdigest()
+    return _SOURCE
+
+
+def _flat(fn, in_def, static):
+    """`fn` as a jitted function of the leaves of its arguments, returning a list of leaves: its
+    executables then have flat argument and result structures, which serialize (a module's
+    structure is rebuilt by the caller, not stored)."""
+    def flat(*leaves):
+        return jax.tree.leaves(fn(*jax.tree.unflatten(in_def, leaves), **static))
+
+    flat.__name__ = fn.__name__
+    return jax.jit(flat)
+
+
 def run_compiled(fn, args, static, out_tree):
-    """`fn(*args, **static)` for concrete `args`; outside any trace and with diffshade's
-    compilation cache on, through an executable serialized to that folder, so that a later
-    process loads it instead of tracing, lowering and compiling (see diffshade._compilation_cache).
-    `out_tree`: the structure of the result (a module's structure is rebuilt, not stored)."""
+    """`fn(*args, **static)` for concrete `args` (arrays or pytrees of them, e.g. lights and
+    materials); outside any trace and with diffshade's compilation cache on, through an
+    executable serialized to that folder, so that a later process loads it instead of tracing,
+    lowering and compiling (see diffshade._compilation_cache). `out_tree`: the structure of the
+    result (a module's structure is rebuilt, not stored)."""
     folder = _compilation_cache.executable_dir()
-    if folder is None or under_trace():
+    leaves, in_def = jax.tree.flatten(args)
+    if folder is None or under_trace() or any(isinstance(a, jax.core.Tracer) for a in leaves):
         return fn(*args, **static)
-    sig = [(tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False))) for a in args]
+    flat = in_def != jax.tree.structure(tuple(range(len(args))))     # not a tuple of arrays
+    sig = [(tuple(np.shape(a)), str(np.result_type(a)), bool(getattr(a, "weak_type", False)))
+           for a in leaves]
     backend = jax.devices()[0].client
     key = hashlib.sha256(repr((
-        fn.__name__, sig, sorted(static.items()), jax.__version__, jax.lib.__version__,
-        backend.platform, backend.platform_version, jax.config.jax_enable_x64,
-        os.environ.get("XLA_FLAGS", ""), _SOURCE)).encode()).hexdigest()
+        fn.__name__, sig, str(in_def) if flat else None, sorted(static.items()),
+        jax.__version__, jax.lib.__version__, backend.platform, backend.platform_version,
+        jax.config.jax_enable_x64, os.environ.get("XLA_FLAGS", ""),
+        _package_source())).encode()).hexdigest()
+    call_args = tuple(leaves) if flat else args
+
+    def result(out):
+        return jax.tree.unflatten(out_tree, out) if flat else out
+
     exe = _EXECUTABLES.get(key)
     if exe is not None:
-        return exe(*args)
+        return result(exe(*call_args))
     path = folder / f"{fn.__name__}-{key[:40]}.bin"
     try:
         payload, in_tree = pickle.loads(path.read_bytes())
-        exe = deserialize_and_load(payload, in_tree, out_tree)
-        out = jax.block_until_ready(exe(*args))      # checked once per process
+        exe = deserialize_and_load(payload, in_tree, jax.tree.structure(
+            [0] * out_tree.num_leaves) if flat else out_tree)
+        out = result(jax.block_until_ready(exe(*call_args)))     # checked once per process
     except Exception:                      # missing, unreadable, stale or broken: compile
         with contextlib.suppress(OSError):
             path.unlink(missing_ok=True)
         exe = None
     if exe is None:
-        exe, fresh = _compile_fresh(fn, args, static)
-        out = exe(*args)
+        if flat:
+            exe, fresh = _compile_fresh(_flat(fn, in_def, static), call_args, {})
+        else:
+            exe, fresh = _compile_fresh(fn, args, static)
+        out = result(exe(*call_args))
         if fresh:
             try:
                 payload, in_tree, tree = serialize(exe)
-                if tree != out_tree:
+                if tree != (jax.tree.structure([0] * out_tree.num_leaves) if flat else out_tree):
                     raise ValueError("unexpected result structure")
                 folder.mkdir(mode=0o700, parents=True, exist_ok=True)
                 fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
@@ -582,8 +646,7 @@ def _cached_counts(mesh_arrays, padded, mvp, offset, chunks, kw):
 
     def make():
         with jax.ensure_compile_time_eval():
-            counts = np.asarray(run_compiled(count_kernel, (*padded, mvp, offset),
-                                             dict(chunks=chunks, **kw), COUNT_TREE)).tolist()
+            counts = np.asarray(queue_counts(padded, mvp, offset, kw, chunks)).tolist()
         return dict(zip(chunks, counts, strict=True))
 
     return _COUNTS.get(mesh_arrays, key, make)
@@ -597,8 +660,9 @@ def count_chunks(mesh: Mesh, *, model_view, projection, width: int, height: int,
     `shape` select a region of the frame, as in `rasterize`."""
     mvp, width, height = prepare_clip(mesh, model_view, projection, width, height)
     offset, rows, cols = _check_window(offset, shape, width, height)
-    counts = count_kernel(*padded_mesh(mesh.vertices, mesh.faces), mvp, offset, width=width,
-                    height=height, cull_backfaces=bool(cull_backfaces), rows=rows, cols=cols)
+    counts = queue_counts(padded_mesh(mesh.vertices, mesh.faces), mvp, offset,
+                          dict(width=width, height=height, cull_backfaces=bool(cull_backfaces),
+                               rows=rows, cols=cols))
     return {c: int(n) for c, n in zip(CHUNK_SIZES, np.asarray(counts), strict=True)}
 
 

@@ -74,7 +74,7 @@ from ..shading.lighting import MODELS, as_light_list, shade
 from ..shading.lights import DirectionalLight, Light, SpotLight
 from ..shading.materials import Material
 from ..shading.varyings import components, fragment_colours, single_lights, vertex_varyings
-from .rasterizer import Fragments, materialize
+from .rasterizer import Fragments, materialize, run_compiled
 
 __all__ = ["shade_fragments", "lights_to_eye", "check_leaves", "RenderOptions", "SHADINGS"]
 
@@ -127,31 +127,28 @@ def _take(table, idx):
     return jnp.take(table, idx, axis=0, mode="clip")
 
 
-def _phong_varyings(pe, n_eye, corner, bary, front, lights, material, back_material,
-                    global_ambient, *, model, local_viewer, two_sided, normalize, keep):
-    """Colours (P, 3) of the fragments: the course's shader (`diffshade.shading.varyings`), its
-    per-vertex N, E, L interpolated with `bary`."""
-    singles = single_lights(lights)
-    table = materialize(jnp.concatenate(
-        vertex_varyings(pe, n_eye, singles, local_viewer=local_viewer), 1), keep)
-    att = sum(bary[:, k:k + 1] * _take(table, corner[:, k]) for k in range(3))
-    att = materialize(att, keep)
-    vec = [components(att[:, 3 * i:3 * i + 3]) for i in range(att.shape[1] // 3)]
-    rgb = fragment_colours(vec, singles, material, back_material, global_ambient, front,
-                           model=model, local_viewer=local_viewer, two_sided=two_sided,
-                           normalize=normalize)
-    # The channels are computed by one loop first (a fusion boundary), then interleaved: fused into
-    # the (P, 3) stack, XLA's CPU backend would evaluate the equation once per channel.
-    rgb = materialize([jnp.broadcast_to(c, front.shape) for c in rgb], keep)
-    return jnp.stack(rgb, -1)
+def _vertex_options(shading, two_sided, clamp_vertex_colors, flat_rule):
+    """The static options of the vertex stage that select what it computes."""
+    return dict(shading=shading, two_sided=two_sided,
+                clamp_vertex_colors=clamp_vertex_colors and shading in ("flat", "gouraud"),
+                flat_rule=flat_rule if shading == "flat" else "centroid")
 
 
 @functools.partial(jax.jit, static_argnames=(
     "shading", "model", "lights_in", "local_viewer", "two_sided", "clamp_vertex_colors",
-    "flat_rule", "clamp", "normalize_varyings"))
-def _shade_core(fragments, vertices, faces, normals, lights, material, back_material, model_view,
-                background, global_ambient, *, shading, model, lights_in, local_viewer, two_sided,
-                clamp_vertex_colors, flat_rule, clamp, normalize_varyings=True):
+    "flat_rule"))
+def _vertex_stage(vertices, faces, normals, lights, material, back_material, model_view,
+                  global_ambient, on, *, shading, model, lights_in, local_viewer, two_sided,
+                  clamp_vertex_colors, flat_rule):
+    """Everything of shading that is per vertex or per face, not per pixel: a program of its own,
+    whose shapes are the mesh's, so that a new image size does not compile it again.
+
+    Returns (tables, lights in eye space): `tables` is a list of per-vertex or per-face arrays,
+    computed once into buffers (`on`, a run-time True, keeps them so):
+    "phong": [(n, 6) eye-space positions and unit normals]; "phong_varyings": [(n, k) the
+    vertex shader's varyings]; "gouraud", "flat" with `flat_rule="last_vertex"`: the vertices'
+    lit colours [(n, 3) front] (+ [(n, 3) back] when two-sided); "flat" (centroid): the same per
+    face, (m, 3)."""
     dt = jnp.result_type(vertices.dtype, material.diffuse.dtype)
     mv = model_view.astype(dt)
     if lights_in == "world":
@@ -162,24 +159,47 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
     # determinant; the cofactors alone when singular, see transforms.normal_matrix).
     cof, det = inverse_transpose_3x3(mv[:3, :3])
     nm = cof * jnp.where(det != 0, 1.0 / jnp.where(det != 0, det, 1.0), 1.0)
-    global_ambient = global_ambient.astype(dt)              # NumPy float64 when given as 0.2
-    kw = dict(model=model, global_ambient=global_ambient, local_viewer=local_viewer)
 
-    def lit(points, nrm, front):
-        """Colours (k, 3) at eye-space points; `front` selects the side when two-sided."""
-        if not two_sided:
-            return shade(points, nrm, lights, material, **kw)
-        ff = jnp.full(points.shape[:-1], front, bool) if isinstance(front, bool) else front
-        return shade(points, nrm, lights, material, two_sided=True, front_facing=ff,
-                     back_material=back_material, **kw)
+    def vertex_normals_eye():
+        n = normals if normals is not None else vertex_normals(vertices, faces)
+        return safe_normalize(n.astype(dt) @ nm.T)     # unit before interpolation
 
     def per_element(points, nrm):
         """(front, back) colour tables for vertices or faces, clamped when asked."""
-        cols = [lit(points, nrm, True)] + ([lit(points, nrm, False)] if two_sided else [])
+        kw = dict(model=model, global_ambient=global_ambient.astype(dt),
+                  local_viewer=local_viewer)
+        cols = [shade(points, nrm, lights, material, **kw)]
+        if two_sided:
+            cols = [shade(points, nrm, lights, material, two_sided=True,
+                          front_facing=jnp.full(points.shape[:-1], front, bool),
+                          back_material=back_material, **kw) for front in (True, False)]
         if clamp_vertex_colors:
             cols = [jnp.clip(c, 0.0, 1.0) for c in cols]
-        return materialize(cols, keep)
+        return materialize(cols, on)
 
+    if shading == "phong_varyings":
+        table = jnp.concatenate(vertex_varyings(pe, vertex_normals_eye(), single_lights(lights),
+                                                local_viewer=local_viewer), 1)
+        return materialize([table], on), lights
+    if shading == "phong":
+        return materialize([jnp.concatenate([pe, vertex_normals_eye()], 1)], on), lights
+    if shading == "gouraud" or flat_rule == "last_vertex":
+        return per_element(pe, vertex_normals_eye()), lights
+    centroid = (pe[faces[:, 0]] + pe[faces[:, 1]] + pe[faces[:, 2]]) / 3.0
+    fn = face_normals(vertices, faces).astype(dt) @ nm.T
+    return per_element(centroid, fn), lights
+
+
+@functools.partial(jax.jit, static_argnames=(
+    "shading", "model", "local_viewer", "two_sided", "flat_rule", "clamp", "normalize_varyings",
+    "dtype"))
+def _fragment_stage(fragments, faces, tables, lights, material, back_material, background,
+                    global_ambient, *, shading, model, local_viewer, two_sided, flat_rule, clamp,
+                    normalize_varyings, dtype):
+    """The per-pixel part of shading: (H, W, 4) RGBA from the fragments and the vertex stage's
+    `tables` and eye-space `lights` (see `_vertex_stage`); `dtype` is the scene's float type."""
+    dt = jnp.dtype(dtype)
+    global_ambient = global_ambient.astype(dt)              # NumPy float64 when given as 0.2
     h, w = fragments.triangle_id.shape
     keep = fragments.n_chunks >= 0                          # always true, known at run time
     tri = fragments.triangle_id.reshape(-1)
@@ -188,41 +208,43 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
     bary = fragments.barycentric.reshape(-1, 3).astype(dt)
     front = fragments.front_facing.reshape(-1)
 
-    def pick(tables, idx):
+    def pick(idx):
         if len(tables) == 1:
             return _take(tables[0], idx)
         return jnp.where(front[:, None], _take(tables[0], idx), _take(tables[1], idx))
 
-    def vertex_normals_eye():
-        n = normals if normals is not None else vertex_normals(vertices, faces)
-        return safe_normalize(n.astype(dt) @ nm.T)     # unit before interpolation
-
     if shading == "phong_varyings":
-        colour = _phong_varyings(pe, vertex_normals_eye(), corner, bary, front, lights, material,
-                                 back_material, global_ambient, model=model,
-                                 local_viewer=local_viewer, two_sided=two_sided,
-                                 normalize=normalize_varyings, keep=keep)
+        singles = single_lights(lights)
+        att = sum(bary[:, k:k + 1] * _take(tables[0], corner[:, k]) for k in range(3))
+        att = materialize(att, keep)
+        vec = [components(att[:, 3 * i:3 * i + 3]) for i in range(att.shape[1] // 3)]
+        rgb = fragment_colours(vec, singles, material, back_material, global_ambient, front,
+                               model=model, local_viewer=local_viewer, two_sided=two_sided,
+                               normalize=normalize_varyings)
+        # The channels are computed by one loop first (a fusion boundary), then interleaved:
+        # fused into the (P, 3) stack, XLA's CPU backend would evaluate the equation once per
+        # channel.
+        rgb = materialize([jnp.broadcast_to(c, front.shape) for c in rgb], keep)
+        colour = jnp.stack(rgb, -1)
     elif shading == "phong":
-        table = jnp.concatenate([pe, vertex_normals_eye()], 1)          # (n, 6)
-        att = sum(bary[:, k:k + 1] * _take(table, corner[:, k]) for k in range(3))
+        att = sum(bary[:, k:k + 1] * _take(tables[0], corner[:, k]) for k in range(3))
         # Positions and normals as buffers of their own: the lighting kernel then reads
         # contiguous (P, 3) arrays, and XLA compiles the per-pixel loop the same way whatever the
         # number of pixels (fused slices of `att` gave last-bit differences between frame sizes).
         points, nrm = materialize((att[:, :3], att[:, 3:]), keep)
-        colour = materialize(lit(points, nrm, front if two_sided else True), keep)
-    elif shading == "gouraud" or flat_rule == "last_vertex":
-        tables = per_element(pe, vertex_normals_eye())
-        if shading == "gouraud":
-            if len(tables) == 1:
-                colour = sum(bary[:, k:k + 1] * _take(tables[0], corner[:, k]) for k in range(3))
-            else:
-                colour = sum(bary[:, k:k + 1] * pick(tables, corner[:, k]) for k in range(3))
+        kw = dict(model=model, global_ambient=global_ambient, local_viewer=local_viewer)
+        if two_sided:
+            colour = shade(points, nrm, lights, material, two_sided=True, front_facing=front,
+                           back_material=back_material, **kw)
         else:
-            colour = pick(tables, corner[:, 2])
-    else:  # flat, centroid
-        centroid = (pe[faces[:, 0]] + pe[faces[:, 1]] + pe[faces[:, 2]]) / 3.0
-        fn = face_normals(vertices, faces).astype(dt) @ nm.T
-        colour = pick(per_element(centroid, fn), jnp.where(hit, tri, 0))
+            colour = shade(points, nrm, lights, material, **kw)
+        colour = materialize(colour, keep)
+    elif shading == "gouraud":
+        colour = sum(bary[:, k:k + 1] * pick(corner[:, k]) for k in range(3))
+    elif flat_rule == "last_vertex":
+        colour = pick(corner[:, 2])
+    else:  # flat, centroid: the faces' colours
+        colour = pick(jnp.where(hit, tri, 0))
 
     alpha = jnp.asarray(material.alpha, dt)
     bg = background.astype(dt)
@@ -233,6 +255,33 @@ def _shade_core(fragments, vertices, faces, normals, lights, material, back_mate
     if clamp:
         rgba = jnp.clip(rgba, 0.0, 1.0)
     return rgba.reshape(h, w, 4)
+
+
+def _shade_core(fragments, vertices, faces, normals, lights, material, back_material, model_view,
+                background, global_ambient, *, shading, model, lights_in, local_viewer, two_sided,
+                clamp_vertex_colors, flat_rule, clamp, normalize_varyings=True):
+    """Shading in two compiled programs: `_vertex_stage` (the mesh's shapes only) and
+    `_fragment_stage` (the image's)."""
+    dt = jnp.result_type(vertices.dtype, material.diffuse.dtype)
+    vopts = _vertex_options(shading, two_sided, clamp_vertex_colors, flat_rule)
+    n_tables = 2 if two_sided and shading in ("flat", "gouraud") else 1
+    # concrete calls go through diffshade's executable cache (a later process loads them)
+    tables, eye_lights = run_compiled(
+        _vertex_stage, (vertices, faces, normals, lights, material, back_material, model_view,
+                        global_ambient, np.True_),
+        dict(model=model, lights_in=lights_in, local_viewer=local_viewer, **vopts),
+        jax.tree.structure(([0] * n_tables, lights)))
+    phong = shading in ("phong", "phong_varyings")
+    return run_compiled(
+        _fragment_stage, (fragments, faces, tables, eye_lights if phong else None, material,
+                          back_material if phong and two_sided else None, background,
+                          global_ambient),
+        dict(shading=shading, model=model, local_viewer=local_viewer, two_sided=two_sided,
+             flat_rule=vopts["flat_rule"], clamp=clamp, normalize_varyings=normalize_varyings,
+             dtype=str(dt)), _LEAF)
+
+
+_LEAF = jax.tree.structure(0)
 
 
 @dataclasses.dataclass(frozen=True)

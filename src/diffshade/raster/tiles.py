@@ -41,14 +41,12 @@ from ..geometry.mesh import Mesh
 from .gbuffer import GBuffer
 from .rasterizer import (
     CHUNK_SIZES,
-    COUNT_TREE,
     best_chunk,
-    count_kernel,
     padded_mesh,
     prepare_clip,
+    queue_counts,
     raster_region,
     round_capacity,
-    run_compiled,
     under_trace,
 )
 from .renderer import RenderOptions, shade_fragments
@@ -179,9 +177,8 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
     # One chunk size and one capacity for every tile (the largest need): one compiled
     # rasterizer and one compiled shader for the whole frame. The counts are queued first and
     # read back together (one wait, not one per tile).
-    pending = [run_compiled(count_kernel, (*padded, mvp, np.asarray((r0, c0), np.int32)),
-                            dict(chunks=CHUNK_SIZES, **static(*shapes[(r0, c0)])), COUNT_TREE)
-               for r0, c0, _, _ in grid]
+    pending = [queue_counts(padded, mvp, np.asarray((r0, c0), np.int32),
+                            static(*shapes[(r0, c0)])) for r0, c0, _, _ in grid]
     counts = np.max(np.stack([np.asarray(c) for c in pending]), axis=0)
     need = dict(zip(CHUNK_SIZES, counts.tolist(), strict=True))
     chunk = best_chunk(need)
