@@ -32,10 +32,14 @@ thread of the process: `time.process_time()` inside, the child's rusage outside)
 JSON beside the load average before and after each row: on a shared machine the CPU times are the
 steadier figure.
 Also timed: `diffshade --help` and `diffshade render <scene file>` (the command's wall time with
-empty and with warm caches, and the time its own line reports for the work).
+empty and with warm caches, and the time its own line reports for the work). `--baseline-src`
+times a second diffshade (another checkout's src/) in the same run, beside the first.
+Each child reports the programs it handed to XLA (compiled, or loaded from JAX's persistent
+cache) and their XLA time, from `jax.monitoring`.
 
     .venv/bin/python benchmarks/bench_cold.py [--sizes 256 1024] [--shadings phong gouraud]
         [--mitsuba-python /work/mitsuba-venv/bin/python] [--json results/bench_cold.json]
+        [--baseline-src ../main/src]
 
 Mitsuba's gradients need LLVM >= 19 (`DRJIT_LIBLLVM_PATH`, found by `--libllvm` or in the usual
 library folders); without a Mitsuba interpreter the peer columns are skipped with a message.
@@ -77,11 +81,15 @@ _DS_CHILD = textwrap.dedent("""
     # lowered first); loaded: those found in that cache. The rasterizer's own serialized
     # executables (diffshade._compilation_cache) are neither.
     compiles = {"programs": 0, "loaded": 0, "traces": 0, "xla_s": 0.0}
+    by_program = {}     # program name -> [programs, XLA seconds]: building and the first call
 
-    def on_duration(event, duration, **kw):
+    def on_duration(event, duration, fun_name="?", **kw):
         if event == "/jax/core/compile/backend_compile_duration":
             compiles["programs"] += 1
             compiles["xla_s"] += duration
+            entry = by_program.setdefault(fun_name, [0, 0.0])
+            entry[0] += 1
+            entry[1] += duration
         elif event == "/jax/core/compile/jaxpr_trace_duration":
             compiles["traces"] += 1
 
@@ -125,6 +133,7 @@ _DS_CHILD = textwrap.dedent("""
     out["call_s"] = time.perf_counter() - t1
     out["first_s"], out["first_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
     out["first_compiles"] = dict(compiles)
+    out["first_programs"] = dict(sorted(by_program.items(), key=lambda kv: -kv[1][1]))
     t0, c0 = time.perf_counter(), time.process_time()
     work(scene)
     out["again_s"], out["again_cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
@@ -164,8 +173,11 @@ def _child(cmd, env, what):
     return res
 
 
-def diffshade_child(mode, size, shading, cache_home):
+def diffshade_child(mode, size, shading, cache_home, src=None):
+    """One diffshade process; `src`: a source tree to import diffshade from (PYTHONPATH)."""
     env = _clean_env(XDG_CACHE_HOME=str(cache_home))
+    if src is not None:
+        env["PYTHONPATH"] = str(src)
     return _child([sys.executable, "-c", _DS_CHILD, mode, str(size), shading], env,
                   f"diffshade {shading} {mode} {size}^2")
 
@@ -378,7 +390,7 @@ def _write_mesh(path):
     return int(m.n_faces)
 
 
-def run(sizes, shadings, mitsuba_python, libllvm, modes=MODES):
+def run(sizes, shadings, mitsuba_python, libllvm, modes=MODES, baseline=None):
     reason = mitsuba_available(mitsuba_python)
     results = {"shadings": list(shadings), "sizes": list(sizes), "cpus": os.cpu_count(),
                "rows": []}
@@ -398,14 +410,17 @@ def run(sizes, shadings, mitsuba_python, libllvm, modes=MODES):
                        "diffshade": {}}
                 # each system and shading its own empty folders, then a second process on them
                 home = pathlib.Path(tempfile.mkdtemp(dir=tmp))
-                caches = {sh: pathlib.Path(tempfile.mkdtemp(dir=tmp)) for sh in shadings}
+                variants = {"diffshade": None} | ({} if baseline is None else
+                                                  {"baseline": baseline})
+                caches = {(v, sh): pathlib.Path(tempfile.mkdtemp(dir=tmp))
+                          for v in variants for sh in shadings}
                 for state in ("empty", "warm"):
                     if reason is None:
                         row[f"mitsuba_{state}"] = mitsuba_child(mitsuba_python, mode, size,
                                                                 mesh_path, home, libllvm)
-                    for sh in shadings:
-                        row["diffshade"].setdefault(sh, {})[state] = diffshade_child(
-                            mode, size, sh, caches[sh])
+                    for (v, sh), cache in caches.items():
+                        row.setdefault(v, {}).setdefault(sh, {})[state] = diffshade_child(
+                            mode, size, sh, cache, variants[v])
                 row["load_after"] = os.getloadavg()[0]
                 results["rows"].append(row)
                 print(_fmt_row(row), flush=True)
@@ -422,11 +437,12 @@ def _fmt_row(row):
             lines.append(f"  {state:5s} Mitsuba           first {m['first_s']:6.2f} s (cpu "
                          f"{m['first_cpu_s']:5.2f}; call {m['call_s']:.2f}); again "
                          f"{m['again_s'] * 1e3:6.1f} ms; import {m['import_s']:.2f} s")
-        for sh, by_state in row["diffshade"].items():
+        for v, sh, by_state in [(name, sh, b) for name in ("diffshade", "baseline")
+                                for sh, b in row.get(name, {}).items()]:
             d = by_state[state]
             c = d["first_compiles"]
             ratio = f" = {d['first_s'] / m['first_s']:.2f}x Mitsuba" if m is not None else ""
-            lines.append(f"  {state:5s} diffshade {sh:7s} first {d['first_s']:6.2f} s (cpu "
+            lines.append(f"  {state:5s} {v:9s} {sh:7s} first {d['first_s']:6.2f} s (cpu "
                          f"{d['first_cpu_s']:5.2f}; scene {d['scene_s']:.2f}, call "
                          f"{d['call_s']:.2f}; {c['programs'] - c['loaded']} compiled, "
                          f"{c['loaded']} loaded, XLA {c['xla_s']:.2f} s){ratio}; again "
@@ -454,6 +470,9 @@ def main(argv=None):
                     help="an interpreter with Mitsuba 3 installed (its own venv); '' skips it")
     ap.add_argument("--libllvm", default=None, help="libLLVM.so (>= 19) for Dr.Jit")
     ap.add_argument("--no-command", action="store_true", help="skip the command's timings")
+    ap.add_argument("--baseline-src", default=None,
+                    help="also time diffshade imported from this source folder (e.g. another "
+                         "checkout's src/), in the same run, as 'baseline'")
     ap.add_argument("--json", default=str(ROOT / "results" / "bench_cold.json"),
                     help="where to write the figures ('' for nowhere)")
     args = ap.parse_args(argv)
@@ -463,7 +482,9 @@ def main(argv=None):
           f"{os.getloadavg()[0]:.1f}; {' and '.join(args.shadings)} shading; seconds of wall "
           f"time")
     modes = MODES if args.only is None else (args.only,)
-    results = run(args.sizes, args.shadings, args.mitsuba_python, args.libllvm, modes)
+    results = run(args.sizes, args.shadings, args.mitsuba_python, args.libllvm, modes,
+                  args.baseline_src)
+    results["baseline_src"] = args.baseline_src
     if not args.no_command:
         results["command"] = measure_command(args.sizes, args.shadings[0])
         print(_fmt_command(results["command"], args.sizes))

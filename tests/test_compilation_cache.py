@@ -61,9 +61,9 @@ def test_cached_compilation_gives_identical_images_and_the_switches_work(tmp_pat
     stored = sorted(os.listdir(cache))
     assert len(stored) >= 3                      # count, rasterize and shade at least
     executables = sorted(os.listdir(cache / "diffshade-executables"))
-    # the rasterizer's count and raster programs, the shading's vertex and fragment stages
-    assert sorted(n.split("-")[0] for n in executables) == ["_count", "_fragment_stage", "_raster",
-                                                            "_vertex_stage"]
+    # the rasterizer's setup and pixel programs, the shading's vertex and fragment stages
+    assert sorted(n.split("-")[0] for n in executables) == ["_fragment_stage", "_pixels",
+                                                            "_triangle_setup", "_vertex_stage"]
     warm, info_warm = _run(tmp_path, "warm", {"DIFFSHADE_COMPILATION_CACHE": str(cache)})
     assert info_warm["dir"] == str(cache)
     assert sorted(os.listdir(cache)) == stored   # everything was found: nothing new written

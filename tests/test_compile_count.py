@@ -5,16 +5,16 @@ Reference: JAX's own record of every program it hands to XLA, the
 (it fires whether XLA compiles the program or JAX's persistent cache supplies it). The
 programs of one render (`diffshade.raster.rasterizer`, `diffshade.raster.renderer`):
 
-* size-independent, shaped by the mesh alone: `_count` (the slots each tile size needs: the
-  frame and region sizes are traced values) and `_vertex_stage` (eye space, normals, the
-  vertices' or faces' lit colours);
-* size-dependent: `_raster` (tiles, z-buffer, barycentrics) and `_fragment_stage` (per-pixel
+* size-independent, shaped by the mesh alone: `_triangle_setup` (the triangles' setup, edge functions and
+  interpolation planes, and the slots each tile size needs: the frame and region sizes are traced
+  values) and `_vertex_stage` (eye space, normals, the vertices' or faces' lit colours);
+* size-dependent: `_pixels` (tiles, z-buffer, barycentrics) and `_fragment_stage` (per-pixel
   shading and compositing).
 
 Rendering the same scene at a second image size must compile the size-dependent programs again
-and the size-independent ones never: the test fails if any of `_count` or `_vertex_stage` is
-compiled for the second size, and it checks that the first render compiled them (so a listener
-that heard nothing cannot pass).
+and the size-independent ones never: the test fails if `_triangle_setup` or `_vertex_stage` is
+compiled for the second size (or for a new tile shape), and it checks that the first render
+compiled them (so a listener that heard nothing cannot pass).
 """
 
 import collections
@@ -26,8 +26,8 @@ import pytest
 import diffshade as ds
 from diffshade.raster import rasterizer as R
 
-SIZE_INDEPENDENT = {"_count", "_vertex_stage"}
-SIZE_DEPENDENT = {"_raster", "_fragment_stage"}
+SIZE_INDEPENDENT = {"_triangle_setup", "_vertex_stage"}
+SIZE_DEPENDENT = {"_pixels", "_fragment_stage"}
 _EVENT = "/jax/core/compile/backend_compile_duration"
 
 
@@ -84,12 +84,12 @@ def test_a_second_image_size_compiles_only_the_size_dependent_programs(fresh_pro
     assert (img1[..., 3] > 0).sum() > 100 and (img2[..., 3] > 0).sum() > 300   # drawn
 
 
-def test_a_new_tile_shape_does_not_compile_the_counting_pass_again(fresh_programs):
+def test_a_new_tile_shape_does_not_compile_the_triangle_setup_again(fresh_programs):
     scene = _scene("gouraud", 50, 44)
     with _Programs() as first:
         whole = np.asarray(ds.render(scene, tile=32))           # 32 x 32 and cut edge tiles
-    assert "_count" in first.names
+    assert "_triangle_setup" in first.names
     with _Programs() as second:
         tiled = np.asarray(ds.render(scene, tile=20))
-    assert "_count" not in second.names and "_raster" in second.names, second.names
+    assert "_triangle_setup" not in second.names and "_pixels" in second.names, second.names
     np.testing.assert_array_equal(tiled, whole)                 # tiles: the same pixels

@@ -50,6 +50,13 @@ time (`equinox.error_if`): a triangle is never silently missing. Vertex and face
 to the same rounded sizes (the extra faces have no area), so that meshes of nearby sizes share one
 compiled rasterizer.
 
+Programs. A concrete call runs two compiled programs: `_triangle_setup` (per triangle: window
+coordinates, edge functions, interpolation planes, pixel boxes, and the slots each tile size
+needs; the frame and region sizes are traced values, so it is compiled once per mesh bucket for
+every image size) and `_pixels` (the slots, the z-buffer and the barycentrics; its shapes are the
+region's and the capacity's, so a new image size compiles only this one). Under a caller's jit
+the two are one program (`_raster`), as before.
+
 Rasterization is not differentiated: coverage is piecewise constant in the geometry. Shading
 (`diffshade.render`) differentiates through the values interpolated at fixed coverage.
 """
@@ -238,37 +245,44 @@ def _region_origin(offset, height, rows):
 
 
 @functools.partial(jax.jit, static_argnames=("cull_backfaces", "chunks"))
-def _count(vertices, faces, mvp, offset, size, *, cull_backfaces, chunks=CHUNK_SIZES):
-    """Tile slots needed for each tile size in `chunks`, for the region of `rows x cols` pixels
+def _triangle_setup(vertices, faces, mvp, offset, size, *, cull_backfaces, chunks=CHUNK_SIZES):
+    """The triangles' setup and the tile slots it needs, for the region of `rows x cols` pixels
     at image `offset` (row0, col0) of the `width x height` frame, `size` = (width, height, rows,
     cols) int32. Every size is a traced value: one compiled program per mesh bucket serves every
-    frame and region size (a new image size does not compile it again)."""
+    frame and region size (a new image size does not compile it again).
+
+    Returns (counts, tables): the slots for each tile size in `chunks`, and the per-triangle
+    tables of `_pixels` (`_triangle_tables`; they do not depend on the region)."""
     width, height, rows, cols = (size[k] for k in range(4))
-    s = _triangles(vertices, faces, mvp, width, height, cull_backfaces)
+    s = _setup(vertices, faces, mvp, width, height, cull_backfaces)
     col0, wy0 = _region_origin(offset, height, rows)
     box, keep = _region_boxes(s["box"], s["keep"], col0, wy0, rows, cols)
-    return jnp.stack([jnp.sum(jnp.where(keep, _tile_counts(box, c)[0], 0)) for c in chunks])
+    counts = jnp.stack([jnp.sum(jnp.where(keep, _tile_counts(box, c)[0], 0)) for c in chunks])
+    return counts, _triangle_tables(s)
 
 
-def count_kernel(vertices, faces, mvp, offset, *, width, height, cull_backfaces, rows, cols,
-                 chunks=CHUNK_SIZES):
-    """Tile slots needed for each tile size in `chunks`, for the region of `rows x cols` pixels
-    at image `offset` (row0, col0): `_count` with the sizes as one (4,) int32 argument."""
-    return _count(vertices, faces, mvp, offset, count_size(width, height, rows, cols),
-                  cull_backfaces=cull_backfaces, chunks=chunks)
+def _triangle_tables(s):
+    """The per-triangle tables the pixel stage reads, from `_setup`'s output."""
+    return dict(keep=s["keep"], box=s["box"], edge=jnp.stack(s["edge"], 1), resolve=s["resolve"])
 
 
 def count_size(width, height, rows, cols) -> np.ndarray:
-    """(width, height, rows, cols) as the (4,) int32 `size` argument of `_count`."""
+    """(width, height, rows, cols) as the (4,) int32 `size` argument of `_triangle_setup`."""
     return np.asarray((width, height, rows, cols), np.int32)
 
 
-def queue_counts(padded, mvp, offset, kw, chunks=CHUNK_SIZES):
-    """Slot counts per tile size in `chunks` (a device array, not waited for) of the region
-    `kw` (static width, height, cull_backfaces, rows, cols) at `offset` of the padded mesh."""
+def queue_setup(padded, mvp, offset, kw, chunks=CHUNK_SIZES):
+    """(slot counts per tile size in `chunks`, triangle tables) of the region `kw` (static width,
+    height, cull_backfaces, rows, cols) at `offset` of the padded mesh: device arrays, not
+    waited for (see `_triangle_setup`)."""
     size = count_size(kw["width"], kw["height"], kw["rows"], kw["cols"])
-    return run_compiled(_count, (*padded, mvp, offset, size),
-                        dict(cull_backfaces=kw["cull_backfaces"], chunks=chunks), COUNT_TREE)
+    return run_compiled(_triangle_setup, (*padded, mvp, offset, size),
+                        dict(cull_backfaces=kw["cull_backfaces"], chunks=chunks), SETUP_TREE)
+
+
+def queue_counts(padded, mvp, offset, kw, chunks=CHUNK_SIZES):
+    """The slot counts of `queue_setup` alone (its tables are dropped)."""
+    return queue_setup(padded, mvp, offset, kw, chunks)[0]
 
 
 def _identity(tree):
@@ -305,8 +319,18 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     """Fragments of the `rows x cols` pixels whose top-left pixel is (row0, col0) = `offset`
     ((2,) int, traced) of the `width x height` frame; pixels beyond the frame are empty. Every
     per-pixel quantity is a function of the pixel's position in the frame alone (not of the
-    region or of the tile grid), so regions are pixel for pixel the whole frame."""
-    s = _setup(vertices, faces, mvp, width, height, cull_backfaces)
+    region or of the tile grid), so regions are pixel for pixel the whole frame. One program:
+    the triangles' setup and `_pixel_body` (traced geometry; concrete calls run the two as the
+    separately compiled `_triangle_setup` and `_pixels`)."""
+    tables = _triangle_tables(_setup(vertices, faces, mvp, width, height, cull_backfaces))
+    return _pixel_body(tables, offset, height, chunk=chunk, capacity=capacity, rows=rows,
+                       cols=cols)
+
+
+def _pixel_body(tables, offset, height, *, chunk, capacity, rows, cols):
+    """Fragments of the region from the triangle tables (`_triangle_tables`): the tiles, the
+    z-buffer and the winners' barycentrics; `height` (the frame's) may be traced."""
+    s = tables
     S = chunk
     ntx, nty = -(-cols // S), -(-rows // S)
     n_tiles = ntx * nty
@@ -318,14 +342,14 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     total = incl[-1]
     # Per-triangle tables are computed once: otherwise XLA fuses their construction into every
     # gather and rebuilds a triangle's row for each slot and each pixel.
-    tabs = materialize(dict(edge=jnp.stack(s["edge"], 1), resolve=s["resolve"],
+    tabs = materialize(dict(edge=s["edge"], resolve=s["resolve"],
                              ints=jnp.stack((incl - count, tx0, ty0, tnx), 1)), total >= 0)
 
     # Slots: one per (triangle, tile its box touches), in triangle order. A slot's triangle is
     # the number of triangles whose slots all lie before it (sort-free: marks and a prefix sum).
     slot = jnp.arange(capacity, dtype=jnp.int32)
     marks = jnp.zeros((capacity,), jnp.int32).at[incl].add(1, mode="drop")
-    tri = jnp.minimum(jnp.cumsum(marks), faces.shape[0] - 1)
+    tri = jnp.minimum(jnp.cumsum(marks), s["keep"].shape[0] - 1)
     live = slot < total
     # Slot-level tables are gathered as rows (few indices); per-pixel ones by column.
     ti = _take_rows(tabs["ints"], tri).T
@@ -337,7 +361,7 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     # Fragments of a slot: the S x S pixels of its tile, row-major with window y up. The pixel
     # centres (px, py) are window coordinates, exact in floating point (integers + 1/2), and
     # every function of the pixel is evaluated from them and per-triangle values only.
-    dt = vertices.dtype
+    dt = s["edge"].dtype
     ix = jnp.tile(jnp.arange(S, dtype=dt), S)[None, :] + 0.5          # (1, S*S)
     iy = jnp.repeat(jnp.arange(S, dtype=dt), S)[None, :] + 0.5
     px = (col0 + tx * S).astype(dt)[:, None] + ix                      # (C, S*S)
@@ -394,8 +418,16 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     )
 
 
+@functools.partial(jax.jit, static_argnames=("chunk", "capacity", "rows", "cols"))
+def _pixels(tables, offset, height, *, chunk, capacity, rows, cols):
+    """`_pixel_body` as a program of its own: the only one of a concrete `rasterize` whose
+    shapes depend on the image (or region) size."""
+    return _pixel_body(tables, offset, height, chunk=chunk, capacity=capacity, rows=rows,
+                       cols=cols)
+
 _FRAGMENTS_TREE = jax.tree.structure(Fragments(*[0] * 5))
-COUNT_TREE = jax.tree.structure(0)      # the output of `count_kernel`, for `run_compiled`
+# the output of `_triangle_setup` (counts and the tables of `_triangle_tables`), for `run_compiled`
+SETUP_TREE = jax.tree.structure((0, dict(keep=0, box=0, edge=0, resolve=(0,) * 13)))
 _SOURCE: str | None = None         # see _package_source
 _EXECUTABLES: dict = {}
 
@@ -459,8 +491,8 @@ def run_compiled(fn, args, static, out_tree):
     if folder is None or under_trace() or any(isinstance(a, jax.core.Tracer) for a in leaves):
         return fn(*args, **static)
     flat = in_def != jax.tree.structure(tuple(range(len(args))))     # not a tuple of arrays
-    sig = [(tuple(np.shape(a)), str(np.result_type(a)), bool(getattr(a, "weak_type", False)))
-           for a in leaves]
+    sig = [(tuple(np.shape(a)), str(a.dtype if hasattr(a, "dtype") else np.result_type(a)),
+            bool(getattr(a, "weak_type", False))) for a in leaves]
     backend = jax.devices()[0].client
     key = hashlib.sha256(repr((
         fn.__name__, sig, str(in_def) if flat else None, sorted(static.items()),
@@ -583,6 +615,7 @@ class _WeakCache:
 
 _PADDED = _WeakCache(16)
 _COUNTS = _WeakCache(32)
+_TABLES = _WeakCache(2)
 
 
 def padded_mesh(verts, faces):
@@ -637,19 +670,29 @@ def _check_window(offset, shape, width, height):
     return offset, int(vals[0]), int(vals[1])
 
 
-def _cached_counts(mesh_arrays, padded, mvp, offset, chunks, kw):
-    """Slot counts per tile size, remembered for the last few (mesh arrays, camera, region)
-    so that re-rendering a scene (fitting, benchmarks) skips the counting pass and its sync."""
+def _frame_setup(mesh_arrays, padded, mvp, offset, chunks, kw, *, counted=True):
+    """({tile size: slots} for the region (None unless `counted`), the triangle tables of the
+    frame). The counts are
+    remembered for the last few (mesh arrays, camera, region), so that re-rendering a scene
+    (fitting, benchmarks) skips their wait; the tables (which do not depend on the region) for
+    the last two frames, then recomputed (no wait)."""
     mvp = np.asarray(mvp)
-    key = (mvp.tobytes(), str(mvp.dtype), tuple(offset.tolist()), chunks,
-           tuple(sorted(kw.items())))
+    frame = (mvp.tobytes(), str(mvp.dtype), kw["width"], kw["height"], kw["cull_backfaces"])
+    key = frame + (tuple(offset.tolist()), chunks, kw["rows"], kw["cols"])
+    fresh = []
 
-    def make():
-        with jax.ensure_compile_time_eval():
-            counts = np.asarray(queue_counts(padded, mvp, offset, kw, chunks)).tolist()
-        return dict(zip(chunks, counts, strict=True))
+    def run():
+        if not fresh:
+            with jax.ensure_compile_time_eval():
+                fresh.append(queue_setup(padded, mvp, offset, kw, chunks))
+        return fresh[0]
 
-    return _COUNTS.get(mesh_arrays, key, make)
+    def make_counts():
+        return dict(zip(chunks, np.asarray(run()[0]).tolist(), strict=True))
+
+    counts = _COUNTS.get(mesh_arrays, key, make_counts) if counted else None
+    tables = _TABLES.get(mesh_arrays, frame, lambda: run()[1])
+    return counts, tables
 
 
 def count_chunks(mesh: Mesh, *, model_view, projection, width: int, height: int,
@@ -732,14 +775,15 @@ def rasterize(
         # Count the slots on the host (also when called inside someone's jit over other
         # arguments): the capacity is then always sufficient.
         chunks = CHUNK_SIZES if chunk is None else (chunk,)
-        counts = _cached_counts((mesh.vertices, mesh.faces), (verts, faces), mvp, offset,
-                                chunks, kw)
+        counts, tables = _frame_setup((mesh.vertices, mesh.faces), (verts, faces), mvp, offset,
+                                      chunks, kw)
         if chunk is None:
             chunk = best_chunk(counts)
         need = round_capacity(counts[chunk])
         capacity = need if capacity is None or capacity < counts[chunk] else capacity
-        return run_compiled(_raster, (verts, faces, mvp, offset),
-                            dict(chunk=chunk, capacity=capacity, **kw), _FRAGMENTS_TREE)
+        if under_trace():      # inside a caller's jit: one program over the mesh, as traced
+            return _raster(verts, faces, mvp, offset, chunk=chunk, capacity=capacity, **kw)
+        return _run_pixels(tables, offset, chunk, capacity, kw)
     if capacity is None:
         raise ValueError(
             "`capacity` (number of chunk slots) must be given when the mesh, the matrices or "
@@ -754,10 +798,18 @@ def rasterize(
                         "raise `capacity` (see diffshade.count_chunks)")
 
 
+def _run_pixels(tables, offset, chunk, capacity, kw):
+    return run_compiled(_pixels, (tables, np.asarray(offset, np.int32), np.int32(kw["height"])),
+                        dict(chunk=chunk, capacity=capacity, rows=kw["rows"], cols=kw["cols"]),
+                        _FRAGMENTS_TREE)
+
+
 def raster_region(mesh: Mesh, mvp, offset, *, chunk: int, capacity: int, kw: dict) -> Fragments:
     """`rasterize` of a region with a capacity the caller counted (concrete inputs, no counting
     pass): `mvp` from `prepare_clip`, `offset` a (2,) int32 NumPy array, `kw` the static width,
     height, cull_backfaces, rows and cols. The caller checks `n_chunks <= capacity`."""
     verts, faces = padded_mesh(mesh.vertices, mesh.faces)
-    return run_compiled(_raster, (verts, faces, mvp, np.asarray(offset, np.int32)),
-                        dict(chunk=chunk, capacity=capacity, **kw), _FRAGMENTS_TREE)
+    offset = np.asarray(offset, np.int32)
+    _, tables = _frame_setup((mesh.vertices, mesh.faces), (verts, faces), mvp, offset,
+                             CHUNK_SIZES, kw, counted=False)
+    return _run_pixels(tables, offset, chunk, capacity, kw)

@@ -49,9 +49,10 @@ transparent layers). No anti-aliasing: one sample per pixel centre.
 
 Gradients. The output is differentiable with respect to every float leaf of the lights and the
 material (and of `global_ambient`, `background`). Coverage (which triangle covers a pixel) is held
-fixed: it is piecewise constant, so silhouettes contribute no gradient. `render` is jit-compiled
-(static: width, height, shading, model, the flags and the mesh's array shapes) and works under
-`jax.vmap` over lights or materials.
+fixed: it is piecewise constant, so silhouettes contribute no gradient. Shading is two compiled
+programs: `_vertex_stage` (eye space, normals, lit vertex or face colours: the mesh's shapes only,
+so a new image size does not compile it again) and `_fragment_stage` (per pixel; static: the image
+size, shading, model and flags); both work under `jax.vmap` over lights or materials.
 """
 
 from __future__ import annotations
