@@ -34,12 +34,14 @@ steadier figure.
 Also timed: `diffshade --help` and `diffshade render <scene file>` (the command's wall time with
 empty and with warm caches, and the time its own line reports for the work). `--baseline-src`
 times a second diffshade (another checkout's src/) in the same run, beside the first.
+`--resize` measures only what a new image size costs in a process that has rendered another.
 Each child reports the programs it handed to XLA (compiled, or loaded from JAX's persistent
 cache) and their XLA time, from `jax.monitoring`.
 
     .venv/bin/python benchmarks/bench_cold.py [--sizes 256 1024] [--shadings phong gouraud]
         [--mitsuba-python /work/mitsuba-venv/bin/python] [--json results/bench_cold.json]
         [--baseline-src ../main/src]
+    .venv/bin/python benchmarks/bench_cold.py --resize [256 1024 512] --json results/bench_resize.json
 
 Mitsuba's gradients need LLVM >= 19 (`DRJIT_LIBLLVM_PATH`, found by `--libllvm` or in the usual
 library folders); without a Mitsuba interpreter the peer columns are skipped with a message.
@@ -180,6 +182,63 @@ def diffshade_child(mode, size, shading, cache_home, src=None):
         env["PYTHONPATH"] = str(src)
     return _child([sys.executable, "-c", _DS_CHILD, mode, str(size), shading], env,
                   f"diffshade {shading} {mode} {size}^2")
+
+
+_RESIZE_CHILD = textwrap.dedent("""
+    import json, sys, time
+    import jax, numpy as np
+    import diffshade as ds
+    ds.Scene, ds.render
+    shading, sizes = sys.argv[1], [int(v) for v in sys.argv[2:]]
+    programs = {}
+
+    def on_duration(event, duration, fun_name="?", **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            programs[fun_name] = programs.get(fun_name, 0.0) + duration
+
+    jax.monitoring.register_event_duration_secs_listener(on_duration)
+    mesh = ds.tetra_sphere(5)
+    lights = [ds.PointLight(position=(2.0, 2.5, 1.0), attenuation=(1.0, 0.05, 0.01)),
+              ds.DirectionalLight(direction=(-1.0, 0.3, 1.0), diffuse=(0.3, 0.4, 0.6))]
+    mat = ds.Material(diffuse=(0.8, 0.3, 0.2), specular=0.6, shininess=40.0)
+    out = []
+    for size in sizes:
+        cam = ds.Camera.look_at(eye=(0.0, 0.0, 3.0), fov_y=40.0, width=size, height=size,
+                                near=0.5, far=20.0)
+        scene = ds.Scene(mesh, lights, mat, cam, shading=shading)
+        jax.block_until_ready(scene)
+        programs.clear()
+        t0, c0 = time.perf_counter(), time.process_time()
+        np.asarray(ds.render(scene))
+        out.append({"size": size, "wall_s": time.perf_counter() - t0,
+                    "cpu_s": time.process_time() - c0,
+                    "programs": {k: v for k, v in programs.items() if v >= 0.05}})
+    print("RESULT " + json.dumps({"renders": out}))
+""")
+
+
+def measure_resize(sizes, shadings, baseline=None):
+    """One process per shading (and per source tree): renders at each of `sizes` in turn, with
+    an empty cache; what each new size costs (wall, CPU, the XLA time of its programs). The
+    scene is built before the clock starts."""
+    out = {}
+    variants = {"diffshade": None} | ({} if baseline is None else {"baseline": baseline})
+    with tempfile.TemporaryDirectory() as tmp:
+        for v, src in variants.items():
+            for sh in shadings:
+                env = _clean_env(XDG_CACHE_HOME=tempfile.mkdtemp(dir=tmp))
+                if src is not None:
+                    env["PYTHONPATH"] = str(src)
+                res = _child([sys.executable, "-c", _RESIZE_CHILD, sh, *map(str, sizes)], env,
+                             f"{v} {sh} resize")
+                out.setdefault(v, {})[sh] = res
+                for r in res["renders"]:
+                    top = ", ".join(f"{k.removeprefix('jit(').removesuffix(')')} {t:.2f}"
+                                    for k, t in sorted(r["programs"].items(),
+                                                       key=lambda kv: -kv[1]))
+                    print(f"resize {v:9s} {sh:7s} {r['size']:>4}^2: {r['wall_s']:5.2f} s (cpu "
+                          f"{r['cpu_s']:5.2f}); XLA: {top}", flush=True)
+    return out
 
 
 # --- Mitsuba's side -----------------------------------------------------------------------------
@@ -470,6 +529,9 @@ def main(argv=None):
                     help="an interpreter with Mitsuba 3 installed (its own venv); '' skips it")
     ap.add_argument("--libllvm", default=None, help="libLLVM.so (>= 19) for Dr.Jit")
     ap.add_argument("--no-command", action="store_true", help="skip the command's timings")
+    ap.add_argument("--resize", type=int, nargs="*", default=None, metavar="SIZE",
+                    help="only the cost of new image sizes in one process (empty cache): renders "
+                         "at these sizes in turn (default 256 1024 512)")
     ap.add_argument("--baseline-src", default=None,
                     help="also time diffshade imported from this source folder (e.g. another "
                          "checkout's src/), in the same run, as 'baseline'")
@@ -481,6 +543,15 @@ def main(argv=None):
     print(f"jax {jax.__version__}, {os.cpu_count()} CPUs, load average "
           f"{os.getloadavg()[0]:.1f}; {' and '.join(args.shadings)} shading; seconds of wall "
           f"time")
+    if args.resize is not None:
+        results = {"resize": measure_resize(args.resize or [256, 1024, 512], args.shadings,
+                                            args.baseline_src), "load_average": os.getloadavg()}
+        if args.json:
+            from diffshade.io import save_json
+
+            save_json(args.json, results)
+            print(f"wrote {args.json}")
+        return results
     modes = MODES if args.only is None else (args.only,)
     results = run(args.sizes, args.shadings, args.mitsuba_python, args.libllvm, modes,
                   args.baseline_src)
