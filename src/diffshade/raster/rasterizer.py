@@ -615,7 +615,6 @@ class _WeakCache:
 
 _PADDED = _WeakCache(16)
 _COUNTS = _WeakCache(32)
-_TABLES = _WeakCache(2)
 
 
 def padded_mesh(verts, faces):
@@ -672,26 +671,18 @@ def _check_window(offset, shape, width, height):
 
 def _frame_setup(mesh_arrays, padded, mvp, offset, chunks, kw, *, counted=True):
     """({tile size: slots} for the region (None unless `counted`), the triangle tables of the
-    frame). The counts are
-    remembered for the last few (mesh arrays, camera, region), so that re-rendering a scene
-    (fitting, benchmarks) skips their wait; the tables (which do not depend on the region) for
-    the last two frames, then recomputed (no wait)."""
+    frame). The tables are computed at every call (one per-triangle program, not waited for);
+    the counts are remembered for the last few (mesh arrays, camera, region), so that
+    re-rendering a scene (fitting, benchmarks) skips their wait."""
     mvp = np.asarray(mvp)
-    frame = (mvp.tobytes(), str(mvp.dtype), kw["width"], kw["height"], kw["cull_backfaces"])
-    key = frame + (tuple(offset.tolist()), chunks, kw["rows"], kw["cols"])
-    fresh = []
-
-    def run():
-        if not fresh:
-            with jax.ensure_compile_time_eval():
-                fresh.append(queue_setup(padded, mvp, offset, kw, chunks))
-        return fresh[0]
-
-    def make_counts():
-        return dict(zip(chunks, np.asarray(run()[0]).tolist(), strict=True))
-
-    counts = _COUNTS.get(mesh_arrays, key, make_counts) if counted else None
-    tables = _TABLES.get(mesh_arrays, frame, lambda: run()[1])
+    with jax.ensure_compile_time_eval():
+        pending, tables = queue_setup(padded, mvp, offset, kw, chunks)
+    if not counted:
+        return None, tables
+    key = (mvp.tobytes(), str(mvp.dtype), tuple(offset.tolist()), chunks,
+           tuple(sorted(kw.items())))
+    counts = _COUNTS.get(mesh_arrays, key,
+                         lambda: dict(zip(chunks, np.asarray(pending).tolist(), strict=True)))
     return counts, tables
 
 
