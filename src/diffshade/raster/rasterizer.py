@@ -125,7 +125,7 @@ def _window(vertices, mvp, width, height):
     w = clip[:, 3]
     wpos = w > 0
     inv_w = jnp.where(wpos, 1.0 / jnp.where(wpos, w, 1.0), 0.0)
-    # width and height: Python ints or traced int32 scalars (the counting pass, compiled once
+    # width and height: Python ints or traced int32 scalars (the triangle setup, compiled once
     # for every frame size); the same values in the vertices' dtype either way.
     wf = jnp.asarray(width).astype(vertices.dtype)
     hf = jnp.asarray(height).astype(vertices.dtype)
