@@ -50,6 +50,13 @@ time (`equinox.error_if`): a triangle is never silently missing. Vertex and face
 to the same rounded sizes (the extra faces have no area), so that meshes of nearby sizes share one
 compiled rasterizer.
 
+Programs. A concrete call runs two compiled programs: `_triangle_setup` (per triangle: window
+coordinates, edge functions, interpolation planes, pixel boxes, and the slots each tile size
+needs; the frame and region sizes are traced values, so it is compiled once per mesh bucket for
+every image size) and `_pixels` (the slots, the z-buffer and the barycentrics; its shapes are the
+region's and the capacity's, so a new image size compiles only this one). Under a caller's jit
+the two are one program (`_raster`), as before.
+
 Rasterization is not differentiated: coverage is piecewise constant in the geometry. Shading
 (`diffshade.render`) differentiates through the values interpolated at fixed coverage.
 """
@@ -118,11 +125,15 @@ def _window(vertices, mvp, width, height):
     w = clip[:, 3]
     wpos = w > 0
     inv_w = jnp.where(wpos, 1.0 / jnp.where(wpos, w, 1.0), 0.0)
-    xw = (clip[:, 0] * inv_w + 1.0) * (0.5 * width)
-    yw = (clip[:, 1] * inv_w + 1.0) * (0.5 * height)
+    # width and height: Python ints or traced int32 scalars (the triangle setup, compiled once
+    # for every frame size); the same values in the vertices' dtype either way.
+    wf = jnp.asarray(width).astype(vertices.dtype)
+    hf = jnp.asarray(height).astype(vertices.dtype)
+    xw = (clip[:, 0] * inv_w + 1.0) * (0.5 * wf)
+    yw = (clip[:, 1] * inv_w + 1.0) * (0.5 * hf)
     zw = (clip[:, 2] * inv_w + 1.0) * 0.5
     # Keep snapped coordinates well inside float range; far-off vertices only widen boxes.
-    lim = 16.0 * max(width, height) + 1e4
+    lim = 16.0 * jnp.maximum(wf, hf) + 1e4
     xw, yw = jnp.clip(xw, -lim, lim), jnp.clip(yw, -lim, lim)
     xs = jnp.round(xw * _SNAP) / _SNAP
     ys = jnp.round(yw * _SNAP) / _SNAP
@@ -145,7 +156,7 @@ def _triangles(vertices, faces, mvp, width, height, cull_backfaces):
     # Pixel boxes: pixel i's centre is i + 0.5.
     lo = jnp.ceil(jnp.stack([jnp.min(x, 1), jnp.min(y, 1)], 1) - 0.5)
     hi = jnp.floor(jnp.stack([jnp.max(x, 1), jnp.max(y, 1)], 1) - 0.5)
-    size = jnp.asarray([width, height], x.dtype)
+    size = jnp.stack([jnp.asarray(width), jnp.asarray(height)]).astype(x.dtype)
     keep = keep & jnp.all((lo <= hi) & (hi >= 0) & (lo <= size - 1), axis=1)
     box = jnp.concatenate([jnp.clip(lo, 0, size - 1), jnp.clip(hi, 0, size - 1)], 1)
     box = jnp.where(keep[:, None], box, 0).astype(jnp.int32)          # (m, 4) x0 y0 x1 y1
@@ -233,16 +244,45 @@ def _region_origin(offset, height, rows):
     return offset[1], height - offset[0] - rows
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "cull_backfaces", "chunks",
-                                             "rows", "cols"))
-def count_kernel(vertices, faces, mvp, offset, *, width, height, cull_backfaces, rows, cols,
-                 chunks=CHUNK_SIZES):
-    """Tile slots needed for each tile size in `chunks`, for the region of `rows x cols` pixels
-    at image `offset` (row0, col0)."""
-    s = _triangles(vertices, faces, mvp, width, height, cull_backfaces)
+@functools.partial(jax.jit, static_argnames=("cull_backfaces", "chunks"))
+def _triangle_setup(vertices, faces, mvp, offset, size, *, cull_backfaces, chunks=CHUNK_SIZES):
+    """The triangles' setup and the tile slots it needs, for the region of `rows x cols` pixels
+    at image `offset` (row0, col0) of the `width x height` frame, `size` = (width, height, rows,
+    cols) int32. Every size is a traced value: one compiled program per mesh bucket serves every
+    frame and region size (a new image size does not compile it again).
+
+    Returns (counts, tables): the slots for each tile size in `chunks`, and the per-triangle
+    tables of `_pixels` (`_triangle_tables`; they do not depend on the region)."""
+    width, height, rows, cols = (size[k] for k in range(4))
+    s = _setup(vertices, faces, mvp, width, height, cull_backfaces)
     col0, wy0 = _region_origin(offset, height, rows)
     box, keep = _region_boxes(s["box"], s["keep"], col0, wy0, rows, cols)
-    return jnp.stack([jnp.sum(jnp.where(keep, _tile_counts(box, c)[0], 0)) for c in chunks])
+    counts = jnp.stack([jnp.sum(jnp.where(keep, _tile_counts(box, c)[0], 0)) for c in chunks])
+    return counts, _triangle_tables(s)
+
+
+def _triangle_tables(s):
+    """The per-triangle tables the pixel stage reads, from `_setup`'s output."""
+    return dict(keep=s["keep"], box=s["box"], edge=jnp.stack(s["edge"], 1), resolve=s["resolve"])
+
+
+def count_size(width, height, rows, cols) -> np.ndarray:
+    """(width, height, rows, cols) as the (4,) int32 `size` argument of `_triangle_setup`."""
+    return np.asarray((width, height, rows, cols), np.int32)
+
+
+def queue_setup(padded, mvp, offset, kw, chunks=CHUNK_SIZES):
+    """(slot counts per tile size in `chunks`, triangle tables) of the region `kw` (static width,
+    height, cull_backfaces, rows, cols) at `offset` of the padded mesh: device arrays, not
+    waited for (see `_triangle_setup`)."""
+    size = count_size(kw["width"], kw["height"], kw["rows"], kw["cols"])
+    return run_compiled(_triangle_setup, (*padded, mvp, offset, size),
+                        dict(cull_backfaces=kw["cull_backfaces"], chunks=chunks), SETUP_TREE)
+
+
+def queue_counts(padded, mvp, offset, kw, chunks=CHUNK_SIZES):
+    """The slot counts of `queue_setup` alone (its tables are dropped)."""
+    return queue_setup(padded, mvp, offset, kw, chunks)[0]
 
 
 def _identity(tree):
@@ -279,8 +319,18 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     """Fragments of the `rows x cols` pixels whose top-left pixel is (row0, col0) = `offset`
     ((2,) int, traced) of the `width x height` frame; pixels beyond the frame are empty. Every
     per-pixel quantity is a function of the pixel's position in the frame alone (not of the
-    region or of the tile grid), so regions are pixel for pixel the whole frame."""
-    s = _setup(vertices, faces, mvp, width, height, cull_backfaces)
+    region or of the tile grid), so regions are pixel for pixel the whole frame. One program:
+    the triangles' setup and `_pixel_body` (traced geometry; concrete calls run the two as the
+    separately compiled `_triangle_setup` and `_pixels`)."""
+    tables = _triangle_tables(_setup(vertices, faces, mvp, width, height, cull_backfaces))
+    return _pixel_body(tables, offset, height, chunk=chunk, capacity=capacity, rows=rows,
+                       cols=cols)
+
+
+def _pixel_body(tables, offset, height, *, chunk, capacity, rows, cols):
+    """Fragments of the region from the triangle tables (`_triangle_tables`): the tiles, the
+    z-buffer and the winners' barycentrics; `height` (the frame's) may be traced."""
+    s = tables
     S = chunk
     ntx, nty = -(-cols // S), -(-rows // S)
     n_tiles = ntx * nty
@@ -292,14 +342,14 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     total = incl[-1]
     # Per-triangle tables are computed once: otherwise XLA fuses their construction into every
     # gather and rebuilds a triangle's row for each slot and each pixel.
-    tabs = materialize(dict(edge=jnp.stack(s["edge"], 1), resolve=s["resolve"],
+    tabs = materialize(dict(edge=s["edge"], resolve=s["resolve"],
                              ints=jnp.stack((incl - count, tx0, ty0, tnx), 1)), total >= 0)
 
     # Slots: one per (triangle, tile its box touches), in triangle order. A slot's triangle is
     # the number of triangles whose slots all lie before it (sort-free: marks and a prefix sum).
     slot = jnp.arange(capacity, dtype=jnp.int32)
     marks = jnp.zeros((capacity,), jnp.int32).at[incl].add(1, mode="drop")
-    tri = jnp.minimum(jnp.cumsum(marks), faces.shape[0] - 1)
+    tri = jnp.minimum(jnp.cumsum(marks), s["keep"].shape[0] - 1)
     live = slot < total
     # Slot-level tables are gathered as rows (few indices); per-pixel ones by column.
     ti = _take_rows(tabs["ints"], tri).T
@@ -311,7 +361,7 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     # Fragments of a slot: the S x S pixels of its tile, row-major with window y up. The pixel
     # centres (px, py) are window coordinates, exact in floating point (integers + 1/2), and
     # every function of the pixel is evaluated from them and per-triangle values only.
-    dt = vertices.dtype
+    dt = s["edge"].dtype
     ix = jnp.tile(jnp.arange(S, dtype=dt), S)[None, :] + 0.5          # (1, S*S)
     iy = jnp.repeat(jnp.arange(S, dtype=dt), S)[None, :] + 0.5
     px = (col0 + tx * S).astype(dt)[:, None] + ix                      # (C, S*S)
@@ -368,9 +418,17 @@ def _raster(vertices, faces, mvp, offset, *, width, height, cull_backfaces, chun
     )
 
 
+@functools.partial(jax.jit, static_argnames=("chunk", "capacity", "rows", "cols"))
+def _pixels(tables, offset, height, *, chunk, capacity, rows, cols):
+    """`_pixel_body` as a program of its own: the only one of a concrete `rasterize` whose
+    shapes depend on the image (or region) size."""
+    return _pixel_body(tables, offset, height, chunk=chunk, capacity=capacity, rows=rows,
+                       cols=cols)
+
 _FRAGMENTS_TREE = jax.tree.structure(Fragments(*[0] * 5))
-COUNT_TREE = jax.tree.structure(0)      # the output of `count_kernel`, for `run_compiled`
-_SOURCE = hashlib.sha256(pathlib.Path(__file__).read_bytes()).hexdigest()
+# the output of `_triangle_setup` (counts and the tables of `_triangle_tables`), for `run_compiled`
+SETUP_TREE = jax.tree.structure((0, dict(keep=0, box=0, edge=0, resolve=(0,) * 13)))
+_SOURCE: str | None = None         # see _package_source
 _EXECUTABLES: dict = {}
 
 
@@ -398,39 +456,77 @@ def _compile_fresh(fn, args, static):
     return exe, not _LOADED_FROM_JAX_CACHE.hit
 
 
+def _package_source() -> str:
+    """A hash of every module of the diffshade package (computed once): a serialized executable
+    is keyed on it, since the program of a function depends on the modules it calls."""
+    global _SOURCE
+    if _SOURCE is None:
+        root = pathlib.Path(__file__).resolve().parents[1]
+        digest = hashlib.sha256()
+        for path in sorted(root.rglob("*.py")):
+            digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+        _SOURCE = digest.hexdigest()
+    return _SOURCE
+
+
+def _flat(fn, in_def, static):
+    """`fn` as a jitted function of the leaves of its arguments, returning a list of leaves: its
+    executables then have flat argument and result structures, which serialize (a module's
+    structure is rebuilt by the caller, not stored)."""
+    def flat(*leaves):
+        return jax.tree.leaves(fn(*jax.tree.unflatten(in_def, leaves), **static))
+
+    flat.__name__ = fn.__name__
+    return jax.jit(flat)
+
+
 def run_compiled(fn, args, static, out_tree):
-    """`fn(*args, **static)` for concrete `args`; outside any trace and with diffshade's
-    compilation cache on, through an executable serialized to that folder, so that a later
-    process loads it instead of tracing, lowering and compiling (see diffshade._compilation_cache).
-    `out_tree`: the structure of the result (a module's structure is rebuilt, not stored)."""
+    """`fn(*args, **static)` for concrete `args` (arrays or pytrees of them, e.g. lights and
+    materials); outside any trace and with diffshade's compilation cache on, through an
+    executable serialized to that folder, so that a later process loads it instead of tracing,
+    lowering and compiling (see diffshade._compilation_cache). `out_tree`: the structure of the
+    result (a module's structure is rebuilt, not stored)."""
     folder = _compilation_cache.executable_dir()
-    if folder is None or under_trace():
+    leaves, in_def = jax.tree.flatten(args)
+    if folder is None or under_trace() or any(isinstance(a, jax.core.Tracer) for a in leaves):
         return fn(*args, **static)
-    sig = [(tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False))) for a in args]
+    flat = in_def != jax.tree.structure(tuple(range(len(args))))     # not a tuple of arrays
+    sig = [(tuple(np.shape(a)), str(a.dtype if hasattr(a, "dtype") else np.result_type(a)),
+            bool(getattr(a, "weak_type", False))) for a in leaves]
     backend = jax.devices()[0].client
     key = hashlib.sha256(repr((
-        fn.__name__, sig, sorted(static.items()), jax.__version__, jax.lib.__version__,
-        backend.platform, backend.platform_version, jax.config.jax_enable_x64,
-        os.environ.get("XLA_FLAGS", ""), _SOURCE)).encode()).hexdigest()
+        fn.__name__, sig, str(in_def) if flat else None, sorted(static.items()),
+        jax.__version__, jax.lib.__version__, backend.platform, backend.platform_version,
+        jax.config.jax_enable_x64, os.environ.get("XLA_FLAGS", ""),
+        _package_source())).encode()).hexdigest()
+    call_args = tuple(leaves) if flat else args
+
+    def result(out):
+        return jax.tree.unflatten(out_tree, out) if flat else out
+
     exe = _EXECUTABLES.get(key)
     if exe is not None:
-        return exe(*args)
+        return result(exe(*call_args))
     path = folder / f"{fn.__name__}-{key[:40]}.bin"
     try:
         payload, in_tree = pickle.loads(path.read_bytes())
-        exe = deserialize_and_load(payload, in_tree, out_tree)
-        out = jax.block_until_ready(exe(*args))      # checked once per process
+        exe = deserialize_and_load(payload, in_tree, jax.tree.structure(
+            [0] * out_tree.num_leaves) if flat else out_tree)
+        out = result(jax.block_until_ready(exe(*call_args)))     # checked once per process
     except Exception:                      # missing, unreadable, stale or broken: compile
         with contextlib.suppress(OSError):
             path.unlink(missing_ok=True)
         exe = None
     if exe is None:
-        exe, fresh = _compile_fresh(fn, args, static)
-        out = exe(*args)
+        if flat:
+            exe, fresh = _compile_fresh(_flat(fn, in_def, static), call_args, {})
+        else:
+            exe, fresh = _compile_fresh(fn, args, static)
+        out = result(exe(*call_args))
         if fresh:
             try:
                 payload, in_tree, tree = serialize(exe)
-                if tree != out_tree:
+                if tree != (jax.tree.structure([0] * out_tree.num_leaves) if flat else out_tree):
                     raise ValueError("unexpected result structure")
                 folder.mkdir(mode=0o700, parents=True, exist_ok=True)
                 fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
@@ -573,20 +669,21 @@ def _check_window(offset, shape, width, height):
     return offset, int(vals[0]), int(vals[1])
 
 
-def _cached_counts(mesh_arrays, padded, mvp, offset, chunks, kw):
-    """Slot counts per tile size, remembered for the last few (mesh arrays, camera, region)
-    so that re-rendering a scene (fitting, benchmarks) skips the counting pass and its sync."""
+def _frame_setup(mesh_arrays, padded, mvp, offset, chunks, kw, *, counted=True):
+    """({tile size: slots} for the region (None unless `counted`), the triangle tables of the
+    frame). The tables are computed at every call (one per-triangle program, not waited for);
+    the counts are remembered for the last few (mesh arrays, camera, region), so that
+    re-rendering a scene (fitting, benchmarks) skips their wait."""
     mvp = np.asarray(mvp)
+    with jax.ensure_compile_time_eval():
+        pending, tables = queue_setup(padded, mvp, offset, kw, chunks)
+    if not counted:
+        return None, tables
     key = (mvp.tobytes(), str(mvp.dtype), tuple(offset.tolist()), chunks,
            tuple(sorted(kw.items())))
-
-    def make():
-        with jax.ensure_compile_time_eval():
-            counts = np.asarray(run_compiled(count_kernel, (*padded, mvp, offset),
-                                             dict(chunks=chunks, **kw), COUNT_TREE)).tolist()
-        return dict(zip(chunks, counts, strict=True))
-
-    return _COUNTS.get(mesh_arrays, key, make)
+    counts = _COUNTS.get(mesh_arrays, key,
+                         lambda: dict(zip(chunks, np.asarray(pending).tolist(), strict=True)))
+    return counts, tables
 
 
 def count_chunks(mesh: Mesh, *, model_view, projection, width: int, height: int,
@@ -597,8 +694,9 @@ def count_chunks(mesh: Mesh, *, model_view, projection, width: int, height: int,
     `shape` select a region of the frame, as in `rasterize`."""
     mvp, width, height = prepare_clip(mesh, model_view, projection, width, height)
     offset, rows, cols = _check_window(offset, shape, width, height)
-    counts = count_kernel(*padded_mesh(mesh.vertices, mesh.faces), mvp, offset, width=width,
-                    height=height, cull_backfaces=bool(cull_backfaces), rows=rows, cols=cols)
+    counts = queue_counts(padded_mesh(mesh.vertices, mesh.faces), mvp, offset,
+                          dict(width=width, height=height, cull_backfaces=bool(cull_backfaces),
+                               rows=rows, cols=cols))
     return {c: int(n) for c, n in zip(CHUNK_SIZES, np.asarray(counts), strict=True)}
 
 
@@ -668,14 +766,15 @@ def rasterize(
         # Count the slots on the host (also when called inside someone's jit over other
         # arguments): the capacity is then always sufficient.
         chunks = CHUNK_SIZES if chunk is None else (chunk,)
-        counts = _cached_counts((mesh.vertices, mesh.faces), (verts, faces), mvp, offset,
-                                chunks, kw)
+        counts, tables = _frame_setup((mesh.vertices, mesh.faces), (verts, faces), mvp, offset,
+                                      chunks, kw)
         if chunk is None:
             chunk = best_chunk(counts)
         need = round_capacity(counts[chunk])
         capacity = need if capacity is None or capacity < counts[chunk] else capacity
-        return run_compiled(_raster, (verts, faces, mvp, offset),
-                            dict(chunk=chunk, capacity=capacity, **kw), _FRAGMENTS_TREE)
+        if under_trace():      # inside a caller's jit: one program over the mesh, as traced
+            return _raster(verts, faces, mvp, offset, chunk=chunk, capacity=capacity, **kw)
+        return _run_pixels(tables, offset, chunk, capacity, kw)
     if capacity is None:
         raise ValueError(
             "`capacity` (number of chunk slots) must be given when the mesh, the matrices or "
@@ -690,10 +789,18 @@ def rasterize(
                         "raise `capacity` (see diffshade.count_chunks)")
 
 
+def _run_pixels(tables, offset, chunk, capacity, kw):
+    return run_compiled(_pixels, (tables, np.asarray(offset, np.int32), np.int32(kw["height"])),
+                        dict(chunk=chunk, capacity=capacity, rows=kw["rows"], cols=kw["cols"]),
+                        _FRAGMENTS_TREE)
+
+
 def raster_region(mesh: Mesh, mvp, offset, *, chunk: int, capacity: int, kw: dict) -> Fragments:
     """`rasterize` of a region with a capacity the caller counted (concrete inputs, no counting
     pass): `mvp` from `prepare_clip`, `offset` a (2,) int32 NumPy array, `kw` the static width,
     height, cull_backfaces, rows and cols. The caller checks `n_chunks <= capacity`."""
     verts, faces = padded_mesh(mesh.vertices, mesh.faces)
-    return run_compiled(_raster, (verts, faces, mvp, np.asarray(offset, np.int32)),
-                        dict(chunk=chunk, capacity=capacity, **kw), _FRAGMENTS_TREE)
+    offset = np.asarray(offset, np.int32)
+    _, tables = _frame_setup((mesh.vertices, mesh.faces), (verts, faces), mvp, offset,
+                             CHUNK_SIZES, kw, counted=False)
+    return _run_pixels(tables, offset, chunk, capacity, kw)

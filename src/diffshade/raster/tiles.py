@@ -41,14 +41,12 @@ from ..geometry.mesh import Mesh
 from .gbuffer import GBuffer
 from .rasterizer import (
     CHUNK_SIZES,
-    COUNT_TREE,
     best_chunk,
-    count_kernel,
     padded_mesh,
     prepare_clip,
+    queue_counts,
     raster_region,
     round_capacity,
-    run_compiled,
     under_trace,
 )
 from .renderer import RenderOptions, antialias_edges, shade_fragments
@@ -188,8 +186,7 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
     # rasterizer and one compiled shader for the whole frame. The counts are queued first and
     # read back together (one wait, not one per tile).
     windows = [window(r0, c0, *shapes[(r0, c0)]) for r0, c0, _, _ in grid]
-    pending = [run_compiled(count_kernel, (*padded, mvp, np.asarray(start, np.int32)),
-                            dict(chunks=CHUNK_SIZES, **static(*shape)), COUNT_TREE)
+    pending = [queue_counts(padded, mvp, np.asarray(start, np.int32), static(*shape))
                for start, shape in windows]
     counts = np.max(np.stack([np.asarray(c) for c in pending]), axis=0)
     need = dict(zip(CHUNK_SIZES, counts.tolist(), strict=True))
