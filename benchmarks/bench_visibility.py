@@ -21,7 +21,8 @@ traced, as inside a fit), `cap` = twice `count_chunks` of the start scene.
    the pose fit's basin: experiments/fit_pose.py's 128^2 teapot (896 faces, emission-only and
    shaded), its target rendered by diffshade (antialiased) at the true pose, started with the
    translation off by f of the teapot's length (1.45) and the rotation off by f x 100 degrees
-   along random directions, f in 5/10/20/40%, several seeds each, at most 60 steps: success =
+   along random directions (`--basin-degrees 0`: the translation only), f in 5/10/20/40%, several
+   seeds each, at most 60 steps: success =
    translation error <= 5e-3 and rotation error <= 0.5 degrees;
 4. the issue's measurement, beside Mitsuba 3 (its own interpreter, `llvm_ad_rgb`, a subprocess:
    a peer, never a dependency): a constant-colour (emission-only) sphere (`ds.icosphere(3,
@@ -252,7 +253,7 @@ def pose_errors(transform, truth):
     return float(np.linalg.norm(t)), float(np.degrees((r_fit.inv() * r_true).magnitude()))
 
 
-def basin(fractions, seeds):
+def basin(fractions, seeds, degrees_per_offset=100.0):
     import fit_pose as fp  # experiments/fit_pose.py: the teapot setting
 
     n, rows = 128, []
@@ -264,7 +265,8 @@ def basin(fractions, seeds):
             for seed in seeds:
                 rng = np.random.default_rng(seed)
                 d, axis = rng.normal(size=3), rng.normal(size=3)
-                rot = (Rotation.from_rotvec(100.0 * frac * axis / np.linalg.norm(axis),
+                rot = (Rotation.from_rotvec(degrees_per_offset * frac * axis
+                                            / np.linalg.norm(axis),
                                             degrees=True)
                        * Rotation.from_rotvec(fp.TRUE_POSE["rotation"], degrees=True))
                 start = dict(translation=tuple(np.asarray(fp.TRUE_POSE["translation"])
@@ -281,7 +283,8 @@ def basin(fractions, seeds):
                 rows.append(dict(kind=kind, offset=frac, seed=seed, steps=int(res.steps),
                                  translation_error=dt, rotation_error_deg=dr,
                                  success=bool(success), seconds=wall))
-            print(f"  basin {kind:10s} offset {100 * frac:4.0f}% / {100 * frac:3.0f} deg: "
+            print(f"  basin {kind:10s} offset {100 * frac:4.0f}% / "
+                  f"{degrees_per_offset * frac:3.0f} deg: "
                   f"{ok}/{len(seeds)} fits succeed", flush=True)
     summary = {}
     for kind in ("silhouette", "shaded"):
@@ -289,6 +292,7 @@ def basin(fractions, seeds):
             sel = [r for r in rows if r["kind"] == kind and r["offset"] == frac]
             summary[f"{kind}_{int(round(100 * frac))}"] = sum(r["success"] for r in sel) / len(sel)
     return {"size": n, "triangles": int(ds.teapot(4).n_faces), "fractions": list(fractions),
+            "rotation_offset_deg_per_fraction": degrees_per_offset,
             "seeds": list(seeds), "success_rate": summary, "fits": rows}
 
 
@@ -507,6 +511,9 @@ def main(argv=None):
     ap.add_argument("--fit-size", type=int, default=SIZE)
     ap.add_argument("--seeds", type=int, default=None, help="seeds per offset of the basin "
                     "(default 3, --quick 1)")
+    ap.add_argument("--basin-degrees", type=float, default=100.0,
+                    help="the basin's rotation offset in degrees per unit of translation offset "
+                    "(100: 10%% and 10 degrees; 0: translation only, stored as basin_translation)")
     ap.add_argument("--mitsuba-python", default="/work/mitsuba-venv/bin/python")
     ap.add_argument("--integrators", nargs="*", default=["direct_projective", "prb_projective"])
     ap.add_argument("--spp", type=int, default=16)
@@ -529,12 +536,18 @@ def main(argv=None):
     if "basin" in sections:
         print("3b. the pose fit's basin (the 128^2 teapot)", flush=True)
         fractions = (0.1, 0.4) if args.quick else (0.05, 0.1, 0.2, 0.4)
-        results["basin"] = basin(fractions, range(args.seeds or (1 if args.quick else 3)))
+        key = "basin" if args.basin_degrees else "basin_translation"
+        results[key] = basin(fractions, range(args.seeds or (1 if args.quick else 3)),
+                             args.basin_degrees)
     if "mitsuba" in sections:
         print("4. the silhouette derivative beside Mitsuba 3 (128^2 sphere)", flush=True)
         jax.config.update("jax_enable_x64", True)
         results["mitsuba"] = mitsuba_section(args, repeats)
     results["load_after"] = load()
+    for name in sections:          # each section keeps the load of the run that measured it
+        if isinstance(results.get(name), dict):
+            results[name]["load_average"] = {"before": results["load_before"],
+                                            "after": results["load_after"]}
     print(f"load average after: {load()[0]:.1f}")
     if args.json:
         path = pathlib.Path(args.json)
