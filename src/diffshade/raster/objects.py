@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ..geometry.mesh import Mesh
+from ..geometry.mesh import Mesh, as_geometry
 from ..geometry.pose import Transform, _mesh, transform_mesh
 from ..shading.lights import Light
 from ..shading.materials import Material
@@ -66,6 +66,7 @@ class Object(eqx.Module):
 
     def __init__(self, geometry: Mesh | GBuffer, material: Material, *,
                  transform: Transform | None = None, back_material: Material | None = None):
+        geometry = as_geometry(geometry)    # a marching_cubes_static result: Mesh.from_triangles
         if not isinstance(geometry, Mesh | GBuffer):
             raise TypeError(f"`geometry` must be a diffshade Mesh or GBuffer, got "
                             f"{type(geometry).__name__}")

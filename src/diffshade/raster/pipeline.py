@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .._validate import check_values, nested_checks_done
-from ..geometry.mesh import Mesh
+from ..geometry.mesh import Mesh, as_geometry
 from ..shading.lighting import as_light_list
 from ..shading.lights import Light
 from ..shading.materials import Material
@@ -54,7 +54,8 @@ def render(
       so that only shading runs, e.g. inside a fit.
     * `render(mesh, lights, material, *, model_view, projection, width, height, ...)`: the
       keyword form. `rasterize` (coverage; `cull_backfaces`, `capacity` as there) followed by
-      `shade_fragments` (colours; `background`, `global_ambient`, `back_material`).
+      `shade_fragments` (colours; `background`, `global_ambient`, `back_material`). The mesh
+      may be a `marching_cubes_static` result, taken as `Mesh.from_triangles(mesh)`.
 
     The static options (`shading`, `model`, `lights_in`, `local_viewer`, `two_sided`,
     `clamp_vertex_colors`, `flat_rule`, `cull_backfaces`, `clamp`, `normalize_varyings`) are the
@@ -81,6 +82,7 @@ def render(
     produced them. Under jit, vmap or grad nothing is checked (`diffshade.check_params` adds
     run-time checks there).
     """
+    mesh = as_geometry(mesh)    # a marching_cubes_static result: Mesh.from_triangles (defaults)
     if tile is not None:
         tile = check_tile(tile)
         if fragments is not None:

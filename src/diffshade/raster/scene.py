@@ -35,7 +35,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._validate import check_values, is_concrete, nested_checks_done
-from ..geometry.mesh import Mesh
+from ..geometry.mesh import Mesh, as_geometry
 from ..geometry.pose import Transform
 from ..shading.lighting import as_light_list, shade
 from ..shading.lights import Light
@@ -73,7 +73,8 @@ class Scene(eqx.Module):
       with its own object's material (see `diffshade.raster.objects`).
 
     Args:
-        geometry: a `Mesh` or a `GBuffer` (one-object form).
+        geometry: a `Mesh` or a `GBuffer` (one-object form); a `marching_cubes_static` result
+            (`Triangles` / `SparseTriangles`) is taken as `Mesh.from_triangles(geometry)`.
         lights: a light or a sequence of lights (stored as a tuple; `scene.lights[0]`).
         material: the front `Material` (one-object form).
         camera: a `Camera` (required for meshes; optional for a G-buffer).
@@ -119,6 +120,7 @@ class Scene(eqx.Module):
             if geometry is not None:
                 raise TypeError("give `objects` or a `geometry`, not both")
             geometry = objects
+        geometry = as_geometry(geometry)    # a marching_cubes_static result: Mesh.from_triangles
         if lights is None:
             raise TypeError("`lights` is required (a light or a sequence of lights; [] for "
                             "none)")
