@@ -57,6 +57,15 @@ def check_nonnegative(x, name: str) -> None:
         raise ValueError(f"`{name}` must be >= 0, got {np.asarray(x)!r}")
 
 
+def single_vector3(x, name: str):
+    """One (3,) float array, finite where concrete (a point, a direction, an offset)."""
+    v = as_float_array(x, name)
+    if v.shape != (3,):
+        raise ValueError(f"`{name}` must have shape (3,), got shape {tuple(v.shape)}")
+    check_finite(v, name)
+    return v
+
+
 def vector3(x, name: str):
     """A (*batch, 3) float array; checks the trailing axis and finiteness."""
     arr = as_float_array(x, name)

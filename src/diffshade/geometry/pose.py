@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._validate import as_float_array, check_finite, is_concrete
+from .._validate import as_float_array, check_finite, is_concrete, single_vector3
 from .mesh import Mesh
 
 __all__ = ["Transform", "rotation_matrix", "transform_mesh", "is_identity"]
@@ -76,14 +76,6 @@ def rotation_matrix(rotation: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*ba
     return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
-def _vector3(x, name):
-    v = as_float_array(x, name)
-    if v.shape != (3,):
-        raise ValueError(f"`{name}` must have shape (3,), got shape {tuple(v.shape)}")
-    check_finite(v, name)
-    return v
-
-
 class Transform(eqx.Module):
     """An object's pose: `p_world = translation + R(rotation) @ (scale * p_object)`.
 
@@ -109,8 +101,8 @@ class Transform(eqx.Module):
     def __init__(self, translation: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0),
                  rotation: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0),
                  scale: Float[ArrayLike, ""] | float = 1.0):
-        self.translation = _vector3(translation, "translation")
-        self.rotation = _vector3(rotation, "rotation")
+        self.translation = single_vector3(translation, "translation")
+        self.rotation = single_vector3(rotation, "rotation")
         s = as_float_array(scale, "scale")
         if s.shape != ():
             raise ValueError(f"`scale` must be a scalar (a uniform scale), got shape "

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._validate import as_float_array, check_finite, is_concrete
+from .._validate import as_float_array, is_concrete, single_vector3
 
 __all__ = [
     "translate",
@@ -45,14 +45,6 @@ __all__ = [
 ]
 
 
-def _vec3(x, name):
-    v = as_float_array(x, name)
-    if v.shape != (3,):
-        raise ValueError(f"`{name}` must have shape (3,), got shape {tuple(v.shape)}")
-    check_finite(v, name)
-    return v
-
-
 def _mat4(x, name):
     m = as_float_array(x, name)
     if m.shape != (4, 4):
@@ -62,7 +54,7 @@ def _mat4(x, name):
 
 def translate(offset: Float[ArrayLike, "3"]) -> Float[Array, "4 4"]:
     """Translation by `offset` (3,), as `glTranslate`. Returns (4, 4)."""
-    t = _vec3(offset, "offset")
+    t = single_vector3(offset, "offset")
     return jnp.eye(4, dtype=t.dtype).at[:3, 3].set(t)
 
 
@@ -71,7 +63,7 @@ def scale(factors: Float[ArrayLike, "3"] | float) -> Float[Array, "4 4"]:
     f = as_float_array(factors, "factors")
     if f.ndim == 0:
         f = jnp.broadcast_to(f, (3,))
-    f = _vec3(f, "factors")
+    f = single_vector3(f, "factors")
     return jnp.diag(jnp.concatenate([f, jnp.ones((1,), f.dtype)]))
 
 
@@ -81,7 +73,7 @@ def rotate(angle: float | ArrayLike, axis: Float[ArrayLike, "3"]) -> Float[Array
     The axis is normalized; the rotation is counter-clockwise looking from +axis to the origin.
     Returns (4, 4).
     """
-    a = _vec3(axis, "axis")
+    a = single_vector3(axis, "axis")
     angle = as_float_array(angle, "angle")
     if angle.ndim != 0:
         raise ValueError(f"`angle` must be a scalar (degrees), got shape {tuple(angle.shape)}")
@@ -107,7 +99,7 @@ def look_at(eye: Float[ArrayLike, "3"], center: Float[ArrayLike, "3"],
     The world point `eye` maps to the eye-space origin and `center` onto the -z axis; `up`
     (not parallel to the viewing direction) fixes the +y direction.
     """
-    eye, center, up = _vec3(eye, "eye"), _vec3(center, "center"), _vec3(up, "up")
+    eye, center, up = single_vector3(eye, "eye"), single_vector3(center, "center"), single_vector3(up, "up")
     if all(is_concrete(x) for x in (eye, center, up)):
         # no camera frame: say which argument, instead of returning a NaN matrix
         e, c, u = (np.asarray(x, dtype=float) for x in (eye, center, up))
