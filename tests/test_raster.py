@@ -283,18 +283,36 @@ def test_fragments_type_and_bad_arguments():
                   height=4)
 
 
-def test_meshes_of_nearby_sizes_share_one_compiled_rasterizer():
+def test_meshes_of_nearby_sizes_share_one_compiled_rasterizer(monkeypatch):
+    # Reference: JAX's record of every program handed to XLA (jax.monitoring); with diffshade's
+    # executable store off and JAX's caches cleared, the first rasterization must be heard
+    # compiling, and a mesh of the same padded shapes must compile nothing.
     from diffshade.raster import rasterizer as R
 
+    heard = []
+
+    def listen(event, duration, fun_name=None, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            heard.append(fun_name)
+
+    monkeypatch.setattr(R._compilation_cache, "executable_dir", lambda: None)
+    jax.clear_caches()
     mesh = icosphere(2)                                         # 162 vertices, 320 faces
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     kw = dict(model_view=T.translate((0, 0, -3)), projection=T.perspective(45, W / H, 0.5, 10),
               width=W, height=H, chunk=8, capacity=1024)
-    ref = rasterize(mesh, **kw)
-    before = R._raster._cache_size()
-    # extra unused vertices and a few faces fewer: the same padded shapes, the same program
-    fewer = rasterize(Mesh(np.concatenate([v, np.zeros((5, 3))]), f[:-7]), **kw)
-    assert R._raster._cache_size() == before
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        ref = rasterize(mesh, **kw)
+        first = [n for n in heard if "_pixels" in (n or "") or "_triangle_setup" in (n or "")]
+        heard.clear()
+        # extra unused vertices and a few faces fewer: the same padded shapes, the same program
+        fewer = rasterize(Mesh(np.concatenate([v, np.zeros((5, 3))]), f[:-7]), **kw)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+        jax.clear_caches()
+    assert first, "the first rasterization compiled nothing that was heard"
+    assert not [n for n in heard if "_pixels" in (n or "") or "_triangle_setup" in (n or "")], heard
     ids = np.asarray(fewer.triangle_id)
     same = np.asarray(ref.triangle_id) < len(f) - 7
     np.testing.assert_array_equal(ids[same], np.asarray(ref.triangle_id)[same])
