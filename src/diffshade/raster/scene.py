@@ -122,8 +122,8 @@ class Scene(eqx.Module):
             geometry = objects
         geometry = as_geometry(geometry)    # a marching_cubes_static result: Mesh.from_triangles
         if lights is None:
-            raise TypeError("`lights` is required (a light or a sequence of lights; [] for "
-                            "none)")
+            raise TypeError("`lights` is required (a light or a non-empty sequence of lights; "
+                            "an emission-only scene can take any light)")
         if isinstance(geometry, Mesh | GBuffer):
             if not isinstance(material, Material):
                 raise TypeError(f"`material` must be a diffshade Material, got "
