@@ -141,34 +141,80 @@ def _exit_edge(tri, tables, ix, iy, ox, oy):
     return edge, t
 
 
-def _find_silhouette(front, walking, tables, ix, iy, ox, oy):
-    """Walk from triangle `front` along the segment inside to outside, across interior edges,
-    until a visibility edge: its (triangle, edge) and whether one was found before the
-    outside centre."""
+def _step(tri, tables, ix, iy, ox, oy):
+    """One triangle of the walk: the edge the segment leaves `tri` through, its parameter t,
+    whether that edge is a visibility edge, and the triangle across it (-1 on a boundary)."""
+    k, t = _exit_edge(tri, tables, ix, iy, ox, oy)
+    sil = jnp.zeros(tri.shape, bool)
+    nxt = tri
+    for j in range(3):
+        sil = jnp.where(k == j, jnp.take(tables["silhouette"][j], tri, mode="clip"), sil)
+        nxt = jnp.where(k == j, jnp.take(tables["neighbour"][j], tri, mode="clip"), nxt)
+    return k, t, sil, nxt
+
+
+def _walk(start, walking, out_tid, tables, ix, iy, ox, oy, steps):
+    """Walk from triangle `start` along the segment across interior edges, at most `steps`
+    triangles, until a visibility edge: (triangle, edge, found before the outside centre)."""
     def step(state):
         i, tri, edge, status = state
-        k, t = _exit_edge(tri, tables, ix, iy, ox, oy)
-        sil = jnp.zeros(tri.shape, bool)
-        nxt = tri
-        for j in range(3):
-            sil = jnp.where(k == j, jnp.take(tables["silhouette"][j], tri, mode="clip"), sil)
-            nxt = jnp.where(k == j, jnp.take(tables["neighbour"][j], tri, mode="clip"), nxt)
+        k, t, sil, nxt = _step(tri, tables, ix, iy, ox, oy)
         go = status == 0
         found = go & (t <= 1.0) & sil
-        stop = go & ((t > 1.0) | (nxt < 0))
-        status = jnp.where(found, 1, jnp.where(stop & ~found, 2, status))
+        # stop: the outside centre lies in this triangle, or the mesh ends, or the next
+        # triangle is the one visible at the outside centre (the segment ends inside it)
+        stop = go & ~found & ((t > 1.0) | (nxt < 0) | (nxt == out_tid))
+        status = jnp.where(found, 1, jnp.where(stop, 2, status))
         edge = jnp.where(found, k, edge)
         tri = jnp.where(go & ~found & ~stop, nxt, tri)
         return i + 1, tri, edge, status
 
     def more(state):
         i, _, _, status = state
-        return (i < _MAX_WALK) & jnp.any(status == 0)
+        return (i < steps) & jnp.any(status == 0)
 
     status = jnp.where(walking, 0, 2).astype(jnp.int32)
-    init = (jnp.zeros((), jnp.int32), front, jnp.zeros(front.shape, jnp.int32), status)
+    init = (jnp.zeros((), jnp.int32), start, jnp.zeros(start.shape, jnp.int32), status)
     _, tri, edge, status = jax.lax.while_loop(more, step, init)
     return tri, edge, status == 1
+
+
+def _find_silhouette(front, walking, out_tid, tables, ix, iy, ox, oy):
+    """The visibility edge between each pair's centres, walking from its front triangle:
+    (triangle, edge, found), arrays of the pairs' shape.
+
+    The first triangle is tested for every pair at once; the few pairs whose segment goes on
+    into another triangle of the front surface (slivers, fans) are gathered into a short list
+    and walked there, so the loop does not sweep the whole frame; when there are more of them
+    than the list holds, the loop runs over the frame instead (the same result)."""
+    shape = front.shape
+    front, walking, out_tid = front.ravel(), walking.ravel(), out_tid.ravel()
+    ix, iy, ox, oy = (a.ravel() for a in (ix, iy, ox, oy))
+    k, t, sil, nxt = _step(front, tables, ix, iy, ox, oy)
+    found = walking & (t <= 1.0) & sil
+    further = walking & ~found & (t <= 1.0) & (nxt >= 0) & (nxt != out_tid)
+    n = front.shape[0]
+    room = min(n, max(1024, n // 16))
+
+    def gathered(_):
+        (idx,) = jnp.nonzero(further, size=room, fill_value=n)
+        valid = idx < n
+        at = jnp.minimum(idx, n - 1)
+        pick = lambda a: a[at]                                          # noqa: E731
+        tri_w, edge_w, found_w = _walk(pick(nxt), valid, pick(out_tid), tables, pick(ix),
+                                       pick(iy), pick(ox), pick(oy), _MAX_WALK - 1)
+        put = lambda base, v: base.at[idx].set(v, mode="drop")           # noqa: E731
+        return (put(front, tri_w), put(jnp.zeros(n, jnp.int32), edge_w),
+                put(jnp.zeros(n, bool), found_w))
+
+    def everywhere(_):
+        return _walk(nxt, further, out_tid, tables, ix, iy, ox, oy, _MAX_WALK - 1)
+
+    tri_w, edge_w, found_w = jax.lax.cond(jnp.sum(further) <= room, gathered, everywhere, None)
+    tri = jnp.where(found, front, tri_w)
+    edge = jnp.where(found, k, edge_w)
+    found = found | (further & found_w)
+    return tri.reshape(shape), edge.reshape(shape), found.reshape(shape)
 
 
 def _pair_blend(tid_p, tid_q, dep_p, dep_q, col_p, col_q, cp, cq, tables, horizontal):
@@ -181,7 +227,9 @@ def _pair_blend(tid_p, tid_q, dep_p, dep_q, col_p, col_q, cp, cq, tables, horizo
     # the front triangle's pixel is the "inside" end, the other one the "outside" end
     ix, iy = jnp.where(p_front, cp[0], cq[0]), jnp.where(p_front, cp[1], cq[1])
     ox, oy = jnp.where(p_front, cq[0], cp[0]), jnp.where(p_front, cq[1], cp[1])
-    tri, edge, found = _find_silhouette(jnp.maximum(front, 0), walking, tables, ix, iy, ox, oy)
+    out_tid = jnp.where(p_front, tid_q, tid_p)
+    tri, edge, found = _find_silhouette(jnp.maximum(front, 0), walking, out_tid, tables, ix, iy,
+                                        ox, oy)
     # The crossing of the edge found, differentiable in its end points.
     xs = [jnp.take(tables["x"][k], tri, mode="clip") for k in range(3)]
     ys = [jnp.take(tables["y"][k], tri, mode="clip") for k in range(3)]
