@@ -20,7 +20,7 @@ system-deps:
 	bash scripts/install-gl.sh
 
 test: $(STAMP) system-deps
-	MPLBACKEND=Agg $(PY) -m pytest -n 2 --nbmake tests notebooks
+	MPLBACKEND=Agg $(PY) -m pytest -n 2 --nbmake --durations=20 tests notebooks
 
 # The API reference and the notebooks as a static site in site/.
 docs: $(STAMP)
