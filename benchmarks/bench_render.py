@@ -42,6 +42,7 @@ import numpy as np
 import diffshade as ds
 from diffshade import transforms as T
 from diffshade.geometry import Mesh, tetra_sphere
+from diffshade.io import save_json
 from diffshade.raster import rasterize, render, shade_fragments
 from diffshade.timing import interleaved_wall_cpu_ms
 
@@ -334,10 +335,7 @@ def main(argv=None):
     if args.json:
         path = pathlib.Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(results, fh, indent=1)
-        os.replace(tmp, path)
+        save_json(path, results, indent=1)       # atomic, through a hidden temporary file
     return results
 
 

@@ -68,6 +68,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import diffshade as ds
+from diffshade.io import save_json
 from diffshade.raster.scene import rasterize_scene, scene_mesh
 from diffshade.timing import interleaved_wall_cpu_ms
 
@@ -552,10 +553,7 @@ def main(argv=None):
     if args.json:
         path = pathlib.Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(results, fh, indent=1)
-        os.replace(tmp, path)
+        save_json(path, results, indent=1)       # atomic, through a hidden temporary file
     return results
 
 
