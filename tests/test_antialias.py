@@ -117,11 +117,8 @@ def test_sphere_translation_gradient_matches_supersampled_finite_differences(kin
     base = sphere_scene(N, 0.0, material, True)
     cap = capacity_of(base)
 
-    def loss(x):
-        scene = eqx.tree_at(lambda s: s.objects[0].transform.translation, base,
-                            jnp.stack([x, 0.0, 0.0]))
-        frags = rasterize_scene(scene, capacity=cap)
-        return jnp.sum((ds.render(scene, fragments=frags)[..., :3] - target) ** 2)
+    loss = image_loss(lambda x: eqx.tree_at(lambda s: s.objects[0].transform.translation, base,
+                                            jnp.stack([x, 0.0, 0.0])), target, cap)
 
     g = float(jax.grad(loss)(jnp.float64(0.0)))
     h = 0.005
@@ -202,10 +199,7 @@ def test_vertex_gradient_matches_supersampled_finite_differences():
     target = supersampled(lambda n: blob_scene(p0, n, EMISSIVE, False, v0 + 0.05 * field))
     cap = capacity_of(blob_scene(p0, N, EMISSIVE, True, v0))
 
-    def loss(v):
-        scene = blob_scene(p0, N, EMISSIVE, True, v)
-        frags = rasterize_scene(scene, capacity=cap)
-        return jnp.sum((ds.render(scene, fragments=frags)[..., :3] - target) ** 2)
+    loss = image_loss(lambda v: blob_scene(p0, N, EMISSIVE, True, v), target, cap)
 
     g = float(jnp.vdot(jax.grad(loss)(v0), field))
     h = 0.01
@@ -236,11 +230,8 @@ def test_occlusion_edge_gradient_matches_supersampled_finite_differences():
     base = two_spheres(N, 0.0, True)
     cap = capacity_of(base)
 
-    def loss(x):
-        scene = eqx.tree_at(lambda s: s.objects[1].transform.translation, base,
-                            jnp.stack([x, 0.1, 0.8]))
-        frags = rasterize_scene(scene, capacity=cap)
-        return jnp.sum((ds.render(scene, fragments=frags)[..., :3] - target) ** 2)
+    loss = image_loss(lambda x: eqx.tree_at(lambda s: s.objects[1].transform.translation, base,
+                                            jnp.stack([x, 0.1, 0.8])), target, cap)
 
     g = float(jax.grad(loss)(jnp.float64(0.0)))
     h = 0.01
