@@ -19,8 +19,11 @@ demo: $(STAMP)
 system-deps:
 	bash scripts/install-gl.sh
 
+# A test whose worker process dies (a native crash, not a failed assertion) is run once more in a
+# fresh worker and reported as "rerun"; a failed assertion is never rerun.
 test: $(STAMP) system-deps
-	MPLBACKEND=Agg $(PY) -m pytest -n 2 --nbmake --durations=20 tests notebooks
+	MPLBACKEND=Agg $(PY) -m pytest -n 2 --nbmake --durations=20 \
+	  --reruns 1 --only-rerun "crashed while running" --max-suite-reruns 2 tests notebooks
 
 # The API reference and the notebooks as a static site in site/.
 docs: $(STAMP)
