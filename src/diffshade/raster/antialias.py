@@ -257,6 +257,48 @@ def _pair_blend(tid_p, tid_q, dep_p, dep_q, col_p, col_q, cp, cq, tables, horizo
     return d_p, d_q, blend
 
 
+def _masked_pair_blend(args, tables, horizontal):
+    """`_pair_blend` of pairs given as arrays of one shape (the last of `args` the pairs inside
+    the frame); (dP, dQ, blend), zero where nothing blends."""
+    *pair, inside = args
+    d_p, d_q, blend = _pair_blend(*pair, tables, horizontal)
+    blend = blend & inside
+    return (jnp.where(blend[..., None], d_p, 0.0), jnp.where(blend[..., None], d_q, 0.0),
+            blend)
+
+
+def _direction_blend(args, tables, horizontal):
+    """The blends of one direction's pixel pairs, (dP, dQ, blend) of the pairs' shape.
+
+    Only pairs whose visible triangles differ can blend (a few percent of a frame: the triangles'
+    own edges and the visibility edges), so they are gathered into a list of a quarter of the
+    pairs and blended there; the results are the same numbers as blending every pair, put back
+    in place. When more pairs differ, every pair is blended (the same result)."""
+    tid_p, tid_q = args[0], args[1]
+    shape = tid_p.shape
+    n = tid_p.size
+    differ = ((tid_p != tid_q) & ((tid_p >= 0) | (tid_q >= 0))).ravel()
+    room = min(n, max(1024, n // 4))
+
+    def gathered(_):
+        (idx,) = jnp.nonzero(differ, size=room, fill_value=n)
+        at = jnp.minimum(idx, n - 1)
+        pick = lambda a: a.reshape((n,) + a.shape[len(shape):])[at]     # noqa: E731
+        picked = jax.tree.map(pick, args)
+        picked = (*picked[:-1], picked[-1] & (idx < n))
+        d_p, d_q, blend = _masked_pair_blend(picked, tables, horizontal)
+        put = lambda v: jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(  # noqa: E731
+            v, mode="drop").reshape(shape + v.shape[1:])
+        return put(d_p), put(d_q), put(blend)
+
+    def everywhere(_):
+        return _masked_pair_blend(args, tables, horizontal)
+
+    if room == n:
+        return everywhere(None)
+    return jax.lax.cond(jnp.sum(differ) <= room, gathered, everywhere, None)
+
+
 @functools.partial(jax.jit, static_argnames=("width", "height"))
 def _antialias(rgba, tid, depth, vertices, faces, mvp, offset, *, width, height):
     dt = rgba.dtype
@@ -288,11 +330,9 @@ def _antialias(rgba, tid, depth, vertices, faces, mvp, offset, *, width, height)
             p, q = (slice(None), slice(None, -1)), (slice(None), slice(1, None))
         else:
             p, q = (slice(None, -1), slice(None)), (slice(1, None), slice(None))
-        d_p, d_q, blend = _pair_blend(
-            tid[p], tid[q], depth[p], depth[q], rgba[p], rgba[q], (cx[p], cy[p]),
-            (cx[q], cy[q]), tables, horizontal)
-        blend = blend & inside[p] & inside[q]
-        d_p, d_q = jnp.where(blend[..., None], d_p, 0.0), jnp.where(blend[..., None], d_q, 0.0)
+        args = (tid[p], tid[q], depth[p], depth[q], rgba[p], rgba[q], (cx[p], cy[p]),
+                (cx[q], cy[q]), inside[p] & inside[q])
+        d_p, d_q, blend = _direction_blend(args, tables, horizontal)
         delta = delta.at[p].add(d_p).at[q].add(d_q)
         touched = touched.at[p].max(blend).at[q].max(blend)
     return jnp.where(touched[..., None], rgba + delta, rgba)
