@@ -328,6 +328,30 @@ def test_coverage_of_a_flat_polygon_matches_its_exact_area():
     assert abs(sums[True] - exact) < abs(sums[False] - exact)
 
 
+@pytest.mark.parametrize("subdivisions", [2, 5])
+def test_the_list_of_differing_pairs_gives_the_blend_of_every_pair(monkeypatch, subdivisions):
+    # Reference: the same blend computed over every pixel pair (the list disabled). At 64^2 a
+    # 320-face sphere's differing pairs fit the list; a 20,480-face one's do not (every pair).
+    import diffshade.raster.antialias as aa
+
+    mesh = ds.icosphere(subdivisions, radius=0.8)
+    cam = ds.Camera.look_at(eye=(0.0, 0.0, 3.0), fov_y=40.0, width=64, height=64)
+    scene = ds.Scene(mesh, [LIGHT], SHINY, cam, shading="phong")
+    frags = rasterize_scene(scene)
+    rgba = ds.render(scene, fragments=frags)
+    mvp = jnp.asarray(cam.projection) @ jnp.asarray(cam.view_matrix)
+    args = (rgba, frags.triangle_id, frags.depth, mesh.vertices, mesh.faces, mvp,
+            jnp.zeros(2, jnp.int32))
+    tid = np.asarray(frags.triangle_id)
+    differ = int(np.sum((tid[:, 1:] != tid[:, :-1]) & ((tid[:, 1:] >= 0) | (tid[:, :-1] >= 0))))
+    assert (differ <= 1024) == (subdivisions == 2)      # the list holds max(1024, n / 4) pairs
+    listed = aa._antialias.__wrapped__(*args, width=64, height=64)
+    monkeypatch.setattr(aa, "_LIST_FRACTION", 1)
+    every = aa._antialias.__wrapped__(*args, width=64, height=64)
+    assert int(jnp.sum(jnp.any(every != rgba, -1))) > 50
+    np.testing.assert_allclose(np.asarray(listed), np.asarray(every), rtol=0, atol=1e-15)
+
+
 def test_tiled_render_with_antialias_equals_the_whole_frame():
     scene = blob_scene(params(), 32, SHINY, True)
     whole = np.asarray(ds.render(scene))

@@ -30,6 +30,11 @@ right and top / bottom) whose visible triangles differ:
    through the midpoint, and when a pixel centre flips coverage the two blends it sees before
    and after the flip agree up to the colour difference between neighbouring pixels of F.
 
+Cost: only pairs whose visible triangles differ and do not share an interior edge (the
+silhouettes, the occlusion edges and pairs across a vertex: about 1% of a 512^2 frame of a
+4k-face ellipsoid) are gathered into a list (1/32 of a direction's pairs) and blended there;
+every pair is processed only when more of them need it (the same numbers).
+
 Only pixels of pairs across a visibility edge change (within one pixel of an edge); every other
 pixel is bit for bit the aliased image. The blend is built from ordinary differentiable JAX
 operations (gathers, `where`), so it works in forward mode (`jax.jvp`, `jacfwd`, which the
@@ -107,6 +112,7 @@ def edge_neighbours(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> 
     return nb.reshape(m, 3)
 
 
+_LIST_FRACTION = 32   # the list of pairs to blend holds this fraction of a direction's pairs
 _MAX_WALK = 16        # triangles crossed from the front pixel to the silhouette (slivers)
 
 
@@ -267,36 +273,56 @@ def _masked_pair_blend(args, tables, horizontal):
             blend)
 
 
-def _direction_blend(args, tables, horizontal):
-    """The blends of one direction's pixel pairs, (dP, dQ, blend) of the pairs' shape.
+def _direction_blend(delta, touched, args, tables, horizontal):
+    """`delta` (H, W, C) and `touched` (H, W) with the blends of one direction's pixel pairs
+    added: P = (r, c) and Q = (r, c + 1) when `horizontal`, else Q = (r + 1, c).
 
     Only pairs whose visible triangles differ can blend (a few percent of a frame: the triangles'
     own edges and the visibility edges), so they are gathered into a list of a quarter of the
-    pairs and blended there; the results are the same numbers as blending every pair, put back
-    in place. When more pairs differ, every pair is blended (the same result)."""
+    pairs, blended there and added to their pixels; every pair is blended only when more of them
+    differ (the same numbers)."""
+    h, w = touched.shape
+    p, q = ((slice(None), slice(None, -1)), (slice(None), slice(1, None))) if horizontal else (
+        (slice(None, -1), slice(None)), (slice(1, None), slice(None)))
     tid_p, tid_q = args[0], args[1]
     shape = tid_p.shape
     n = tid_p.size
-    differ = ((tid_p != tid_q) & ((tid_p >= 0) | (tid_q >= 0))).ravel()
-    room = min(n, max(1024, n // 4))
+    # Two triangles that share an interior edge (one surface, facing one way) have no
+    # visibility edge between them: such pairs, most of the differing ones, are left out.
+    across = jnp.maximum(tid_p, 0)
+    adjacent = (tid_p >= 0) & functools.reduce(
+        jnp.logical_or, [jnp.take(tables["interior"][k], across) == tid_q for k in range(3)])
+    differ = (tid_p != tid_q) & ((tid_p >= 0) | (tid_q >= 0)) & ~adjacent
+    args = (*args[:-1], args[-1] & differ)
+    differ = differ.ravel()
+    room = min(n, max(1024, n // _LIST_FRACTION))
 
-    def gathered(_):
+    def gathered(delta, touched):
         (idx,) = jnp.nonzero(differ, size=room, fill_value=n)
         at = jnp.minimum(idx, n - 1)
         pick = lambda a: a.reshape((n,) + a.shape[len(shape):])[at]     # noqa: E731
         picked = jax.tree.map(pick, args)
         picked = (*picked[:-1], picked[-1] & (idx < n))
         d_p, d_q, blend = _masked_pair_blend(picked, tables, horizontal)
-        put = lambda v: jnp.zeros((n,) + v.shape[1:], v.dtype).at[idx].set(  # noqa: E731
-            v, mode="drop").reshape(shape + v.shape[1:])
-        return put(d_p), put(d_q), put(blend)
+        # the pair's pixels in the flattened frame (past its end for the list's padding)
+        cols = shape[1]
+        pix = jnp.where(idx < n, (idx // cols) * w + idx % cols, h * w)
+        step = 1 if horizontal else w
+        qix = jnp.where(idx < n, pix + step, h * w)
+        flat_d = delta.reshape(h * w, -1).at[pix].add(d_p, mode="drop").at[qix].add(
+            d_q, mode="drop")
+        flat_t = touched.reshape(-1).at[pix].max(blend, mode="drop").at[qix].max(
+            blend, mode="drop")
+        return flat_d.reshape(delta.shape), flat_t.reshape(touched.shape)
 
-    def everywhere(_):
-        return _masked_pair_blend(args, tables, horizontal)
+    def everywhere(delta, touched):
+        d_p, d_q, blend = _masked_pair_blend(args, tables, horizontal)
+        return (delta.at[p].add(d_p).at[q].add(d_q),
+                touched.at[p].max(blend).at[q].max(blend))
 
     if room == n:
-        return everywhere(None)
-    return jax.lax.cond(jnp.sum(differ) <= room, gathered, everywhere, None)
+        return everywhere(delta, touched)
+    return jax.lax.cond(jnp.sum(differ) <= room, gathered, everywhere, delta, touched)
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height"))
@@ -313,8 +339,11 @@ def _antialias(rgba, tid, depth, vertices, faces, mvp, offset, *, width, height)
     silhouette = tuple((nb[:, k] < 0) | (nb_facing[:, k] * facing <= 0) for k in range(3))
     nbs = tuple(nb[:, k] for k in range(3))
     sg = jax.lax.stop_gradient
+    # the neighbour across each edge that is not a visibility edge (-2 across those)
+    interior = tuple(jnp.where(silhouette[k], -2, nbs[k]) for k in range(3))
     tables = dict(x=fx, y=fy, xg=tuple(map(sg, fx)), yg=tuple(map(sg, fy)),
-                  orient=facing.astype(dt), silhouette=silhouette, neighbour=nbs)
+                  orient=facing.astype(dt), silhouette=silhouette, neighbour=nbs,
+                  interior=interior)
 
     offset = offset.astype(jnp.int32)
     cx = (offset[1] + jnp.arange(w)).astype(dt)[None, :] + 0.5          # window x of columns
@@ -332,9 +361,7 @@ def _antialias(rgba, tid, depth, vertices, faces, mvp, offset, *, width, height)
             p, q = (slice(None, -1), slice(None)), (slice(1, None), slice(None))
         args = (tid[p], tid[q], depth[p], depth[q], rgba[p], rgba[q], (cx[p], cy[p]),
                 (cx[q], cy[q]), inside[p] & inside[q])
-        d_p, d_q, blend = _direction_blend(args, tables, horizontal)
-        delta = delta.at[p].add(d_p).at[q].add(d_q)
-        touched = touched.at[p].max(blend).at[q].max(blend)
+        delta, touched = _direction_blend(delta, touched, args, tables, horizontal)
     return jnp.where(touched[..., None], rgba + delta, rgba)
 
 
