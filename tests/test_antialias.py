@@ -120,7 +120,7 @@ def test_sphere_translation_gradient_matches_supersampled_finite_differences(kin
     loss = image_loss(lambda x: eqx.tree_at(lambda s: s.objects[0].transform.translation, base,
                                             jnp.stack([x, 0.0, 0.0])), target, cap)
 
-    g = float(jax.grad(loss)(jnp.float64(0.0)))
+    g = float(jax.jit(jax.grad(loss))(jnp.float64(0.0)))
     h = 0.005
 
     def ss(x):
@@ -185,7 +185,7 @@ def test_the_aliased_render_sees_no_silhouette():
     p0 = params()
     target = jnp.zeros((N, N, 3))
     build = lambda p: blob_scene(p, N, EMISSIVE, False)         # noqa: E731
-    g = jax.grad(image_loss(build, target, capacity_of(build(p0))))(p0)
+    g = jax.jit(jax.grad(image_loss(build, target, capacity_of(build(p0)))))(p0)
     assert float(jnp.abs(g["translation"]).max()) == 0.0
 
 
@@ -201,7 +201,7 @@ def test_vertex_gradient_matches_supersampled_finite_differences():
 
     loss = image_loss(lambda v: blob_scene(p0, N, EMISSIVE, True, v), target, cap)
 
-    g = float(jnp.vdot(jax.grad(loss)(v0), field))
+    g = float(jnp.vdot(jax.jit(jax.grad(loss))(v0), field))
     h = 0.01
 
     def ss(eps):
@@ -233,7 +233,7 @@ def test_occlusion_edge_gradient_matches_supersampled_finite_differences():
     loss = image_loss(lambda x: eqx.tree_at(lambda s: s.objects[1].transform.translation, base,
                                             jnp.stack([x, 0.1, 0.8])), target, cap)
 
-    g = float(jax.grad(loss)(jnp.float64(0.0)))
+    g = float(jax.jit(jax.grad(loss))(jnp.float64(0.0)))
     h = 0.01
 
     def ss(x):
@@ -250,7 +250,7 @@ def test_forward_mode_agrees_with_reverse_mode(blob_case):
     rng = np.random.default_rng(3)
     target = jnp.asarray(rng.uniform(size=(N, N, 3)))
     direction = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), p0)
-    _, jvp = jax.jvp(lambda p: loss(p, target), (p0,), (direction,))
+    _, jvp = jax.jit(lambda p, d: jax.jvp(lambda q: loss(q, target), (p,), (d,)))(p0, direction)
     assert np.isclose(float(jvp), directional(grad(p0, target), direction), rtol=1e-9, atol=1e-9)
 
 
@@ -265,9 +265,10 @@ def test_vmap_over_poses_equals_a_loop():
         return jnp.sum(ds.render(scene, fragments=rasterize_scene(scene, capacity=cap)) ** 2)
 
     xs = jnp.array([-0.1, 0.013, 0.1])
-    vals, grads = jax.vmap(jax.value_and_grad(loss))(xs)
+    vals, grads = jax.jit(jax.vmap(jax.value_and_grad(loss)))(xs)
+    one = jax.jit(jax.value_and_grad(loss))
     for i in range(3):
-        v, g = jax.value_and_grad(loss)(xs[i])
+        v, g = one(xs[i])
         assert np.isclose(float(vals[i]), float(v), rtol=1e-12)
         assert np.isclose(float(grads[i]), float(g), rtol=1e-9) and float(g) != 0.0
 
@@ -355,9 +356,9 @@ def test_the_list_of_differing_pairs_gives_the_blend_of_every_pair(monkeypatch, 
 def test_tiled_render_with_antialias_equals_the_whole_frame():
     scene = blob_scene(params(), 32, SHINY, True)
     whole = np.asarray(ds.render(scene))
-    for tile in (16, 12):
-        tiled = ds.render_tiled(scene, tile=tile)
-        np.testing.assert_allclose(tiled, whole, rtol=0, atol=1e-12)
+    # tiles of 12 on 32: full tiles and narrower ones at the right and bottom borders
+    tiled = ds.render_tiled(scene, tile=12)
+    np.testing.assert_allclose(tiled, whole, rtol=0, atol=1e-12)
 
 
 def test_a_gbuffer_scene_refuses_antialias():
@@ -395,23 +396,28 @@ QUAD = ds.Mesh(np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [
                np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6]], np.int32))
 
 
+@jax.jit
+def _quad_grad(t, r):
+    """d/d(translation, rotation) of the squared antialiased image of QUAD (one compilation for
+    every example)."""
+    cam = ds.Camera.look_at(eye=(0.0, 0.0, 2.0), fov_y=60.0, width=16, height=16)
+    scene = ds.Scene(QUAD, [LIGHT], SHINY, cam, antialias=True, shading="phong")
+
+    def loss(t, r):
+        s = eqx.tree_at(lambda s: (s.objects[0].transform.translation,
+                                   s.objects[0].transform.rotation), scene, (t, r))
+        return jnp.sum(ds.render(s, fragments=rasterize_scene(s, capacity=4 * 16 * 3)) ** 2)
+
+    return jax.grad(loss, argnums=(0, 1))(t, r)
+
+
 @settings(max_examples=25)
 @given(x=st.sampled_from([0.0, 1 / 32, 0.5 / 16, 1 / 16]) | st.floats(-0.4, 0.4),
        y=st.floats(-0.4, 0.4), turn=st.floats(-180.0, 180.0), z=st.floats(-4.0, 2.5))
 def test_gradients_are_finite_everywhere(x, y, turn, z):
     # edges through pixel centres (x on the 16-pixel grid), edge-on and zero-area triangles,
     # geometry behind the eye (z > 2): the gradient is finite
-    cam = ds.Camera.look_at(eye=(0.0, 0.0, 2.0), fov_y=60.0, width=16, height=16)
-    scene = ds.Scene(QUAD, [LIGHT], SHINY, cam, antialias=True, shading="phong")
-    cap = 4 * 16 * 3
-
-    def loss(t, r):
-        s = eqx.tree_at(lambda s: (s.objects[0].transform.translation,
-                                   s.objects[0].transform.rotation), scene, (t, r))
-        return jnp.sum(ds.render(s, fragments=rasterize_scene(s, capacity=cap)) ** 2)
-
-    g = jax.grad(loss, argnums=(0, 1))(jnp.array([x, y, z]),
-                                        jnp.array([0.0, turn, 0.0]))
+    g = _quad_grad(jnp.array([x, y, z]), jnp.array([0.0, turn, 0.0]))
     assert all(np.isfinite(np.asarray(a)).all() for a in g)
 
 
