@@ -49,8 +49,9 @@ right-handed eye space), as `gluLookAt`, `gluPerspective`, `glOrtho`, `glFrustum
     "api/raster.md": ("Cameras, scenes and rendering", ("diffshade.raster",), """
 A `Scene` bundles geometry (a `Mesh` or a `GBuffer`), lights, a material, a `Camera` and the
 static `RenderOptions`. `render(scene)` returns `(H, W, 4)` linear RGBA with row 0 at the top.
-Rendering is differentiable with respect to every light and material parameter with coverage
-held fixed: silhouettes give no gradient."""),
+Rendering is differentiable with respect to every light and material parameter; with
+`antialias=True` the silhouette and occlusion edges are blended and carry gradients to the
+vertices, poses (`Transform`) and camera too (without it coverage is piecewise constant)."""),
     "api/iso.md": ("Contours and isosurfaces", ("diffshade.iso",), """
 Fields are `(H, W)` (or `(M, N, P)` volumes) of samples; `field[r, c]` sits at `(row, col) =
 (r, c)`, row 0 at the top. `marching_squares` and `marching_cubes_static` have static output

@@ -244,15 +244,16 @@ def test_fit_a_translation(objects_case, capsys):
     fitted = ds.load_scene(out_toml)
     assert np.isfinite(np.asarray(fitted.objects[0].transform.translation)).all()
     assert (tmp_path / "pose_comparison.png").is_file()
-    # a one-object scene names its pose without the objects[0] prefix too
+    # a one-object scene names its pose without the objects[0] prefix too (the selector
+    # `--free` builds; the fit itself is the one above)
+    from diffshade.scene_file import leaf_selector
+
     one = tmp_path / "one.toml"
     one.write_text(MESH_SCENE + "\n[transform]\ntranslation = [0.1, 0.0, 0.0]\n")
-    target_one = tmp_path / "one.npy"
-    np.save(target_one, np.asarray(ds.render(ds.load_scene(one)))[..., :3])
-    code, out, err = run(capsys, "fit", target_one, one, "--free", "transform.translation",
-                         "--max-steps", "2", "-o", tmp_path / "one_fit.toml")
-    assert code in (0, 3), err
-    assert "transform.translation = " in out
+    scene_one = ds.load_scene(one)
+    picked = leaf_selector(scene_one, "transform.translation")(scene_one)
+    assert picked is scene_one.objects[0].transform.translation
+    np.testing.assert_array_equal(np.asarray(picked), [0.1, 0.0, 0.0])
     assert_bad(capsys, ["fit", target, start, "--free", "objects[2].transform.translation",
                         "-o", tmp_path / "f.toml"], "objects[2]", "2 entries")
     assert_bad(capsys, ["fit", target, start, "--free", "material.diffuse", "-o",

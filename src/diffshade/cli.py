@@ -278,7 +278,8 @@ def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
 
     if changes_coverage(sc, free):
         _echo("note: a free parameter moves geometry, a pose or the camera; every evaluation "
-              "re-rasterizes, and silhouettes give no gradient")
+              "re-rasterizes" + ("" if sc.options.antialias else ", and silhouettes give no "
+                                 "gradient ([options] antialias = true gives them one)"))
 
     import diffshade as ds
 
