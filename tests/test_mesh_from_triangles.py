@@ -150,17 +150,20 @@ def test_jit_and_grad_through_the_conversion():
                              projection=CAM.projection, width=N, height=N)
     cap = 2 * max(counts.values())
 
-    @jax.jit
     def img(shift):
         vol = density(jnp.asarray(POINTS), jnp.asarray(CENTRE) + shift)
         tris = ds.marching_cubes_static(vol, 1.0, max_triangles=3000, spacing=SPACING)
         scene = base.replace(geometry=ds.Mesh.from_triangles(tris, origin=ORIGIN))
         return ds.render(scene, fragments=rasterize_scene(scene, capacity=cap))
 
-    zero = jnp.zeros(3)
-    np.testing.assert_allclose(np.asarray(img(zero)), render(compact(tris0), antialias=True),
+    def total(shift):
+        image = img(shift)
+        return jnp.sum(image[..., :3]), image
+
+    # the image and the gradient from one compiled program
+    (_, image), g = jax.jit(jax.value_and_grad(total, has_aux=True))(jnp.zeros(3))
+    np.testing.assert_allclose(np.asarray(image), render(compact(tris0), antialias=True),
                                rtol=0, atol=1e-12)
-    g = jax.grad(lambda s: jnp.sum(img(s)[..., :3]))(zero)
     assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)[:2]).min() > 0
 
 
