@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import pathlib
 import sys
+import warnings
 
 import jax.numpy as jnp
 import pytest
@@ -54,13 +55,20 @@ def test_the_same_fit_without_antialias_does_not_move():
         F.pose_errors(start.objects[0].transform), abs=1e-9)
 
 
-def test_shaded_translation_fit():
-    # per-fragment Blinn-Phong: the translation from the edges and the shading together
-    n = 48
+def test_shaded_pose_fit_coarse_to_fine_recovers_translation_and_rotation():
+    # per-fragment Blinn-Phong, translation and rotation from 10% / 10 degrees: the plain fit
+    # ends in another minimum (12.7 degrees off at 128^2, diffshade's own target); matching
+    # blurred images first (4, 2, 1 px) brings it back (the issue: 5e-3 units, 0.5 degrees,
+    # at most 60 steps in all)
+    n = 64
     target = F.mesa_target(F.TRUE_POSE, n, F.MATERIALS["shaded"])
-    pose = dict(F.start_pose(0), rotation=F.TRUE_POSE["rotation"])
-    start = F.scene(pose, n, F.MATERIALS["shaded"], True)
-    result = ds.fit(start, jnp.asarray(target), free=lambda s: s.objects[0].transform.translation,
-                    max_steps=60, progress=False, uncertainty=False)
-    dt, _ = F.pose_errors(result.params.objects[0].transform)
-    assert dt <= 5e-3, dt
+    start = F.scene(F.start_pose(0), n, F.MATERIALS["shaded"], True)
+    with warnings.catch_warnings():
+        # the last stage may end at its 15-step limit (reported, not raised) within the bounds
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = ds.fit(start, jnp.asarray(target), free=F.FREE, max_steps=15, progress=False,
+                        uncertainty=False, coarse_to_fine=(4, 2, 1))
+    dt, dr = F.pose_errors(result.params.objects[0].transform)
+    assert result.steps <= 60 and result.message.startswith("coarse to fine")
+    assert len(result.history) == result.steps
+    assert dt <= 5e-3 and dr <= 0.5, (dt, dr)

@@ -177,6 +177,23 @@ def _thaw(f):
     return np.asarray(values, dtype=float).reshape(shape)
 
 
+def gaussian_blur(image, sigma, radius: int):
+    """`image` (H, W, ...) convolved along its first two axes with a Gaussian of width `sigma`
+    pixels (traced; > 0), truncated to `radius` taps on each side and normalised; samples past
+    the borders count as 0 (render and target are blurred alike, so the borders cancel)."""
+    x = jnp.arange(-radius, radius + 1, dtype=image.dtype)
+    w = jnp.exp(-0.5 * (x / sigma) ** 2)
+    w = w / jnp.sum(w)
+    for axis in (0, 1):
+        n = image.shape[axis]
+        pad = [(0, 0)] * image.ndim
+        pad[axis] = (radius, radius)
+        padded = jnp.pad(image, pad)
+        image = sum(w[k] * jax.lax.slice_in_dim(padded, k, k + n, axis=axis)
+                    for k in range(2 * radius + 1))
+    return image
+
+
 class _Problem(eqx.Module):
     """Splits params into free (solver variables) and fixed parts and builds the residuals."""
 
@@ -190,6 +207,9 @@ class _Problem(eqx.Module):
     loss: str = eqx.field(static=True)
     huber_delta: float = eqx.field(static=True)
     checked: bool = eqx.field(static=True)
+    # > 0: the residual images are blurred by a Gaussian of the (traced) width args[5] pixels,
+    # with this many taps on each side (a coarse-to-fine stage; see `fit`'s coarse_to_fine)
+    blur_radius: int = eqx.field(static=True, default=0)
 
     def params(self, y, fixed):
         leaves, yi, fi = [], iter(y), iter(fixed)
@@ -218,6 +238,8 @@ class _Problem(eqx.Module):
         # in the variables' dtype (a float32 fit stays float32 whatever the renderer promotes to)
         dtype = jax.tree_util.tree_leaves(y)[0].dtype
         r = (self.raw_residuals(y, args) * scale).astype(dtype)
+        if self.blur_radius:
+            r = gaussian_blur(r, args[5].astype(dtype), self.blur_radius)
         if self.loss == "huber":
             # sqrt(2 huber(r)) with the sign of r: r itself for |r| <= delta, smooth beyond.
             d = self.huber_delta
@@ -316,7 +338,7 @@ def prepare_target(target, mask, weights, noise, rendered_shape):
 
 
 def setup_problem(render_fn, extra, params0, target, free, mask, weights, loss, huber_delta,
-                  bounded_colours, bounds, solver, checked, noise=None):
+                  bounded_colours, bounds, solver, checked, noise=None, blur=None):
     """The checked problem of one `fit` (`fit_batch` sets each of its problems up with it)."""
     check_choice(loss, "loss", ("l2", "huber"))
     if not callable(render_fn):
@@ -364,7 +386,8 @@ def setup_problem(render_fn, extra, params0, target, free, mask, weights, loss, 
             kinds.append("map")
             map_bounds.append((_freeze(lo[i]), _freeze(hi[i])))
     problem = _Problem(render_fn, treedef, is_free, tuple(kinds), tuple(map_bounds), names,
-                       domains, loss, float(huber_delta), bool(checked))
+                       domains, loss, float(huber_delta), bool(checked),
+                       0 if blur is None else int(blur[1]))
     y0 = []
     for i, (x, f) in enumerate(zip(leaves, is_free, strict=True)):
         if f:
@@ -378,6 +401,11 @@ def setup_problem(render_fn, extra, params0, target, free, mask, weights, loss, 
     rendered = _rendered_shape(render_fn, params0, extra)
     target, scale, censor, sigma = prepare_target(target, mask, weights, noise, rendered.shape)
     args = (target, fixed, scale, extra, censor)
+    if blur is not None:
+        if len(rendered.shape) < 2:
+            raise ValueError("`coarse_to_fine` blurs images: the render must have at least two "
+                             f"(row, column) axes, got shape {tuple(rendered.shape)}")
+        args = args + (jnp.asarray(blur[0], jnp.asarray(target).dtype),)
     options = {}
     if bounded:
         free_lo = [jnp.asarray(np.where(kinds[i] == "unit", -np.inf, lo[i]), y.dtype)
@@ -551,7 +579,8 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         starts: int | PyTree | None = None, key=None, screen: int | None = None,
         spread: float = 1.0, checked: bool = False, uncertainty: bool = True,
         jacobian: str = "auto", linear_solver: str = "cholesky",
-        capacity: int | None = None, noise=None) -> FitResult:
+        capacity: int | None = None, noise=None, coarse_to_fine=None,
+        _blur=None) -> FitResult:
     """Fit the parameters that `free` selects so that the render matches `target`.
 
     Two call forms:
@@ -629,6 +658,15 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
             `RuntimeWarning` (the fit may have stopped at the limit). It must hold the start's
             slots. Only for `fit(scene, ...)` (and `solve`); unused when the scene is
             rasterized once.
+        coarse_to_fine: None, or a decreasing sequence of Gaussian blur widths in pixels, e.g.
+            `(4, 2, 1)`: the fit first matches the render and the target both blurred by the
+            first width, then by the next, each stage starting where the last one ended (at
+            most `max_steps` steps each), and ends with the plain fit, whose result (loss, error
+            bars, goodness of fit) is the one returned; `steps`, `history` and `seconds` count
+            every stage. Blurring widens the basin of convergence of pose, camera and shape
+            fits, whose evidence is the edges (the residual of a silhouette moved by more than
+            a pixel or two has no gradient pulling it back). The blurred stages share one
+            compiled solve. The render must be an image (H, W, ...); not with `starts`.
 
     Returns:
         A `FitResult`. Non-convergence (step limit, non-finite loss) is reported in
@@ -638,10 +676,12 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
         `UserWarning`.
     """
     _check_max_steps(max_steps)
+    if coarse_to_fine is not None:
+        return _coarse_to_fine(coarse_to_fine, locals())
     core, extra, params0, target, _ = _split_call(render_fn, params0, target, free, capacity)
     solver = default_solver(solver, rtol, atol, jacobian, linear_solver)
     setup = setup_problem(core, extra, params0, target, free, mask, weights, loss, huber_delta,
-                          bounded_colours, bounds, solver, checked, noise)
+                          bounded_colours, bounds, solver, checked, noise, _blur)
     problem, args = setup.problem, setup.args
     bounded = setup.bounded
     dtype = jax.tree_util.tree_leaves(setup.y0)[0].dtype
@@ -756,6 +796,67 @@ def fit(render_fn: Callable[[PyTree], Array] | Scene, params0: PyTree, target=No
                      reduced_chi2=None if good is None else good.reduced_chi2,
                      explained=None if good is None else good.explained,
                      goodness=good, stderr_inflated=inflated)
+
+
+def check_coarse_to_fine(widths) -> tuple[float, ...]:
+    """`coarse_to_fine` as a tuple of positive finite floats, in decreasing order."""
+    try:
+        out = tuple(float(w) for w in widths)
+    except TypeError:
+        raise TypeError("`coarse_to_fine` must be a sequence of blur widths in pixels, e.g. "
+                        f"(4, 2, 1), got {widths!r}") from None
+    if not out or not all(np.isfinite(w) and w > 0 for w in out):
+        raise ValueError("`coarse_to_fine` must hold one or more positive blur widths in pixels,"
+                         f" got {widths!r}")
+    if any(b > a for a, b in zip(out, out[1:], strict=False)):
+        raise ValueError(f"`coarse_to_fine` widths must decrease (coarse first), got {widths!r}")
+    return out
+
+
+def _coarse_to_fine(widths, kw) -> FitResult:
+    """`fit` with `coarse_to_fine`: one fit per blur width, then the plain fit (see `fit`)."""
+    widths = check_coarse_to_fine(widths)
+    if kw["starts"] is not None:
+        raise ValueError("`coarse_to_fine` and `starts` cannot be combined: run the starts "
+                         "without it, or fit each start coarse to fine")
+    kw = {k: v for k, v in kw.items() if k not in ("coarse_to_fine", "_blur")}
+    scene_form = isinstance(kw["render_fn"], Scene)
+    if scene_form and kw["capacity"] is None:
+        # every stage rasterizes with the first start's slot capacity: one compiled solve
+        core = _split_call(kw["render_fn"], kw["params0"], kw["target"], kw["free"])[0]
+        if isinstance(core, SceneRender) and core.capacity is not None:
+            kw["capacity"] = core.capacity
+
+    def start_of(params):
+        # the next stage starts from `params` (a fitted Scene is the next call's scene)
+        return dict(render_fn=params) if scene_form else dict(params0=params)
+
+    radius = int(np.ceil(3.0 * widths[0]))           # one compiled solve for every width
+    steps, history, seconds, stages = 0, [], 0.0, []
+    current = {}
+    progress = kw["progress"]
+    for width in widths:
+        if progress is True:
+            print(f"  coarse to fine: blur {width:g} px", flush=True)
+        with warnings.catch_warnings():
+            # a stage's own ending (step limit, goodness of the blurred fit) is not the fit's
+            warnings.simplefilter("ignore", RuntimeWarning)
+            warnings.simplefilter("ignore", UserWarning)
+            stage = fit(**{**kw, **current, "uncertainty": False}, _blur=(width, radius))
+        steps += stage.steps
+        history.append(np.asarray(stage.history, float))
+        seconds += stage.seconds
+        stages.append(f"{width:g} px: {stage.steps}")
+        current = start_of(stage.params)
+    if progress is True:
+        print("  coarse to fine: unblurred", flush=True)
+    final = fit(**{**kw, **current})
+    history.append(np.asarray(final.history, float))
+    message = (f"coarse to fine (blur {', '.join(stages)} steps), then {final.steps} steps "
+               f"unblurred: {final.message}")
+    return eqx.tree_at(lambda r: (r.steps, r.history, r.seconds, r.message), final,
+                       (steps + final.steps, np.concatenate(history), seconds + final.seconds,
+                        message))
 
 
 @eqx.filter_jit
