@@ -22,7 +22,8 @@ traced, as inside a fit), `cap` = twice `count_chunks` of the start scene.
    shaded), its target rendered by diffshade (antialiased) at the true pose, started with the
    translation off by f of the teapot's length (1.45) and the rotation off by f x 100 degrees
    along random directions (`--basin-degrees 0`: the translation only), f in 5/10/20/40%, several
-   seeds each, at most 60 steps: success =
+   seeds each, at most 60 steps, plain and coarse to fine (`coarse_to_fine=(4, 2, 1)`, at
+   most 15 steps per stage, 60 in all): success =
    translation error <= 5e-3 and rotation error <= 0.5 degrees;
 4. the issue's measurement, beside Mitsuba 3 (its own interpreter, `llvm_ad_rgb`, a subprocess:
    a peer, never a dependency): a constant-colour (emission-only) sphere (`ds.icosphere(3,
@@ -60,6 +61,7 @@ import sys
 import tempfile
 import textwrap
 import time
+import warnings
 
 import equinox as eqx
 import jax
@@ -262,7 +264,7 @@ def basin(fractions, seeds, degrees_per_offset=100.0):
         truth = fp.scene(fp.TRUE_POSE, n, fp.MATERIALS[kind], True)
         target = ds.render(truth)[..., :3]
         for frac in fractions:
-            ok = 0
+            ok = {}
             for seed in seeds:
                 rng = np.random.default_rng(seed)
                 d, axis = rng.normal(size=3), rng.normal(size=3)
@@ -274,24 +276,35 @@ def basin(fractions, seeds, degrees_per_offset=100.0):
                                                + frac * fp.SIZE * d / np.linalg.norm(d)),
                              rotation=tuple(rot.as_rotvec(degrees=True)),
                              scale=fp.TRUE_POSE["scale"])
-                t0 = time.perf_counter()
-                res = ds.fit(fp.scene(start, n, fp.MATERIALS[kind], True), target, free=fp.FREE,
-                             max_steps=60, progress=False, uncertainty=False)
-                wall = time.perf_counter() - t0
-                dt, dr = pose_errors(res.params.objects[0].transform, fp.TRUE_POSE)
-                success = dt <= 5e-3 and dr <= 0.5
-                ok += success
-                rows.append(dict(kind=kind, offset=frac, seed=seed, steps=int(res.steps),
-                                 translation_error=dt, rotation_error_deg=dr,
-                                 success=bool(success), seconds=wall))
+                for mode in ("plain", "coarse_to_fine"):
+                    c2f = mode == "coarse_to_fine"
+                    t0 = time.perf_counter()
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore", RuntimeWarning)    # step limits: rows
+                        res = ds.fit(fp.scene(start, n, fp.MATERIALS[kind], True), target,
+                                     free=fp.FREE, max_steps=15 if c2f else 60, progress=False,
+                                     uncertainty=False,
+                                     coarse_to_fine=fp.COARSE_TO_FINE if c2f else None)
+                    wall = time.perf_counter() - t0
+                    dt, dr = pose_errors(res.params.objects[0].transform, fp.TRUE_POSE)
+                    success = dt <= 5e-3 and dr <= 0.5
+                    ok[mode] = ok.get(mode, 0) + success
+                    rows.append(dict(kind=kind, mode=mode, offset=frac, seed=seed,
+                                     steps=int(res.steps), translation_error=dt,
+                                     rotation_error_deg=dr, success=bool(success),
+                                     seconds=wall))
             print(f"  basin {kind:10s} offset {100 * frac:4.0f}% / "
-                  f"{degrees_per_offset * frac:3.0f} deg: "
-                  f"{ok}/{len(seeds)} fits succeed", flush=True)
+                  f"{degrees_per_offset * frac:3.0f} deg: {ok.get('plain', 0)}/{len(seeds)} "
+                  f"plain, {ok.get('coarse_to_fine', 0)}/{len(seeds)} coarse to fine",
+                  flush=True)
     summary = {}
     for kind in ("silhouette", "shaded"):
-        for frac in fractions:
-            sel = [r for r in rows if r["kind"] == kind and r["offset"] == frac]
-            summary[f"{kind}_{int(round(100 * frac))}"] = sum(r["success"] for r in sel) / len(sel)
+        for mode in ("plain", "coarse_to_fine"):
+            for frac in fractions:
+                sel = [r for r in rows if r["kind"] == kind and r["offset"] == frac
+                       and r["mode"] == mode]
+                summary[f"{kind}_{mode}_{int(round(100 * frac))}"] = (
+                    sum(r["success"] for r in sel) / len(sel))
     return {"size": n, "triangles": int(ds.teapot(4).n_faces), "fractions": list(fractions),
             "rotation_offset_deg_per_fraction": degrees_per_offset,
             "seeds": list(seeds), "success_rate": summary, "fits": rows}

@@ -12,8 +12,10 @@ with diffshade's Transform):
 Start: the truth's translation off by 10% of the teapot's size (0.145 units) and its rotation
 off by 10 degrees, along fixed random directions (`--seed`). Fit: `ds.fit(scene, target,
 free=lambda s: (s.objects[0].transform.translation, s.objects[0].transform.rotation))` with
-`antialias=True` (the edges carry the gradient), at most 60 steps; the same fit with antialias
-off for comparison. The rotation error is the angle of R_fit^T R_true.
+`antialias=True` (the edges carry the gradient), at most 60 steps; the same fit coarse to fine
+(`coarse_to_fine=(4, 2, 1)`: blurred images first, at most 15 steps per stage, 60 in all),
+which widens the basin; and the plain fit with antialias off for comparison. The rotation error
+is the angle of R_fit^T R_true.
 
 Writes results/fit_pose.json and out/fit_pose/fit_pose.png.
 
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -99,14 +102,22 @@ def pose_errors(transform):
     return float(np.linalg.norm(t)), float(np.degrees((r_fit.inv() * r_true).magnitude()))
 
 
-def run_case(kind, n, seed, antialias, target):
+COARSE_TO_FINE = (4, 2, 1)        # blur widths (pixels) of the coarse-to-fine stages
+
+
+def run_case(kind, n, seed, antialias, target, coarse_to_fine=False):
     start = scene(start_pose(seed), n, MATERIALS[kind], antialias)
     t0 = time.perf_counter()
-    result = ds.fit(start, jnp.asarray(target), free=FREE, max_steps=60, progress=False,
-                    uncertainty=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)       # the step limit: in the row
+        result = ds.fit(start, jnp.asarray(target), free=FREE,
+                        max_steps=15 if coarse_to_fine else 60, progress=False,
+                        uncertainty=False,
+                        coarse_to_fine=COARSE_TO_FINE if coarse_to_fine else None)
     wall = time.perf_counter() - t0
     dt, dr = pose_errors(result.params.objects[0].transform)
-    return dict(kind=kind, antialias=antialias, seed=seed, steps=int(result.steps),
+    return dict(kind=kind, antialias=antialias, coarse_to_fine=coarse_to_fine, seed=seed,
+                steps=int(result.steps),
                 converged=bool(result.converged), translation_error=dt, rotation_error_deg=dr,
                 loss=float(result.loss), seconds=wall), result
 
@@ -123,20 +134,20 @@ def main(argv=None):
     rows, images = [], {}
     for kind in ("shaded", "silhouette"):
         target = mesa_target(TRUE_POSE, n, MATERIALS[kind])
-        for aa in (True, False):
-            row, result = run_case(kind, n, args.seed, aa, target)
+        for aa, c2f in ((True, False), (True, True), (False, False)):
+            row, result = run_case(kind, n, args.seed, aa, target, c2f)
             rows.append(row)
-            print(f"{kind:10s} antialias={aa!s:5s}  steps {row['steps']:3d}  translation error "
-                  f"{row['translation_error']:.2e}  rotation error "
-                  f"{row['rotation_error_deg']:.3f} deg  ({row['seconds']:.1f} s)")
-            if aa:
+            print(f"{kind:10s} antialias={aa!s:5s} coarse_to_fine={c2f!s:5s}  steps "
+                  f"{row['steps']:3d}  translation error {row['translation_error']:.2e}  "
+                  f"rotation error {row['rotation_error_deg']:.3f} deg  ({row['seconds']:.1f} s)")
+            if c2f:
                 start_img = ds.render(scene(start_pose(args.seed), n, MATERIALS[kind], True))
                 images[kind] = (target, np.asarray(start_img)[..., :3],
                                 np.asarray(ds.render(result.params))[..., :3])
     args.out.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(2, 3, figsize=(9, 6.2), layout="constrained")
     for i, kind in enumerate(images):
-        for j, (title, img) in enumerate(zip(("target (Mesa)", "start", "fitted"),
+        for j, (title, img) in enumerate(zip(("target (Mesa)", "start", "fitted coarse to fine"),
                                              images[kind], strict=True)):
             axes[i, j].imshow(np.clip(img, 0, 1))
             axes[i, j].set_title(f"{kind}: {title}", fontsize=9)
