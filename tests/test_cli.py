@@ -432,3 +432,27 @@ def _writes(folder):
         return False
     os.remove(os.path.join(folder, ".diffshade-probe"))
     return True
+
+
+def test_fit_coarse_to_fine_reaches_the_fit_and_bad_widths_exit_2(objects_case, capsys,
+                                                                   monkeypatch):
+    tmp_path, start, target = objects_case
+    for bad in ("2,4", "4,-1", "four", ""):
+        assert_bad(capsys, ["fit", target, start, "--free", "objects[1].material.diffuse",
+                            "--coarse-to-fine", bad, "-o", tmp_path / "f.toml"],
+                   "--coarse-to-fine")
+    assert not (tmp_path / "f.toml").exists()
+    # the widths reach the fit (a stand-in for it records them and stops the command)
+    import diffshade.fitting.scene_fit as scene_fit
+
+    seen = {}
+
+    def stand_in(*args, **kw):
+        seen.update(kw)
+        raise ValueError("stand-in fit")
+
+    monkeypatch.setattr(scene_fit, "fit_scene", stand_in)
+    line = assert_bad(capsys, ["fit", target, start, "--free", "objects[1].material.diffuse",
+                               "--coarse-to-fine", "4,2,1", "-o", tmp_path / "f.toml"],
+                      "stand-in fit")
+    assert seen["coarse_to_fine"] == (4.0, 2.0, 1.0), line

@@ -248,7 +248,11 @@ class _NotExplained(click.ClickException):
               help="The fitted scene file; also writes <name>_comparison.png and "
                    "<name>_loss.png beside it (folders are created).")
 @_target_options
-def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
+@click.option("--coarse-to-fine", "coarse_to_fine", default=None, metavar="WIDTHS",
+              help="Blur widths in pixels, coarse first, e.g. 4,2,1: fit blurred images first, "
+                   "then the plain fit (poses, cameras and shapes from farther away); at most "
+                   "--max-steps steps per stage.")
+def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise, coarse_to_fine):
     """Fit the --free parameters of SCENE so that its image matches TARGET (PNG or .npy).
 
     Prints the loss per step, the fitted values with their standard errors, the reduced
@@ -257,6 +261,15 @@ def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
     """
     if noise is not None and not (math.isfinite(noise) and noise > 0):
         _fail(f"--noise {noise!r} must be a positive number")
+    widths = None
+    if coarse_to_fine is not None:
+        from .fitting.least_squares import check_coarse_to_fine
+
+        try:
+            widths = check_coarse_to_fine(float(w) for w in coarse_to_fine.split(","))
+        except ValueError as err:
+            _fail(f"--coarse-to-fine {coarse_to_fine!r}: blur widths in pixels, positive and "
+                  f"decreasing, e.g. 4,2,1 ({err})")
     _x64(True)
     sc = _load_scene(scene)
     tgt = _load_target(target, None if encoding == "auto" else encoding, mask, noise)
@@ -298,7 +311,8 @@ def fit(target, scene, free_paths, output, max_steps, encoding, mask, noise):
             # no per-step callback inside the solve: a host callback keeps the compiled solve
             # out of JAX's persistent cache (every run would compile it again, 5-8 s); the
             # loss per step is printed from the history once the solve is done
-            result = fit_scene(sc, tgt, free, progress=False, max_steps=max_steps)
+            result = fit_scene(sc, tgt, free, progress=False, max_steps=max_steps,
+                               coarse_to_fine=widths)
         except ValueError as err:
             _fail(str(err))
     import numpy as np

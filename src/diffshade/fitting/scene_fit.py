@@ -31,11 +31,14 @@ def rgb_target(target, dtype=None):
     return jnp.asarray(target, dtype)[..., :3]
 
 
-def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100) -> FitResult:
+def fit_scene(scene, target, free, *, progress=True, max_steps: int = 100,
+              coarse_to_fine=None) -> FitResult:
     """`diffshade.fit(scene, target, free=...)` on the RGB channels: fit the leaves `free(scene)`
     selects so that `render(scene)[..., :3]` matches `target` (an (H, W, 3+) array or a
     `diffshade.Target`); returns the `FitResult` (`.params` is the fitted Scene, `.stderr` its
     standard errors, `.explained` whether the model explains a target of known noise).
-    Free geometry or camera leaves re-rasterize at every evaluation (fit's own slot capacity)."""
+    Free geometry or camera leaves re-rasterize at every evaluation (fit's own slot capacity);
+    `coarse_to_fine` as in `fit`."""
     target = rgb_target(target, scene.objects[0].material.diffuse.dtype)
-    return fit(scene, target, free=free, progress=progress, max_steps=max_steps)
+    return fit(scene, target, free=free, progress=progress, max_steps=max_steps,
+               coarse_to_fine=coarse_to_fine)
