@@ -273,17 +273,21 @@ def _masked_pair_blend(args, tables, horizontal):
             blend)
 
 
-def _direction_blend(delta, touched, args, tables, horizontal):
+def _direction_blend(delta, touched, frame, tables, horizontal):
     """`delta` (H, W, C) and `touched` (H, W) with the blends of one direction's pixel pairs
-    added: P = (r, c) and Q = (r, c + 1) when `horizontal`, else Q = (r + 1, c).
+    added: P = (r, c) and Q = (r, c + 1) when `horizontal`, else Q = (r + 1, c). `frame`:
+    (triangle ids, depths, colours, window x and y of the pixel centres, inside the frame).
 
-    Only pairs whose visible triangles differ can blend (a few percent of a frame: the triangles'
-    own edges and the visibility edges), so they are gathered into a list of a quarter of the
-    pairs, blended there and added to their pixels; every pair is blended only when more of them
-    differ (the same numbers)."""
+    Only pairs whose visible triangles differ and do not share an interior edge can blend (about
+    1% of a frame: the visibility edges and pairs across a vertex), so they are gathered into a
+    list of 1/`_LIST_FRACTION` of the pairs, blended there and added to their pixels; every pair
+    is blended only when more of them need it (the same numbers)."""
     h, w = touched.shape
     p, q = ((slice(None), slice(None, -1)), (slice(None), slice(1, None))) if horizontal else (
         (slice(None, -1), slice(None)), (slice(1, None), slice(None)))
+    tid, depth, rgba, cx, cy, inside = frame
+    args = (tid[p], tid[q], depth[p], depth[q], rgba[p], rgba[q], (cx[p], cy[p]),
+            (cx[q], cy[q]), inside[p] & inside[q])
     tid_p, tid_q = args[0], args[1]
     shape = tid_p.shape
     n = tid_p.size
@@ -355,13 +359,8 @@ def _antialias(rgba, tid, depth, vertices, faces, mvp, offset, *, width, height)
     delta = jnp.zeros_like(rgba)
     touched = jnp.zeros((h, w), bool)
     for horizontal in (True, False):
-        if horizontal:
-            p, q = (slice(None), slice(None, -1)), (slice(None), slice(1, None))
-        else:
-            p, q = (slice(None, -1), slice(None)), (slice(1, None), slice(None))
-        args = (tid[p], tid[q], depth[p], depth[q], rgba[p], rgba[q], (cx[p], cy[p]),
-                (cx[q], cy[q]), inside[p] & inside[q])
-        delta, touched = _direction_blend(delta, touched, args, tables, horizontal)
+        delta, touched = _direction_blend(delta, touched, (tid, depth, rgba, cx, cy, inside),
+                                          tables, horizontal)
     return jnp.where(touched[..., None], rgba + delta, rgba)
 
 
