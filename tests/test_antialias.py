@@ -172,10 +172,10 @@ def test_pose_and_eye_gradients_match_supersampled_finite_differences(blob_case,
     assert np.isfinite(g)
     # Off-centre and turned, the loss's derivative also feels how the blend spreads partial
     # coverage along an edge (d sum c^2), which a one-sample-per-pixel blend matches to a few
-    # percent only (measured 0.1-7% silhouette-only, up to 15% shaded, where the supersampled
-    # reference also averages the shading over each pixel); the issue's own configuration is
-    # held to 5% / 10% in test_sphere_translation_gradient_matches_supersampled_finite_differences.
-    tol = 0.10 if kind == "emission" else 0.20
+    # percent only: measured 1-7.4% silhouette-only, 0.1-1.5% shaded. The issue's own
+    # configuration is held to 5% / 10% in
+    # test_sphere_translation_gradient_matches_supersampled_finite_differences.
+    tol = 0.10 if kind == "emission" else 0.05
     assert abs(g - fd) <= tol * abs(fd), (case, g, fd)
 
 
@@ -308,6 +308,44 @@ def test_only_pixels_next_to_edges_change():
     assert np.array_equal(plain[~near], smooth[~near])
     changed = np.any(plain != smooth, axis=-1)
     assert changed.any() and not (changed & ~near).any()
+
+
+def test_the_image_does_not_jump_where_a_pixel_centre_changes_coverage():
+    # Reference: continuity itself. A shaded sphere slides 0.8 px; every moment where the
+    # aliased coverage of some pixel flips is bracketed by bisection, and the antialiased image
+    # is compared 1e-9 units (1e-6 px) either side. The aliased image jumps there by the whole
+    # colour step (>= 2e-2 in RGB); a blend whose colour jumps when a pixel flips (by half the
+    # shading difference between neighbouring pixels: 1e-2-0.2 here) fails; what is left are
+    # pixels at vertices, where two edges' shares meet (<= 1.2e-3 measured).
+    n = 64
+    base = sphere_scene(n, 0.0, SHINY, True)
+    cap = capacity_of(base)
+
+    @jax.jit
+    def frame(x):
+        scene = eqx.tree_at(lambda s: s.objects[0].transform.translation, base,
+                            jnp.stack([x, 0.0, 0.0]))
+        frags = rasterize_scene(scene, capacity=cap)
+        plain = ds.render(scene.replace(antialias=False), fragments=frags)
+        return ds.render(scene, fragments=frags)[..., :3], plain[..., :3], frags.triangle_id >= 0
+
+    def at(x):
+        return tuple(np.asarray(a) for a in frame(jnp.float64(x)))
+
+    xs = np.linspace(0.0, 0.02, 21)          # 0.02 units = 0.8 px at 64^2
+    events = 0
+    for lo, hi in zip(xs[:-1], xs[1:], strict=True):
+        covered = at(lo)[2]
+        if np.array_equal(covered, at(hi)[2]):
+            continue
+        while hi - lo > 1e-13:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.array_equal(at(mid)[2], covered) else (lo, mid)
+        before, after = at(lo - 1e-9), at(hi + 1e-9)
+        assert np.abs(after[1] - before[1]).max() >= 2e-2        # a real flip of a pixel
+        assert np.abs(after[0] - before[0]).max() <= 3e-3, (lo, np.abs(after[0] - before[0]).max())
+        events += 1
+    assert events >= 10
 
 
 def test_coverage_of_a_flat_polygon_matches_its_exact_area():

@@ -32,8 +32,10 @@ def _gl():
 
 
 def test_silhouette_only_pose_fit_recovers_translation_and_rotation():
-    # white on black: only the edges carry the pose (issue: within 5e-3 units and 1 degree)
-    n = 64
+    # white on black: only the edges carry the pose (issue: at 128^2, within 5e-3 units and 1
+    # degree; at 64^2 the float64 fit reaches 5e-4 / 0.16 degrees but then creeps along the
+    # floor of the aliased target's misfit past 60 steps)
+    n = 128
     target = F.mesa_target(F.TRUE_POSE, n, F.MATERIALS["silhouette"])
     start = F.scene(F.start_pose(0), n, F.MATERIALS["silhouette"], True)
     assert F.pose_errors(start.objects[0].transform)[1] > 9.9
@@ -57,10 +59,10 @@ def test_the_same_fit_without_antialias_does_not_move():
 
 def test_shaded_pose_fit_coarse_to_fine_recovers_translation_and_rotation():
     # per-fragment Blinn-Phong, translation and rotation from 10% / 10 degrees: the plain fit
-    # ends in another minimum (12.7 degrees off at 128^2, diffshade's own target); matching
-    # blurred images first (4, 2, 1 px) brings it back (the issue: 5e-3 units, 0.5 degrees,
-    # at most 60 steps in all)
-    n = 64
+    # ends in another minimum (12.3 degrees off at 128^2); matching blurred images first
+    # (4, 2, 1 px) brings it back (the issue, at its 128^2: 5e-3 units, 0.5 degrees, at most
+    # 60 steps in all; at 64^2 the aliased target's pixels, twice as large, leave 8e-3 units)
+    n = 128
     target = F.mesa_target(F.TRUE_POSE, n, F.MATERIALS["shaded"])
     start = F.scene(F.start_pose(0), n, F.MATERIALS["shaded"], True)
     with warnings.catch_warnings():

@@ -27,8 +27,18 @@ right and top / bottom) whose visible triangles differ:
    P's colour by a; if a < 0, F falls short of the midpoint and P moves towards Q's colour by
    -a. All blends read the unblended colours, and a pixel sums the blends of its (up to four)
    pairs. At a = 0 neither pixel changes, so the image is continuous as the edge sweeps
-   through the midpoint, and when a pixel centre flips coverage the two blends it sees before
-   and after the flip agree up to the colour difference between neighbouring pixels of F.
+   through the midpoint.
+6. When the edge reaches a pixel centre, that pixel flips coverage and its blend passes from
+   the pair on one side of it to the pair on the other, which reads the colour one pixel
+   further along its surface. So that the colour does not jump there (by half the colour
+   difference between neighbouring pixels, which a shaded surface has), the blended pixel's
+   own surface enters its blend with the colour moved towards the pixel beyond it on the
+   pair's line (P' in P' P Q, Q' in P Q Q') by |1 - 2t| of the step between them: nothing at
+   the midpoint, the whole step at a centre. Both sides of a flip then give the same colour,
+   so the image is continuous in the geometry, and shaded gradients match finite differences
+   of supersampled renders to 1-2% where the blend without it was 8-15% off. A pixel beyond
+   counts only if no visibility edge lies between it and its neighbour (so the edges are found
+   first, then the colours mixed); at the frame's border the colour is not moved.
 
 Cost: only pairs whose visible triangles differ and do not share an interior edge (the
 silhouettes, the occlusion edges and pairs across a vertex: about 1% of a 512^2 frame of a
@@ -49,7 +59,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .rasterizer import Fragments
+from .rasterizer import SUBPIXEL_BITS, Fragments
 
 __all__ = ["antialias", "edge_neighbours"]
 
@@ -114,6 +124,12 @@ def edge_neighbours(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> 
 
 _LIST_FRACTION = 32   # the list of pairs to blend holds this fraction of a direction's pairs
 _MAX_WALK = 16        # triangles crossed from the front pixel to the silhouette (slivers)
+# Coverage comes from vertices snapped to 1/2^SUBPIXEL_BITS of a pixel, the crossings from the
+# unsnapped ones: an edge found up to this far past the outside centre (in units of the pair's
+# one-pixel segment) still blends, at t = 1, so that the pixel the rasterizer has just left
+# uncovered is blended at once (without it, such a pixel kept its plain colour until the
+# unsnapped edge passed its centre: a jump of half the colour step).
+_REACH = 1.0 + 2.0 / 2 ** SUBPIXEL_BITS
 
 
 def _crossings(xs, ys, ix, iy, ox, oy):
@@ -166,10 +182,10 @@ def _walk(start, walking, out_tid, tables, ix, iy, ox, oy, steps):
         i, tri, edge, status = state
         k, t, sil, nxt = _step(tri, tables, ix, iy, ox, oy)
         go = status == 0
-        found = go & (t <= 1.0) & sil
+        found = go & (t <= _REACH) & sil
         # stop: the outside centre lies in this triangle, or the mesh ends, or the next
         # triangle is the one visible at the outside centre (the segment ends inside it)
-        stop = go & ~found & ((t > 1.0) | (nxt < 0) | (nxt == out_tid))
+        stop = go & ~found & ((t > _REACH) | (nxt < 0) | (nxt == out_tid))
         status = jnp.where(found, 1, jnp.where(stop, 2, status))
         edge = jnp.where(found, k, edge)
         tri = jnp.where(go & ~found & ~stop, nxt, tri)
@@ -197,8 +213,8 @@ def _find_silhouette(front, walking, out_tid, tables, ix, iy, ox, oy):
     front, walking, out_tid = front.ravel(), walking.ravel(), out_tid.ravel()
     ix, iy, ox, oy = (a.ravel() for a in (ix, iy, ox, oy))
     k, t, sil, nxt = _step(front, tables, ix, iy, ox, oy)
-    found = walking & (t <= 1.0) & sil
-    further = walking & ~found & (t <= 1.0) & (nxt >= 0) & (nxt != out_tid)
+    found = walking & (t <= _REACH) & sil
+    further = walking & ~found & (t <= _REACH) & (nxt >= 0) & (nxt != out_tid)
     n = front.shape[0]
     room = min(n, max(1024, n // 16))
 
@@ -223,9 +239,12 @@ def _find_silhouette(front, walking, out_tid, tables, ix, iy, ox, oy):
     return tri.reshape(shape), edge.reshape(shape), found.reshape(shape)
 
 
-def _pair_blend(tid_p, tid_q, dep_p, dep_q, col_p, col_q, cp, cq, tables, horizontal):
-    """Blend increments (dP, dQ) for the pixel pairs (P, Q), all arrays of the same leading
-    shape; `cp`, `cq` the window-space centres ((x, y) each) of P and Q."""
+def _pair_edges(tid_p, tid_q, dep_p, dep_q, cp, cq, tables, horizontal):
+    """Where a visibility edge crosses each pixel pair (P, Q) (arrays of one leading shape;
+    `cp`, `cq` the window-space centres ((x, y) each) of P and Q): (p_front, t, share, blend)
+    -- whether P is the front triangle's pixel, the crossing's parameter t from the front pixel's
+    centre (0) to the other's (1), the edge's share of this direction's pairs, and whether the
+    pair blends at all."""
     differ = tid_p != tid_q
     p_front = (tid_q < 0) | ((tid_p >= 0) & (dep_p <= dep_q))
     front = jnp.where(p_front, tid_p, tid_q)
@@ -253,24 +272,48 @@ def _pair_blend(tid_p, tid_q, dep_p, dep_q, col_p, col_q, cp, cq, tables, horizo
     share = jnp.where(e2 > 0, (ey * ey if horizontal else ex * ex) / jnp.where(e2 > 0, e2, 1.0),
                       0.0)
     blend = ok & (share > 0)
+    return p_front, t, share, blend
+
+
+def _pair_colours(edges, col_p, col_q, col_pp, col_qq, join_pp, join_qq):
+    """Blend increments (dP, dQ) of pixel pairs whose edges `_pair_edges` found, zero where a
+    pair does not blend. `col_pp`, `col_qq`: the colours of the pixels beyond P and beyond Q on
+    the pair's line (in the order P', P, Q, Q'); `join_pp`, `join_qq`: whether P' shows P's
+    surface (no visibility edge between them) and Q' Q's; where not, those are not used."""
+    p_front, t, share, blend = edges
     a = jnp.where(blend, share * (t - 0.5), 0.0)[..., None]
-    col_in = jnp.where(p_front[..., None], col_p, col_q)
-    col_out = jnp.where(p_front[..., None], col_q, col_p)
-    d_out = jnp.where(a > 0, a * (col_in - col_out), 0.0)       # F reaches into the outside pixel
-    d_in = jnp.where(a < 0, -a * (col_out - col_in), 0.0)       # F falls short in its own pixel
-    d_p = jnp.where(p_front[..., None], d_in, d_out)
-    d_q = jnp.where(p_front[..., None], d_out, d_in)
-    return d_p, d_q, blend
+    pf = p_front[..., None]
+    col_in, col_out = jnp.where(pf, col_p, col_q), jnp.where(pf, col_q, col_p)
+    # Each end's colour steps to the pixel beyond it on the same surface (zero where there is
+    # none): F's colour a pixel further inside, and the far surface's a pixel further out.
+    step_in = jnp.where(jnp.where(p_front, join_pp, join_qq)[..., None],
+                        jnp.where(pf, col_pp, col_qq) - col_in, 0.0)
+    step_out = jnp.where(jnp.where(p_front, join_qq, join_pp)[..., None],
+                         jnp.where(pf, col_qq, col_pp) - col_out, 0.0)
+    # u runs from 1 (edge on the inside centre) through 0 (midpoint) to -1 (on the outside one).
+    # The colour that a pixel blends in from the other side of the edge is shifted along its
+    # own surface by |u| of a pixel: when the edge crosses a pixel centre, and the pair that
+    # blends the pixel hands over to the pair on its other side, the pixel's colour then does
+    # not jump by half the colour step between neighbouring pixels, so the image stays
+    # continuous in the geometry.
+    u = jnp.where(blend, 1.0 - 2.0 * t, 0.0)[..., None]
+    s = jnp.where(blend, share, 0.0)[..., None]
+    shift_in = jnp.maximum(u, 0.0) * step_in
+    shift_out = jnp.maximum(-u, 0.0) * step_out
+    # F reaches past the midpoint into the outside pixel / falls short of it in its own pixel
+    d_out = jnp.where(a > 0, s * shift_out + a * (col_in - col_out - shift_out), 0.0)
+    d_in = jnp.where(a < 0, s * shift_in - a * (col_out - col_in - shift_in), 0.0)
+    return jnp.where(pf, d_in, d_out), jnp.where(pf, d_out, d_in)
 
 
-def _masked_pair_blend(args, tables, horizontal):
-    """`_pair_blend` of pairs given as arrays of one shape (the last of `args` the pairs inside
-    the frame); (dP, dQ, blend), zero where nothing blends."""
-    *pair, inside = args
-    d_p, d_q, blend = _pair_blend(*pair, tables, horizontal)
-    blend = blend & inside
-    return (jnp.where(blend[..., None], d_p, 0.0), jnp.where(blend[..., None], d_q, 0.0),
-            blend)
+def _shift(a, k, axis):
+    """a[i + k] along `axis` (k = +-1), zero (False) past the ends."""
+    pad = [(0, 0)] * a.ndim
+    pad[axis] = (0, 1) if k > 0 else (1, 0)
+    a = jnp.pad(a, pad)
+    keep = [slice(None)] * a.ndim
+    keep[axis] = slice(1, None) if k > 0 else slice(None, -1)
+    return a[tuple(keep)]
 
 
 def _direction_blend(delta, touched, frame, tables, horizontal):
@@ -281,38 +324,54 @@ def _direction_blend(delta, touched, frame, tables, horizontal):
     Only pairs whose visible triangles differ and do not share an interior edge can blend (about
     1% of a frame: the visibility edges and pairs across a vertex), so they are gathered into a
     list of 1/`_LIST_FRACTION` of the pairs, blended there and added to their pixels; every pair
-    is blended only when more of them need it (the same numbers)."""
+    is blended only when more of them need it (the same numbers). The edges are found first, so
+    that each pair's colours can step along the surface to the pixels beyond it up to the next
+    edge."""
     h, w = touched.shape
+    axis = 1 if horizontal else 0
     p, q = ((slice(None), slice(None, -1)), (slice(None), slice(1, None))) if horizontal else (
         (slice(None, -1), slice(None)), (slice(1, None), slice(None)))
     tid, depth, rgba, cx, cy, inside = frame
-    args = (tid[p], tid[q], depth[p], depth[q], rgba[p], rgba[q], (cx[p], cy[p]),
-            (cx[q], cy[q]), inside[p] & inside[q])
-    tid_p, tid_q = args[0], args[1]
+    tid_p, tid_q = tid[p], tid[q]
     shape = tid_p.shape
+    rows, cols = shape
     n = tid_p.size
     # Two triangles that share an interior edge (one surface, facing one way) have no
     # visibility edge between them: such pairs, most of the differing ones, are left out.
     across = jnp.maximum(tid_p, 0)
     adjacent = (tid_p >= 0) & functools.reduce(
         jnp.logical_or, [jnp.take(tables["interior"][k], across) == tid_q for k in range(3)])
-    differ = (tid_p != tid_q) & ((tid_p >= 0) | (tid_q >= 0)) & ~adjacent
-    args = (*args[:-1], args[-1] & differ)
-    differ = differ.ravel()
+    in_frame = inside[p] & inside[q]
+    differ = (tid_p != tid_q) & ((tid_p >= 0) | (tid_q >= 0)) & ~adjacent & in_frame
+    # pairs that may show one surface: both covered or both empty, in the frame
+    alike = ((tid_p >= 0) == (tid_q >= 0)) & in_frame
+    geometry = (tid_p, tid_q, depth[p], depth[q], (cx[p], cy[p]), (cx[q], cy[q]))
     room = min(n, max(1024, n // _LIST_FRACTION))
 
     def gathered(delta, touched):
-        (idx,) = jnp.nonzero(differ, size=room, fill_value=n)
+        (idx,) = jnp.nonzero(differ.ravel(), size=room, fill_value=n)
+        listed = idx < n
         at = jnp.minimum(idx, n - 1)
         pick = lambda a: a.reshape((n,) + a.shape[len(shape):])[at]     # noqa: E731
-        picked = jax.tree.map(pick, args)
-        picked = (*picked[:-1], picked[-1] & (idx < n))
-        d_p, d_q, blend = _masked_pair_blend(picked, tables, horizontal)
-        # the pair's pixels in the flattened frame (past its end for the list's padding)
-        cols = shape[1]
-        pix = jnp.where(idx < n, (idx // cols) * w + idx % cols, h * w)
-        step = 1 if horizontal else w
-        qix = jnp.where(idx < n, pix + step, h * w)
+        edges = _pair_edges(*jax.tree.map(pick, geometry), tables, horizontal)
+        blend = edges[3] & listed
+        edges = (*edges[:3], blend)
+        # a pair shows one surface unless an edge was found between its pixels
+        joined = alike.ravel() & ~jnp.zeros(n, bool).at[idx].set(blend, mode="drop")
+        # the pair's pixels in the flattened frame (past its end for the list's padding), the
+        # pixels beyond them on its line (P', Q') and the pairs (P', P), (Q, Q')
+        pix = jnp.where(listed, (at // cols) * w + at % cols, h * w)
+        step, pstep = (1, 1) if horizontal else (w, cols)
+        qix = jnp.where(listed, pix + step, h * w)
+        along = at % cols if horizontal else at // cols
+        has_pp, has_qq = along >= 1, along <= (cols if horizontal else rows) - 2
+        flat_rgba = rgba.reshape(h * w, -1)
+        d_p, d_q = _pair_colours(
+            edges, flat_rgba[jnp.minimum(pix, h * w - 1)], flat_rgba[jnp.minimum(qix, h * w - 1)],
+            flat_rgba[jnp.where(has_pp, pix - step, 0)],
+            flat_rgba[jnp.where(has_qq, qix + step, 0)],
+            has_pp & joined[jnp.where(has_pp, at - pstep, 0)],
+            has_qq & joined[jnp.where(has_qq, at + pstep, 0)])
         flat_d = delta.reshape(h * w, -1).at[pix].add(d_p, mode="drop").at[qix].add(
             d_q, mode="drop")
         flat_t = touched.reshape(-1).at[pix].max(blend, mode="drop").at[qix].max(
@@ -320,7 +379,13 @@ def _direction_blend(delta, touched, frame, tables, horizontal):
         return flat_d.reshape(delta.shape), flat_t.reshape(touched.shape)
 
     def everywhere(delta, touched):
-        d_p, d_q, blend = _masked_pair_blend(args, tables, horizontal)
+        edges = _pair_edges(*geometry, tables, horizontal)
+        blend = edges[3] & differ
+        edges = (*edges[:3], blend)
+        joined = alike & ~blend
+        d_p, d_q = _pair_colours(edges, rgba[p], rgba[q], _shift(rgba[p], -1, axis),
+                                 _shift(rgba[q], 1, axis), _shift(joined, -1, axis),
+                                 _shift(joined, 1, axis))
         return (delta.at[p].add(d_p).at[q].add(d_q),
                 touched.at[p].max(blend).at[q].max(blend))
 

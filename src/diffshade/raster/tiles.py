@@ -171,9 +171,10 @@ def render_tiled(scene_or_mesh, lights=None, material=None, *, model_view=None,
     grid = list(tile_grid(w, h, tile))
     shapes = {(r0, c0): ((min(tile, h), min(tile, w)) if pad_tiles else (th, tw))
               for r0, c0, th, tw in grid}
-    # Antialiasing blends pairs of neighbouring pixels: each tile is drawn with a one-pixel halo
-    # (its window starts a row and a column earlier where the frame allows) and cropped.
-    halo = 1 if aa else 0
+    # Antialiasing blends pairs of neighbouring pixels with the colours of the pixels beyond
+    # them: each tile is drawn with a two-pixel halo (its window starts two rows and columns
+    # earlier where the frame allows) and cropped.
+    halo = 2 if aa else 0
 
     def window(r0, c0, rows, cols):
         start = (max(r0 - halo, 0), max(c0 - halo, 0))
