@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -113,6 +114,13 @@ def look_at(eye: Float[ArrayLike, "3"], center: Float[ArrayLike, "3"],
         if cos > 1.0 - 1e-12:
             raise ValueError(f"`up` {u.tolist()} is parallel to the viewing direction "
                              f"center - eye = {view.tolist()}: it fixes no +y")
+    return _look_at_matrix(eye, center, up)
+
+
+@jax.jit
+def _look_at_matrix(eye, center, up):
+    # one compiled program: op by op, a camera's first view matrix in a process cost a dozen
+    # small compilations (0.25 s even when each one is a persistent-cache hit)
     f = center - eye
     f = f / jnp.linalg.norm(f)
     s = jnp.cross(f, up)

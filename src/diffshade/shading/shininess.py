@@ -20,7 +20,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from .._validate import as_float_array, check_finite
@@ -50,6 +49,9 @@ def lobe_mismatch(alpha: ArrayLike, beta: ArrayLike) -> Array:
 
 @jax.jit
 def _solve(alpha):
+    # imported here: it costs 0.3 s, which building lights and materials need not pay
+    import optimistix as optx
+
     solver = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-14)
     sol = optx.least_squares(_residuals, solver, jnp.log(4.0 * alpha), args=alpha,
                              max_steps=200, throw=False)
