@@ -70,12 +70,23 @@ def test_cached_compilation_gives_identical_images_and_the_switches_work(tmp_pat
     assert sorted(os.listdir(cache / "diffshade-executables")) == executables
     assert cold[..., 3].sum() > 100              # something was drawn
     np.testing.assert_array_equal(warm, cold)    # loaded executables compute the same bits
-    # unreadable executables are dropped and the programs compiled (here: loaded by JAX)
+    # unreadable executables are dropped and the programs compiled again, past JAX's own cache
+    # (which still holds them, as after an upgrade of diffshade changes the executables' key):
+    # an executable JAX's cache returns cannot be serialized again, so taking it from there
+    # would leave these files missing for every later process
     for name in executables:
         (cache / "diffshade-executables" / name).write_bytes(b"not an executable")
     broken, _ = _run(tmp_path, "broken", {"DIFFSHADE_COMPILATION_CACHE": str(cache)})
     np.testing.assert_array_equal(broken, cold)
-    assert os.listdir(cache / "diffshade-executables") == []
+    assert sorted(os.listdir(cache / "diffshade-executables")) == executables
+    assert all((cache / "diffshade-executables" / name).read_bytes() != b"not an executable"
+               for name in executables)
+    stamps = {n: (cache / "diffshade-executables" / n).stat().st_mtime_ns for n in executables}
+    healed, _ = _run(tmp_path, "healed", {"DIFFSHADE_COMPILATION_CACHE": str(cache)})
+    np.testing.assert_array_equal(healed, cold)
+    # the next process loads them as they are (a file that failed to load would be rewritten)
+    assert {n: (cache / "diffshade-executables" / n).stat().st_mtime_ns
+            for n in executables} == stamps
     # the default folder follows XDG_CACHE_HOME; a user's own JAX folder is respected
     _, info_xdg = _run(tmp_path, "xdg", {"XDG_CACHE_HOME": str(tmp_path / "xdg")}, "config")
     assert info_xdg["dir"] == str(tmp_path / "xdg" / "diffshade" / "jax")

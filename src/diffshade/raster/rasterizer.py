@@ -449,10 +449,24 @@ jax.monitoring.register_event_listener(_on_jax_event)
 
 
 def _compile_fresh(fn, args, static):
-    """(executable, whether XLA compiled it here): an executable that JAX's persistent cache
-    returned was itself deserialized, and serializing it again does not give a loadable one."""
+    """(executable, whether XLA compiled it here): compiled with JAX's persistent cache set
+    aside for this one compilation. An executable that cache returns was itself deserialized,
+    and serializing it again does not give a loadable one; taking it from there would leave
+    diffshade's own cache (keyed on the package's source) unfilled after every change to
+    diffshade, and every later process would trace, lower and load the program again."""
+    from jax.experimental.compilation_cache import compilation_cache as jax_cache
+
     _LOADED_FROM_JAX_CACHE.hit = False
-    exe = fn.lower(*args, **static).compile()
+    enabled = jax.config.jax_enable_compilation_cache
+    if enabled:
+        jax.config.update("jax_enable_compilation_cache", False)
+        jax_cache.reset_cache()          # JAX remembers whether its cache is in use
+    try:
+        exe = fn.lower(*args, **static).compile()
+    finally:
+        if enabled:
+            jax.config.update("jax_enable_compilation_cache", True)
+            jax_cache.reset_cache()
     return exe, not _LOADED_FROM_JAX_CACHE.hit
 
 
