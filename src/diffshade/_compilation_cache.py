@@ -29,7 +29,9 @@ executables in `<cache folder>/diffshade-executables`, keyed by the arguments' s
 and tree structure, the static options, the jax/jaxlib versions, the backend and the source of
 every diffshade module, and call them without tracing in a later process (only in diffshade's own
 folder, and only for concrete arguments: under jit, grad or vmap the programs are traced as
-usual).
+usual). A program whose executable file is missing (a first run, or any change to diffshade's
+source) is compiled past JAX's cache, whose executables cannot be serialized again, so that the
+file is written and later processes load it.
 
 Entries are keyed by JAX on the program, the compile options, the backend and the jax/jaxlib
 versions, so a cached executable computes exactly what a freshly compiled one does. The folder is
