@@ -70,7 +70,6 @@ import os
 import pathlib
 import pickle
 import tempfile
-import threading
 import weakref
 
 import equinox as eqx
@@ -437,37 +436,24 @@ def under_trace() -> bool:
     return isinstance(jnp.zeros(()), jax.core.Tracer)
 
 
-_LOADED_FROM_JAX_CACHE = threading.local()
-
-
-def _on_jax_event(event, **kwargs):
-    if event == "/jax/compilation_cache/cache_hits":
-        _LOADED_FROM_JAX_CACHE.hit = True
-
-
-jax.monitoring.register_event_listener(_on_jax_event)
-
-
 def _compile_fresh(fn, args, static):
-    """(executable, whether XLA compiled it here): compiled with JAX's persistent cache set
-    aside for this one compilation. An executable that cache returns was itself deserialized,
-    and serializing it again does not give a loadable one; taking it from there would leave
-    diffshade's own cache (keyed on the package's source) unfilled after every change to
-    diffshade, and every later process would trace, lower and load the program again."""
+    """The executable, compiled by XLA here with JAX's persistent cache set aside for this one
+    compilation. An executable that cache returns was itself deserialized, and serializing it
+    again does not give a loadable one; taking it from there would leave diffshade's own cache
+    (keyed on the package's source) unfilled after every change to diffshade, and every later
+    process would trace, lower and load the program again."""
     from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
-    _LOADED_FROM_JAX_CACHE.hit = False
     enabled = jax.config.jax_enable_compilation_cache
     if enabled:
         jax.config.update("jax_enable_compilation_cache", False)
         jax_cache.reset_cache()          # JAX remembers whether its cache is in use
     try:
-        exe = fn.lower(*args, **static).compile()
+        return fn.lower(*args, **static).compile()
     finally:
         if enabled:
             jax.config.update("jax_enable_compilation_cache", True)
             jax_cache.reset_cache()
-    return exe, not _LOADED_FROM_JAX_CACHE.hit
 
 
 def _package_source() -> str:
@@ -533,22 +519,21 @@ def run_compiled(fn, args, static, out_tree):
         exe = None
     if exe is None:
         if flat:
-            exe, fresh = _compile_fresh(_flat(fn, in_def, static), call_args, {})
+            exe = _compile_fresh(_flat(fn, in_def, static), call_args, {})
         else:
-            exe, fresh = _compile_fresh(fn, args, static)
+            exe = _compile_fresh(fn, args, static)
         out = result(exe(*call_args))
-        if fresh:
-            try:
-                payload, in_tree, tree = serialize(exe)
-                if tree != (jax.tree.structure([0] * out_tree.num_leaves) if flat else out_tree):
-                    raise ValueError("unexpected result structure")
-                folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-                fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-                with os.fdopen(fd, "wb") as fh:
-                    fh.write(pickle.dumps((payload, in_tree)))
-                os.replace(tmp, path)      # atomic: readers never see a partial file
-            except Exception:              # a cache is an optimization
-                pass
+        try:
+            payload, in_tree, tree = serialize(exe)
+            if tree != (jax.tree.structure([0] * out_tree.num_leaves) if flat else out_tree):
+                raise ValueError("unexpected result structure")
+            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(pickle.dumps((payload, in_tree)))
+            os.replace(tmp, path)          # atomic: readers never see a partial file
+        except Exception:                  # a cache is an optimization
+            pass
     if len(_EXECUTABLES) >= 64:
         _EXECUTABLES.pop(next(iter(_EXECUTABLES)))
     _EXECUTABLES[key] = exe
